@@ -1,0 +1,1 @@
+"""Scorbot-ER IX ACL dialect (sans-I/O) and an asyncio driver over pyserial."""

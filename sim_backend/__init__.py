@@ -1,0 +1,1 @@
+"""An emulated Scorbot ACL controller on a pseudo-terminal."""
