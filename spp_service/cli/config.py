@@ -1,0 +1,62 @@
+"""``spp config``: the service configuration's JSON Schema and a checker for files.
+
+- ``spp config schema`` prints the JSON Schema of the service config on stdout.
+- ``spp config check FILE...`` validates each file (and what it refers to: the
+  cell layout, the robot's place in it, the strategy table) and explains every
+  error as ``field.path = value: reason``; exit status 0 only if all are valid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from spp_service.cli.common import print_json
+from spp_service.errors import SppError
+from spp_service.service.config import check_references, config_schema, load_config
+
+
+def _schema(args: argparse.Namespace) -> int:
+    print(json.dumps(config_schema(), indent=2))
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    results: list[dict[str, Any]] = []
+    for path in args.files:
+        try:
+            config = load_config(path)
+            if not args.no_references:
+                check_references(config)
+        except SppError as exc:
+            results.append({"file": path, "ok": False, "error": str(exc)})
+            if not args.json:
+                print(f"spp: error: {exc}", file=sys.stderr)
+            continue
+        results.append({"file": path, "ok": True, "robot": config.robot, "cell": config.cell.name})
+        if not args.json:
+            print(f"{path}: ok (robot {config.robot}, cell {config.cell.name})")
+    ok = all(r["ok"] for r in results)
+    if args.json:
+        print_json({"ok": ok, "files": results})
+    return 0 if ok else 2
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "config", help="the service configuration: JSON Schema and file checker"
+    )
+    sub = parser.add_subparsers(dest="config_command", metavar="CONFIG_COMMAND", required=True)
+    schema = sub.add_parser("schema", help="print the JSON Schema of the service config")
+    schema.set_defaults(func=_schema)
+    check = sub.add_parser("check", help="validate service config files and explain errors")
+    check.add_argument("files", nargs="+", metavar="FILE", help="service config TOML")
+    check.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    check.add_argument(
+        "--no-references",
+        action="store_true",
+        help="check the file alone, not the cell layout and strategy table it names",
+    )
+    check.set_defaults(func=_check)
