@@ -1,0 +1,1 @@
+"""Robot and cell model: kinematics, collision geometry, cells, scenes (pure)."""
