@@ -1,0 +1,328 @@
+"""The robot's Zenoh side: one session, its publishers, subscribers, queryables, token.
+
+Zenoh (zenoh-python 1.x) calls back on its own threads. The callbacks here do
+nothing but hand the raw data to the asyncio loop with
+``loop.call_soon_threadsafe``; decoding, validation and every Zenoh call
+(replies included) happen on the loop. Peer states are not queued: the loop
+side keeps only the latest per peer (:class:`~spp_service.service.peers.PeerTable`),
+so a slow tick never works through a backlog.
+
+What the bridge declares (keys in :mod:`spp_service.service.messages`):
+
+- publisher ``robots/<me>/state``: express, priority REAL_TIME, congestion DROP
+  (a late state is worthless, the next one is 0.2 s away);
+- publisher ``robots/<me>/events``: reliable, congestion BLOCK (events must arrive);
+- liveliness token ``robots/<me>/alive`` (declared after the queryables, so a
+  peer that sees it can send jobs);
+- subscriber ``robots/*/state`` (own state filtered out), liveliness subscriber
+  ``robots/*/alive`` with history, subscriber ``estop``;
+- queryables ``robots/<me>/jobs`` and ``robots/<me>/status``.
+
+Every put and reply carries the encoding ``application/json``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import structlog
+import zenoh
+
+from spp_service.errors import ServiceError
+from spp_service.service import messages
+from spp_service.service.config import ZenohConfig
+
+log = structlog.get_logger(__name__)
+
+
+def zenoh_config(config: ZenohConfig) -> zenoh.Config:
+    """The zenoh.Config of a service (mode, endpoints, multicast scouting).
+
+    Raises ServiceError if Zenoh refuses a value.
+    """
+    zconf = zenoh.Config()
+    try:
+        zconf.insert_json5("mode", json.dumps(config.mode))
+        zconf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
+        zconf.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
+        zconf.insert_json5(
+            "scouting/multicast/enabled", json.dumps(bool(config.multicast_scouting))
+        )
+    except zenoh.ZError as exc:
+        raise ServiceError(f"zenoh config rejected: {exc}") from exc
+    return zconf
+
+
+class Request:
+    """A query handed to the loop: payload bytes plus a way to answer it once.
+
+    Replies carry ``application/json``; the query is finalized (dropped) after
+    the first answer so the querier's ``get`` completes. Further answers are
+    ignored.
+    """
+
+    def __init__(self, query: zenoh.Query, reply_key: str) -> None:
+        self._query: zenoh.Query | None = query
+        self.reply_key = reply_key
+        payload = query.payload
+        self.payload: bytes = payload.to_bytes() if payload is not None else b""
+
+    @property
+    def answered(self) -> bool:
+        return self._query is None
+
+    def _finish(self, send: Callable[[zenoh.Query], None]) -> None:
+        query, self._query = self._query, None
+        if query is None:
+            return
+        try:
+            send(query)
+        except zenoh.ZError as exc:  # the querier went away or the session closed
+            log.warning("zenoh.reply_failed", key=self.reply_key, error=str(exc))
+        finally:
+            query.drop()  # type: ignore[no-untyped-call]
+
+    def reply(self, payload: bytes) -> None:
+        """Answer with a data reply (``application/json``)."""
+        self._finish(lambda q: q.reply(self.reply_key, payload, encoding=messages.ENCODING))
+
+    def reply_err(self, payload: bytes) -> None:
+        """Answer with a Zenoh error reply (``application/json``)."""
+        self._finish(lambda q: q.reply_err(payload, encoding=messages.ENCODING))
+
+
+@dataclass(frozen=True)
+class BridgeHandlers:
+    """Loop-side receivers of what Zenoh delivers; all run on the event loop.
+
+    - ``peer_state(robot, payload, received)``: a peer's state bytes and the
+      loop time (s) it arrived.
+    - ``liveliness(robot, alive)``: a peer's token appeared or went away.
+    - ``estop(payload)``: an e-stop message.
+    - ``jobs(request)`` / ``status(request)``: a query on this robot's
+      queryables; the handler must answer it (reply or reply_err).
+    """
+
+    peer_state: Callable[[str, bytes, float], None]
+    liveliness: Callable[[str, bool], None]
+    estop: Callable[[bytes], None]
+    jobs: Callable[[Request], None]
+    status: Callable[[Request], None]
+
+
+class ZenohBridge:
+    """One Zenoh session of robot ``robot`` in cell ``cell``; an async context manager.
+
+    ``await bridge.open()`` opens the session (in a worker thread: opening can
+    take a moment) and declares everything; :meth:`close` undeclares in
+    reverse order and closes the session, idempotent and safe after a failed
+    open. Raises ServiceError if the session cannot be opened.
+    """
+
+    def __init__(
+        self,
+        config: ZenohConfig,
+        cell: str,
+        robot: str,
+        handlers: BridgeHandlers,
+    ) -> None:
+        self._config = config
+        self.cell = cell
+        self.robot = robot
+        self._handlers = handlers
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []  # in declaration order; undeclared in reverse
+        self._state_pub: zenoh.Publisher | None = None
+        self._events_pub: zenoh.Publisher | None = None
+        self._closed = False
+        self.dropped_samples = 0  # samples that arrived after close or were malformed keys
+
+    # --- life cycle -----------------------------------------------------------------
+
+    async def open(self) -> ZenohBridge:
+        if self._session is not None or self._closed:
+            raise ServiceError("zenoh bridge opened twice")
+        self._loop = asyncio.get_running_loop()
+        zconf = zenoh_config(self._config)
+        try:
+            self._session = await asyncio.to_thread(zenoh.open, zconf)
+        except zenoh.ZError as exc:
+            raise ServiceError(
+                f"cannot open zenoh session (mode={self._config.mode}, "
+                f"listen={self._config.listen}, connect={self._config.connect}): {exc}"
+            ) from exc
+        try:
+            self._declare(self._session)
+        except BaseException:
+            await self.close()
+            raise
+        log.info(
+            "zenoh.open",
+            zid=str(self._session.zid()),
+            listen=self._config.listen,
+            connect=self._config.connect,
+        )
+        return self
+
+    def _declare(self, session: zenoh.Session) -> None:
+        cell, me = self.cell, self.robot
+        try:
+            self._state_pub = session.declare_publisher(
+                messages.state_key(cell, me),
+                encoding=messages.ENCODING,
+                express=True,
+                priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            self._declared.append(self._state_pub)
+            self._events_pub = session.declare_publisher(
+                messages.events_key(cell, me),
+                encoding=messages.ENCODING,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._declared.append(self._events_pub)
+            self._declared.append(
+                session.declare_subscriber(messages.all_states_key(cell), self._on_state)
+            )
+            self._declared.append(
+                session.declare_subscriber(messages.estop_key(cell), self._on_estop)
+            )
+            jobs_key = messages.jobs_key(cell, me)
+            status_key = messages.status_key(cell, me)
+            self._declared.append(
+                session.declare_queryable(
+                    jobs_key, lambda q: self._on_query(q, jobs_key, self._handlers.jobs)
+                )
+            )
+            self._declared.append(
+                session.declare_queryable(
+                    status_key, lambda q: self._on_query(q, status_key, self._handlers.status)
+                )
+            )
+            self._declared.append(
+                session.liveliness().declare_subscriber(
+                    messages.all_alive_key(cell), self._on_alive, history=True
+                )
+            )
+            self._declared.append(session.liveliness().declare_token(messages.alive_key(cell, me)))
+        except zenoh.ZError as exc:
+            raise ServiceError(f"zenoh declaration failed: {exc}") from exc
+
+    async def close(self) -> None:
+        """Undeclare everything (token first: peers see us gone), close the session."""
+        if self._closed:
+            return
+        self._closed = True
+        declared, self._declared = self._declared, []
+        self._state_pub = self._events_pub = None
+        errors: list[str] = []
+        for entity in reversed(declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                errors.append(str(exc))
+        session, self._session = self._session, None
+        if session is not None:
+            try:
+                await asyncio.to_thread(session.close)
+            except zenoh.ZError as exc:
+                errors.append(str(exc))
+        if errors:
+            log.warning("zenoh.close_errors", errors=errors)
+        log.info("zenoh.closed")
+
+    async def __aenter__(self) -> ZenohBridge:
+        return await self.open()
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None and not self._closed
+
+    @property
+    def zid(self) -> str:
+        if self._session is None:
+            raise ServiceError("zenoh bridge is not open")
+        return str(self._session.zid())
+
+    # --- outbound (loop thread) -----------------------------------------------------
+
+    def publish_state(self, payload: bytes) -> None:
+        """Put this robot's state (express, REAL_TIME, DROP); no-op once closed."""
+        if self._state_pub is not None:
+            self._state_pub.put(payload, encoding=messages.ENCODING)
+
+    def publish_event(self, payload: bytes) -> None:
+        """Put an event on this robot's events key (reliable); no-op once closed."""
+        if self._events_pub is not None:
+            self._events_pub.put(payload, encoding=messages.ENCODING)
+
+    # --- inbound (Zenoh threads: hand over, nothing else) ----------------------------
+
+    def _hand_over(self, fn: Callable[..., None], *args: Any) -> None:
+        loop = self._loop
+        if loop is None or self._closed:
+            self.dropped_samples += 1
+            return
+        try:
+            loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # loop closed while Zenoh still delivered
+            self.dropped_samples += 1
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            robot = messages.robot_of_key(str(sample.key_expr))
+        except ValueError:
+            self.dropped_samples += 1
+            return
+        if robot == self.robot:
+            return
+        payload = sample.payload.to_bytes()
+        self._hand_over(self._deliver_state, robot, payload)
+
+    def _deliver_state(self, robot: str, payload: bytes) -> None:
+        assert self._loop is not None
+        self._handlers.peer_state(robot, payload, self._loop.time())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            robot = messages.robot_of_key(str(sample.key_expr))
+        except ValueError:
+            self.dropped_samples += 1
+            return
+        if robot == self.robot:
+            return
+        self._hand_over(self._handlers.liveliness, robot, sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        self._hand_over(self._handlers.estop, sample.payload.to_bytes())
+
+    def _on_query(
+        self, query: zenoh.Query, reply_key: str, handler: Callable[[Request], None]
+    ) -> None:
+        request = Request(query, reply_key)
+        if self._loop is None or self._closed:
+            request.reply_err(
+                messages.error_reply(messages.ErrorCode.UNAVAILABLE, "service is shutting down")
+            )
+            return
+        try:
+            self._loop.call_soon_threadsafe(handler, request)
+        except RuntimeError:
+            request.reply_err(
+                messages.error_reply(messages.ErrorCode.UNAVAILABLE, "service is shutting down")
+            )
