@@ -1,0 +1,430 @@
+"""Continuous safety audit of a trace: capsule overlaps along the interpolated motion.
+
+The audit is deliberately independent of the planner and of
+``spp_service.model``: it rebuilds the capsules from the trace header alone
+(forward kinematics of DESIGN.md §2, written out again here) and measures
+segment distances with its own closed-form routine, so a bug in the core's
+geometry cannot hide itself. It answers one question: between consecutive
+trace lines, where every robot moves linearly in joint space (DESIGN.md §10),
+does any capsule of one robot ever overlap a capsule of another robot or a
+static box of the cell?
+
+Method: conservative swept bounds with adaptive refinement, so the answer
+holds for the *continuous* motion, not only at samples.
+
+* Speed bound. With joints linear in time, a point of the arm moves at most
+  ``M = sum_j |dq_j| * l_j`` metres over an interval, where ``l_j`` bounds the
+  distance of any arm point from joint j's axis: ``l_1 = a1+a2+a3+lt``
+  (waist), ``l_2 = a2+a3+lt`` (shoulder), ``l_3 = a3+lt`` (elbow), ``l_4 = lt``
+  (wrist pitch), ``l_5 = 0`` (wrist roll changes no shape). The distance
+  between two moving capsule sets is Lipschitz in time with constant
+  ``M_a + M_b`` (per interval length), so over an interval with end distances
+  ``d0`` and ``d1`` the distance never drops below
+  ``(d0 + d1 - (M_a + M_b)) / 2``.
+* Refinement. Intervals whose bound is not positive are split into
+  ``split`` equal parts and re-examined, until the sub-interval motion bound is
+  below ``resolution_m``. A sub-sample with a negative distance is an overlap;
+  an interval still unproven at the finest level is counted as
+  ``uncertified`` (its true minimum lies within ``resolution_m / 2`` of zero).
+
+Counting: ``overlaps`` is the number of (tick interval, pair) with an overlap,
+where a pair is two robots or a robot and a box. Every clean interval is
+certified, so ``overlaps == 0 and uncertified == 0`` proves the trace
+collision-free under the capsule model.
+
+Boxes: every capsule of every robot is checked against every box of the
+header (the cell's tables), with the exact segment–box distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spp_service.errors import ConfigError
+from spp_service.sim.trace import Trace, TraceBox, TraceHeader, TraceRobot
+
+Array = NDArray[np.float64]
+
+_EPS = 1e-30  # squared segment length below which a segment is a point (m²)
+_PARALLEL = 1e-12  # relative size of a·e − b² below which two segments count as parallel
+
+
+@dataclass(frozen=True)
+class AuditEvent:
+    """One overlapping (or unproven) pair in one tick interval [k, k+1]."""
+
+    k: int
+    a: str
+    b: str  # a robot id, or "box<i>"
+    min_distance_m: float
+    certified: bool  # False: neither an overlap nor proven clear at the finest level
+
+
+@dataclass(frozen=True)
+class AuditReport:
+    """Result of :func:`audit_trace`.
+
+    ``min_distance_m``: smallest sampled surface distance over all pairs (m);
+    ``min_lower_bound_m``: the certified lower bound of the distance over the
+    whole continuous motion. ``events`` lists at most ``max_events`` entries.
+    """
+
+    intervals: int
+    pairs: int
+    overlaps: int
+    uncertified: int
+    min_distance_m: float
+    min_lower_bound_m: float
+    samples: int
+    events: tuple[AuditEvent, ...] = field(default=())
+
+    @property
+    def clean(self) -> bool:
+        return self.overlaps == 0 and self.uncertified == 0
+
+
+def forward_points(robot: TraceRobot, q: Array) -> Array:
+    """Joint points b, B, S, E, W, T of DESIGN.md §2 for q (..., 5) -> (..., 6, 3), metres."""
+    q = np.asarray(q, dtype=np.float64)
+    base = np.asarray(robot.base_m, dtype=np.float64)
+    heading = robot.yaw_rad + q[..., 0]
+    hx, hy = np.cos(heading), np.sin(heading)
+    th2 = q[..., 1]
+    th3 = th2 + q[..., 2]
+    th4 = th3 + q[..., 3]
+    # Horizontal distance along the heading and height, per point.
+    r_s = robot.a1_m * np.ones_like(th2)
+    z_s = robot.d1_m * np.ones_like(th2)
+    r_e = r_s + robot.a2_m * np.cos(th2)
+    z_e = z_s + robot.a2_m * np.sin(th2)
+    r_w = r_e + robot.a3_m * np.cos(th3)
+    z_w = z_e + robot.a3_m * np.sin(th3)
+    r_t = r_w + robot.lt_m * np.cos(th4)
+    z_t = z_w + robot.lt_m * np.sin(th4)
+    zeros = np.zeros_like(th2)
+    radial = np.stack([zeros, zeros, r_s, r_e, r_w, r_t], axis=-1)
+    height = np.stack([zeros, z_s, z_s, z_e, z_w, z_t], axis=-1)
+    out = np.empty((*q.shape[:-1], 6, 3))
+    out[..., 0] = base[0] + radial * hx[..., None]
+    out[..., 1] = base[1] + radial * hy[..., None]
+    out[..., 2] = base[2] + height
+    return out
+
+
+def _segments(robot: TraceRobot, q: Array) -> tuple[Array, Array]:
+    """Capsule axes (..., 4, 3), starts and ends: base b-B, upper arm S-E, forearm E-W, tool W-T."""
+    p = forward_points(robot, q)
+    return p[..., [0, 2, 3, 4], :], p[..., [1, 3, 4, 5], :]
+
+
+def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
+    """Exact distance between segments p0-p1 and q0-q1 (broadcast over (..., 3)), metres.
+
+    Closed form of the closest points (clamped parameters), correct for
+    parallel and zero-length segments.
+    """
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    denom = a * e - b * b
+    a_ok = a > _EPS
+    e_ok = e > _EPS
+    safe_a = np.where(a_ok, a, 1.0)
+    safe_e = np.where(e_ok, e, 1.0)
+    # s on the first segment when not parallel; 0 when parallel (any s is fine then).
+    not_parallel = denom > _PARALLEL * a * e
+    s = np.where(not_parallel, (b * f - c * e) / np.where(not_parallel, denom, 1.0), 0.0)
+    s = np.clip(s, 0.0, 1.0)
+    t = (b * s + f) / safe_e
+    # Clamp t, then recompute s for the clamped t.
+    t_clamped = np.clip(t, 0.0, 1.0)
+    s = np.where(t != t_clamped, np.clip((b * t_clamped - c) / safe_a, 0.0, 1.0), s)
+    t = t_clamped
+    # Degenerate cases: a point against a segment, or two points.
+    s = np.where(a_ok, s, 0.0)
+    t = np.where(e_ok, t, 0.0)
+    t = np.where(~a_ok & e_ok, np.clip(f / safe_e, 0.0, 1.0), t)
+    s = np.where(a_ok & ~e_ok, np.clip(-c / safe_a, 0.0, 1.0), s)
+    diff = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
+    out: Array = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+    return out
+
+
+def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 60) -> Array:
+    """Distance from segments p0-p1 (..., 3) to a solid upright box, m (0 if touching or inside).
+
+    The distance from a point moving along a line to a convex set is convex
+    in the line parameter, so a golden-section search on [0, 1] finds the
+    minimum; 60 iterations shrink the bracket below 1e-12 of the segment.
+    """
+    c, s = np.cos(box.yaw_rad), np.sin(box.yaw_rad)
+    center = np.asarray(box.center_m)
+    half = 0.5 * np.asarray(box.size_m)
+
+    def to_box(p: Array) -> Array:
+        d = p - center
+        return np.stack(
+            [c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1
+        )
+
+    a0 = to_box(np.asarray(p0, dtype=np.float64))
+    a1 = to_box(np.asarray(p1, dtype=np.float64))
+    seg = a1 - a0
+
+    def dist(t: Array) -> Array:
+        pt = a0 + t[..., None] * seg
+        out = np.maximum(np.abs(pt) - half, 0.0)
+        res: Array = np.sqrt(np.einsum("...i,...i->...", out, out))
+        return res
+
+    inv_phi = (np.sqrt(5.0) - 1.0) / 2.0
+    lo = np.zeros(a0.shape[:-1])
+    hi = np.ones(a0.shape[:-1])
+    x1 = hi - inv_phi * (hi - lo)
+    x2 = lo + inv_phi * (hi - lo)
+    f1, f2 = dist(x1), dist(x2)
+    for _ in range(iterations):
+        left = f1 <= f2  # the minimum lies in [lo, x2]
+        hi = np.where(left, x2, hi)
+        lo = np.where(left, lo, x1)
+        x_new = np.where(left, hi - inv_phi * (hi - lo), lo + inv_phi * (hi - lo))
+        f_new = dist(x_new)
+        x1, x2, f1, f2 = (
+            np.where(left, x_new, x2),
+            np.where(left, x1, x_new),
+            np.where(left, f_new, f2),
+            np.where(left, f1, f_new),
+        )
+    ends = np.minimum(dist(np.zeros_like(lo)), dist(np.ones_like(lo)))
+    result: Array = np.minimum(np.minimum(f1, f2), ends)
+    return result
+
+
+def _lever_arms(robot: TraceRobot) -> Array:
+    """l_j of the speed bound (see the module docstring), metres per radian."""
+    return np.array(
+        [
+            robot.a1_m + robot.a2_m + robot.a3_m + robot.lt_m,
+            robot.a2_m + robot.a3_m + robot.lt_m,
+            robot.a3_m + robot.lt_m,
+            robot.lt_m,
+            0.0,
+        ]
+    )
+
+
+@dataclass
+class _PairAccumulator:
+    overlaps: int = 0
+    uncertified: int = 0
+    min_distance: float = np.inf
+    min_lower: float = np.inf
+    samples: int = 0
+    events: list[AuditEvent] = field(default_factory=list)
+
+
+def _pair_distance(
+    header: TraceHeader, ia: int, ib: int | None, box: TraceBox | None, qa: Array, qb: Array | None
+) -> Array:
+    """Min surface distance of robot ia at qa (n, 5) to robot ib at qb (n, 5) or to a box: (n,)."""
+    ra = header.robots[ia]
+    sa, ea = _segments(ra, qa)  # (n, 4, 3)
+    rad_a = np.asarray(ra.radii_m)
+    if ib is not None and qb is not None:
+        rb = header.robots[ib]
+        sb, eb = _segments(rb, qb)
+        rad_b = np.asarray(rb.radii_m)
+        d = segment_distance(
+            sa[:, :, None, :], ea[:, :, None, :], sb[:, None, :, :], eb[:, None, :, :]
+        )
+        d = d - rad_a[None, :, None] - rad_b[None, None, :]
+        out: Array = d.reshape(d.shape[0], -1).min(axis=1)
+        return out
+    assert box is not None
+    d = segment_box_distance(sa, ea, box) - rad_a[None, :]
+    out = d.min(axis=1)
+    return out
+
+
+def audit_trace(
+    trace: Trace,
+    resolution_m: float = 1e-3,
+    split: int = 8,
+    check_boxes: bool = True,
+    max_events: int = 100,
+) -> AuditReport:
+    """Audit the continuous, joint-linear motion of a trace for capsule overlaps.
+
+    Args:
+        trace: the trace (header and q of shape (ticks, robots, 5)).
+        resolution_m: finest motion bound per sub-interval (m), > 0; an
+            unproven interval at this level counts as ``uncertified``.
+        split: sub-intervals per refinement step, >= 2.
+        check_boxes: also audit robots against the header's boxes.
+        max_events: how many overlap events to keep in the report.
+
+    Raises:
+        ConfigError: on a bad parameter or a q array of the wrong shape.
+    """
+    if not resolution_m > 0:
+        raise ConfigError(f"audit: resolution_m must be > 0, got {resolution_m!r}")
+    if split < 2:
+        raise ConfigError(f"audit: split must be >= 2, got {split!r}")
+    header = trace.header
+    q = np.asarray(trace.q, dtype=np.float64)
+    n_rob = len(header.robots)
+    if q.ndim != 3 or q.shape[1:] != (n_rob, 5):
+        raise ConfigError(f"audit: q must have shape (ticks, {n_rob}, 5), got {q.shape}")
+    n_ticks = q.shape[0]
+    if n_ticks == 0:
+        return AuditReport(0, 0, 0, 0, float("inf"), float("inf"), 0)
+    if n_ticks == 1:
+        q = np.concatenate([q, q], axis=0)
+    n_int = q.shape[0] - 1
+    levers = [_lever_arms(r) for r in header.robots]
+    # Motion bound per robot per interval (n_int, robots).
+    motion = np.stack(
+        [np.abs(np.diff(q[:, i, :], axis=0)) @ levers[i] for i in range(n_rob)], axis=1
+    )
+
+    pairs: list[tuple[int, int | None, TraceBox | None, str, str]] = []
+    for ra in range(n_rob):
+        for rb in range(ra + 1, n_rob):
+            pairs.append((ra, rb, None, header.robots[ra].id, header.robots[rb].id))
+    if check_boxes:
+        for ra in range(n_rob):
+            for j, bx in enumerate(header.boxes):
+                pairs.append((ra, None, bx, header.robots[ra].id, f"box{j}"))
+
+    acc = _PairAccumulator()
+    for ia, ib, box, name_a, name_b in pairs:
+        m_pair = motion[:, ia] + (motion[:, ib] if ib is not None else 0.0)
+        _audit_pair(
+            header, q, ia, ib, box, name_a, name_b, m_pair, resolution_m, split, acc, max_events
+        )
+
+    return AuditReport(
+        intervals=n_int,
+        pairs=len(pairs),
+        overlaps=acc.overlaps,
+        uncertified=acc.uncertified,
+        min_distance_m=float(acc.min_distance),
+        min_lower_bound_m=float(acc.min_lower),
+        samples=acc.samples,
+        events=tuple(acc.events),
+    )
+
+
+def _audit_pair(
+    header: TraceHeader,
+    q: Array,
+    ia: int,
+    ib: int | None,
+    box: TraceBox | None,
+    name_a: str,
+    name_b: str,
+    m_pair: Array,
+    resolution_m: float,
+    split: int,
+    acc: _PairAccumulator,
+    max_events: int,
+) -> None:
+    """Audit one pair over every interval, refining where the swept bound is not positive."""
+    n_int = q.shape[0] - 1
+    qb_all = q[:, ib, :] if ib is not None else None
+    d_nodes = _pair_distance(header, ia, ib, box, q[:, ia, :], qb_all)
+    acc.samples += d_nodes.size
+    acc.min_distance = min(acc.min_distance, float(d_nodes.min()))
+    k = np.arange(n_int)
+    d0, d1 = d_nodes[:-1], d_nodes[1:]
+    lower = 0.5 * (d0 + d1 - m_pair)
+    # Active sub-intervals: interval index k, start fraction t0, length dt, d(t0), d(t0 + dt)
+    # and motion bound.
+    bad_nodes = (d0 < 0) | (d1 < 0)
+    overl = np.zeros(n_int, dtype=bool)
+    overl |= bad_nodes
+    mind = np.minimum(d0, d1)
+    certified_lower = np.where(lower > 0, lower, np.inf)
+    active = (lower <= 0) & ~bad_nodes
+    ak, at0, adt, ad0, ad1, am = (
+        k[active],
+        np.zeros(active.sum()),
+        np.ones(active.sum()),
+        d0[active],
+        d1[active],
+        m_pair[active],
+    )
+    unproven = np.zeros(n_int, dtype=bool)
+    while ak.size:
+        fine = am <= resolution_m
+        if fine.any():
+            unproven[ak[fine]] = True
+            keep = ~fine
+            ak, at0, adt, ad0, ad1, am = (
+                ak[keep],
+                at0[keep],
+                adt[keep],
+                ad0[keep],
+                ad1[keep],
+                am[keep],
+            )
+            if not ak.size:
+                break
+        # Split each active sub-interval into `split` parts; evaluate the interior nodes.
+        j = np.arange(1, split)
+        tn = at0[:, None] + adt[:, None] * (j[None, :] / split)  # (m, split-1)
+        kk = np.repeat(ak, split - 1)
+        tt = tn.reshape(-1)
+        qa = q[kk, ia] + tt[:, None] * (q[kk + 1, ia] - q[kk, ia])
+        qb = None
+        if qb_all is not None:
+            qb = q[kk, ib] + tt[:, None] * (q[kk + 1, ib] - q[kk, ib])
+        dn = _pair_distance(header, ia, ib, box, qa, qb).reshape(ak.size, split - 1)
+        acc.samples += dn.size
+        np.minimum.at(mind, ak, dn.min(axis=1))
+        neg = (dn < 0).any(axis=1)
+        overl[ak[neg]] = True
+        # Child sub-intervals of the intervals without a negative sample.
+        ok = ~neg
+        nodes = np.concatenate([ad0[ok, None], dn[ok], ad1[ok, None]], axis=1)  # (m', split+1)
+        cm = am[ok] / split
+        c_lower = 0.5 * (nodes[:, :-1] + nodes[:, 1:] - cm[:, None])
+        ck = np.repeat(ak[ok], split)
+        c_t0 = (at0[ok, None] + adt[ok, None] * (np.arange(split)[None, :] / split)).reshape(-1)
+        c_dt = np.repeat(adt[ok] / split, split)
+        c_d0 = nodes[:, :-1].reshape(-1)
+        c_d1 = nodes[:, 1:].reshape(-1)
+        c_m = np.repeat(cm, split)
+        c_lower_f = c_lower.reshape(-1)
+        proven = c_lower_f > 0
+        np.minimum.at(certified_lower, ck[proven], c_lower_f[proven])
+        nxt = ~proven
+        ak, at0, adt, ad0, ad1, am = ck[nxt], c_t0[nxt], c_dt[nxt], c_d0[nxt], c_d1[nxt], c_m[nxt]
+    unproven &= ~overl
+    acc.overlaps += int(overl.sum())
+    acc.uncertified += int(unproven.sum())
+    acc.min_distance = min(acc.min_distance, float(mind.min()))
+    # Certified lower bound of the whole motion: intervals with an overlap or unproven give <= 0.
+    cl = np.where(overl, np.minimum(mind, 0.0), certified_lower)
+    cl = np.where(unproven, np.minimum(cl, -0.5 * resolution_m), cl)
+    acc.min_lower = min(acc.min_lower, float(cl.min()))
+    for kk_i in np.flatnonzero(overl | unproven):
+        if len(acc.events) >= max_events:
+            break
+        acc.events.append(
+            AuditEvent(
+                k=int(kk_i),
+                a=name_a,
+                b=name_b,
+                min_distance_m=float(mind[kk_i]),
+                certified=bool(overl[kk_i]),
+            )
+        )

@@ -1,0 +1,141 @@
+"""Workloads of Problems 2 and 3 (paper Sections 2.2.1 and 3.2, DESIGN.md §3, §5).
+
+Each robot goes back and forth between its two side tables (r1 L1/L2, r2
+L2/L3, r3 L3/L1 in the paper's cell); the end of one task is the start of the
+next. Task ends are drawn uniformly in a ball of radius 0.1 rad (joint space,
+all five joints) around the robot's spot configuration on the table, redrawn
+where the configuration is not valid (outside the joint limits or the tool
+below the table top: the planner could never arrive there). Before each task
+the robot waits a random delay, uniform in ``[0, delay_max_s]`` and rounded
+down to whole ticks; the paper asks for delays short enough that the robots
+still meet often (Section 2.2.3), DESIGN.md §3 measured 10–20 % of tasks met
+with 0–2 s.
+
+Everything comes from one ``numpy.random.Generator`` passed in; the draws do
+not depend on the strategy or the planner, so two planners run on one seed
+face exactly the same tasks (common random numbers, DESIGN.md §5).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spp_service.errors import ConfigError
+
+Array = NDArray[np.float64]
+
+BALL_RADIUS_RAD = 0.1
+"""Radius of the ball of task ends around a spot configuration (paper Section 3.2)."""
+
+DELAY_MAX_S = 2.0
+"""Default longest random delay before a task (DESIGN.md §3: 0–2 s)."""
+
+_MAX_REDRAWS = 10_000
+
+
+@dataclass(frozen=True)
+class RobotWorkload:
+    """One robot's chain of tasks.
+
+    ``ends`` (tasks + 1, 5), radians: task n goes from ``ends[n]`` to
+    ``ends[n + 1]``; ``tables[n]`` names the table of ``ends[n]``.
+    ``delay_ticks`` (tasks,): ticks to wait before starting task n.
+    """
+
+    robot_id: str
+    ends: Array
+    tables: tuple[str, ...]
+    delay_ticks: NDArray[np.int64]
+
+    @property
+    def tasks(self) -> int:
+        return int(self.delay_ticks.shape[0])
+
+
+@dataclass(frozen=True)
+class Workload:
+    """The tasks of every robot of one simulation run."""
+
+    robots: tuple[RobotWorkload, ...]
+
+
+def sample_ball(rng: np.random.Generator, center: Array, radius: float, n: int) -> Array:
+    """``n`` points drawn uniformly in the Euclidean ball of ``radius`` around ``center`` (d,)."""
+    d = center.shape[0]
+    direction = rng.standard_normal((n, d))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    r = radius * rng.random(n) ** (1.0 / d)
+    out: Array = center[None, :] + direction * r[:, None]
+    return out
+
+
+def draw_end(
+    rng: np.random.Generator,
+    spot: Array,
+    valid: Callable[[Array], NDArray[np.bool_]],
+    radius_rad: float,
+    where: str,
+) -> Array:
+    """One valid task end uniformly in the ball around ``spot`` (rejection sampling).
+
+    Raises ConfigError (naming ``where``) when no valid end turns up in
+    10 000 draws, i.e. the spot itself sits at the edge of the valid set.
+    """
+    batch = 16
+    for _ in range(_MAX_REDRAWS // batch):
+        cand = sample_ball(rng, spot, radius_rad, batch)
+        ok = valid(cand)
+        if ok.any():
+            first: Array = cand[int(np.argmax(ok))]
+            return first
+    raise ConfigError(
+        f"{where}: no valid task end within {radius_rad} rad of the spot configuration "
+        f"{np.round(spot, 4).tolist()} (tool below the table or joint limits)"
+    )
+
+
+def make_robot_workload(
+    rng: np.random.Generator,
+    robot_id: str,
+    tables: Sequence[str],
+    spots: Sequence[Array],
+    valid: Callable[[Array], NDArray[np.bool_]],
+    tasks: int,
+    tick_s: float,
+    radius_rad: float = BALL_RADIUS_RAD,
+    delay_max_s: float = DELAY_MAX_S,
+) -> RobotWorkload:
+    """Back-and-forth tasks between ``tables[0]`` and ``tables[1]`` for one robot.
+
+    ``spots[i]`` is the robot's spot configuration (5,) on ``tables[i]``;
+    ``valid`` maps configurations (k, 5) to booleans. The first task starts
+    on ``tables[0]``. Raises ConfigError for a bad count, radius or delay.
+    """
+    if tasks < 1:
+        raise ConfigError(f"tasks must be >= 1, got {tasks}")
+    if len(tables) != 2 or len(spots) != 2:
+        raise ConfigError(f"robot {robot_id}: needs exactly two side tables, got {list(tables)}")
+    if not radius_rad >= 0:
+        raise ConfigError(f"radius_rad must be >= 0, got {radius_rad}")
+    if not delay_max_s >= 0:
+        raise ConfigError(f"delay_max_s must be >= 0, got {delay_max_s}")
+    if not tick_s > 0:
+        raise ConfigError(f"tick_s must be > 0, got {tick_s}")
+    ends = np.empty((tasks + 1, spots[0].shape[0]))
+    names = []
+    for n in range(tasks + 1):
+        side = n % 2
+        ends[n] = draw_end(
+            rng,
+            np.asarray(spots[side], dtype=np.float64),
+            valid,
+            radius_rad,
+            f"robot {robot_id} table {tables[side]}",
+        )
+        names.append(tables[side])
+    delays = np.floor(rng.random(tasks) * delay_max_s / tick_s + 1e-9).astype(np.int64)
+    return RobotWorkload(robot_id=robot_id, ends=ends, tables=tuple(names), delay_ticks=delays)
