@@ -1,0 +1,93 @@
+"""The small abstract interface every arm driver offers (after python-can's ``BusABC``).
+
+The live service programs against :class:`ArmDriver`; :class:`ScorbotDriver`
+(ACL over RS-232) is the backend for the real arm and for the emulator.
+Joints are radians in the DESIGN.md §2 convention, times are seconds.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Literal, Self
+
+FaultKind = Literal[
+    "impact",  # impact protection tripped: servo off, arm stopped
+    "control_disabled",  # a move was refused because the servo is off
+    "link_lost",  # the serial port failed or went away
+    "no_answer",  # repeated timeouts: the controller does not answer
+    "controller_restarted",  # the banner was seen again: servo off, points lost
+]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Why the arm is reported faulted; ``line`` is the controller's line if any."""
+
+    kind: FaultKind
+    detail: str
+    line: str | None = None
+
+
+@dataclass(frozen=True)
+class JointReading:
+    """Measured joints: ``q`` radians, ``counts`` encoder counts, ``stamp`` loop time (s)."""
+
+    q: tuple[float, ...]
+    counts: tuple[int, ...]
+    stamp: float
+    cartesian: tuple[tuple[str, float], ...] = ()
+
+
+class ArmDriver(abc.ABC):
+    """Few abstract methods; an async context manager whose exit closes the driver."""
+
+    @abc.abstractmethod
+    async def connect(self) -> None:
+        """Open the link and get the controller ready for commands."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Release the link (idempotent; never raises for an already closed driver)."""
+
+    @abc.abstractmethod
+    async def servo(self, on: bool) -> None:
+        """Servo control on or off."""
+
+    @abc.abstractmethod
+    async def home(self) -> None:
+        """Home all axes (takes seconds)."""
+
+    @abc.abstractmethod
+    async def read_joints(self) -> JointReading:
+        """Measure the joints now."""
+
+    @abc.abstractmethod
+    async def send_waypoint(self, q_rad: Sequence[float], duration_s: float) -> JointReading | None:
+        """Queue one waypoint reached ``duration_s`` after the previous one (one per tick)."""
+
+    @abc.abstractmethod
+    async def abort(self) -> None:
+        """Stop all motion now and drop queued waypoints."""
+
+    @abc.abstractmethod
+    async def gripper(self, open: bool) -> None:
+        """Open or close the gripper."""
+
+    @property
+    @abc.abstractmethod
+    def fault(self) -> Fault | None:
+        """Why the arm is faulted, or None."""
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()

@@ -1,0 +1,485 @@
+"""The ACL dialect of DESIGN.md §7 as pure code (sans-I/O, after h11).
+
+Three layers, none of which touches a port or a clock:
+
+* **Commands** -- :class:`Command` values built by the functions below
+  (:func:`con`, :func:`setpv`, :func:`move`, ...), validated on
+  construction, encoded by :func:`encode` as ASCII ending in CR.
+* **The byte parser** -- :class:`ReplyParser` is fed arbitrary chunks of
+  bytes (split anywhere) and yields :class:`Line`, :class:`Prompt` and
+  :class:`PageBreak` events. It accepts CRLF, CR or LF line ends (a CRLF
+  split across two chunks is one end), treats ``>`` at the start of a line
+  as the prompt, ``Type <cr>`` as a page break, and drops XON/XOFF/NUL.
+* **The session** -- :class:`AclSession` matches replies to the commands
+  sent (several may be in flight: replies come back in order, each closed by
+  a prompt), removes the controller's echo when echo is on, answers page
+  breaks with CR, and keeps the last raw lines for error reports.
+  :func:`check_reply` turns a reply into success or a :class:`ControllerError`
+  / :class:`AclIOError`.
+
+Reply readers: :func:`parse_axis_counts` (``LISTPV POSITION`` ``1:c1 2:c2 ...``
+in any spacing) and :func:`parse_cartesian` (``X:x Y:y Z:z P:p R:r``).
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+from scorbot_acl.errors import AclIOError, AclValueError, ControllerError
+
+CR = 0x0D
+LF = 0x0A
+XON = 0x11
+XOFF = 0x13
+NUL = 0x00
+PROMPT = ord(">")
+
+#: Axes a position can carry (5 arm axes; ACL allows up to 8 with peripherals).
+MAX_AXIS = 8
+#: Encoder counts accepted in SETPV (well beyond any axis's travel).
+MAX_ABS_COUNTS = 9_999_999
+#: Longest MOVE duration, hundredths of a second (about 16 minutes).
+MAX_DURATION_CS = 100_000
+#: Longest line the parser accumulates before it cuts the line (bytes).
+DEFAULT_MAX_LINE = 1024
+
+_NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,9}")
+_AXIS_RE = re.compile(r"(?<![A-Za-z0-9.])([1-8])\s*:\s*([+-]?\d+)(?![\d.])")
+_CART_RE = re.compile(r"\b([XYZPR])\s*:\s*([+-]?(?:\d+\.?\d*|\.\d+))", re.IGNORECASE)
+_AXIS_IN_ERROR_RE = re.compile(r"AXIS\s+(\d+)", re.IGNORECASE)
+_PAGE_RE = re.compile(rb"type\s*<cr>", re.IGNORECASE)
+
+
+class Expect(enum.Enum):
+    """What a successful reply to a command looks like."""
+
+    DONE = "done"  # a ``Done.`` line
+    DONE_OR_EXISTS = "done_or_exists"  # ``Done.`` or the point-already-exists warning
+    HOMED = "homed"  # ``Homing complete(robot).``
+    POSITION = "position"  # LISTPV lines carrying axes 1-5
+
+
+@dataclass(frozen=True)
+class Command:
+    """One ACL command line (without its CR) and the reply it expects."""
+
+    text: str
+    expect: Expect = Expect.DONE
+
+    @property
+    def normalized(self) -> str:
+        """Upper case, single spaces: how the echo of this command is recognised."""
+        return normalize(self.text)
+
+
+def normalize(text: str) -> str:
+    """Upper-case ``text`` and collapse runs of white space (commands are case-insensitive)."""
+    return " ".join(text.upper().split())
+
+
+def encode(command: Command) -> bytes:
+    """The bytes to send for ``command``: ASCII text followed by CR."""
+    return command.text.encode("ascii") + b"\r"
+
+
+def encode_all(commands: Iterable[Command]) -> bytes:
+    """The bytes of several commands sent back to back."""
+    return b"".join(encode(c) for c in commands)
+
+
+# --- command builders ---------------------------------------------------------------
+
+
+def _check_name(name: str) -> str:
+    if not _NAME_RE.fullmatch(name):
+        raise AclValueError(
+            f"position name {name!r} is invalid: 1-10 characters, a letter then letters, "
+            "digits or '_'"
+        )
+    return name
+
+
+def _check_int(label: str, value: int, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise AclValueError(f"{label} must be an integer, got {value!r}")
+    if not low <= value <= high:
+        raise AclValueError(f"{label} = {value} is outside {low}..{high}")
+    return value
+
+
+def _point(name: str, index: int | None) -> str:
+    _check_name(name)
+    if index is None:
+        return name
+    _check_int("position index", index, 1, 9999)
+    return f"{name}[{index}]"
+
+
+def con() -> Command:
+    """``CON``: servo control on."""
+    return Command("CON")
+
+
+def coff() -> Command:
+    """``COFF``: servo control off."""
+    return Command("COFF")
+
+
+def echo() -> Command:
+    """``ECHO``: the controller echoes what it receives."""
+    return Command("ECHO")
+
+
+def noecho() -> Command:
+    """``NOECHO``: the controller stops echoing (saves half the reply bytes)."""
+    return Command("NOECHO")
+
+
+def home() -> Command:
+    """``HOME``: home all axes; answers ``Homing complete(robot).`` after seconds."""
+    return Command("HOME", Expect.HOMED)
+
+
+def dimp(name: str, n: int) -> Command:
+    """``DIMP name[n]``: define a vector of ``n`` (1..9999) positions."""
+    _check_name(name)
+    _check_int("vector length", n, 1, 9999)
+    return Command(f"DIMP {name}[{n}]", Expect.DONE_OR_EXISTS)
+
+
+def defp(name: str) -> Command:
+    """``DEFP name``: define one position."""
+    return Command(f"DEFP {_check_name(name)}", Expect.DONE_OR_EXISTS)
+
+
+def setpv(name: str, index: int | None, axis: int, counts: int) -> Command:
+    """``SETPV name[index] axis counts``: set one axis (1..8) of a position, encoder counts."""
+    _check_int("axis", axis, 1, MAX_AXIS)
+    _check_int("counts", counts, -MAX_ABS_COUNTS, MAX_ABS_COUNTS)
+    return Command(f"SETPV {_point(name, index)} {axis} {counts}")
+
+
+def move(name: str, index: int | None = None, duration_cs: int | None = None) -> Command:
+    """``MOVE name[index] [dur]``: queue a joint move; ``duration_cs`` in 1/100 s."""
+    text = f"MOVE {_point(name, index)}"
+    if duration_cs is not None:
+        text += f" {_check_int('duration_cs', duration_cs, 1, MAX_DURATION_CS)}"
+    return Command(text)
+
+
+def moved(name: str, index: int | None = None, duration_cs: int | None = None) -> Command:
+    """``MOVED name[index] [dur]``: like :func:`move`, but answers when arrived."""
+    text = f"MOVED {_point(name, index)}"
+    if duration_cs is not None:
+        text += f" {_check_int('duration_cs', duration_cs, 1, MAX_DURATION_CS)}"
+    return Command(text)
+
+
+def clrbuf() -> Command:
+    """``CLRBUF``: drop the queued moves."""
+    return Command("CLRBUF")
+
+
+def abort() -> Command:
+    """``A``: abort all motion now."""
+    return Command("A")
+
+
+def speed(percent: int) -> Command:
+    """``SPEED n``: speed of moves without a duration, 1..100 % of each axis's top speed."""
+    return Command(f"SPEED {_check_int('speed percent', percent, 1, 100)}")
+
+
+def open_gripper() -> Command:
+    """``OPEN``: open the gripper."""
+    return Command("OPEN")
+
+
+def close_gripper() -> Command:
+    """``CLOSE``: close the gripper."""
+    return Command("CLOSE")
+
+
+def listpv_position() -> Command:
+    """``LISTPV POSITION``: the current position, joints then Cartesian."""
+    return Command("LISTPV POSITION", Expect.POSITION)
+
+
+# --- the byte parser ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Line:
+    """One output line, stripped of surrounding white space (never empty)."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """The prompt ``>``: the controller is ready for the next command."""
+
+
+@dataclass(frozen=True)
+class PageBreak:
+    """``Type <cr>``: the controller waits for CR before printing more."""
+
+
+Event = Line | Prompt | PageBreak
+
+
+class ReplyParser:
+    """Incremental parser of the controller's output.
+
+    Feed it chunks of bytes as they arrive, split anywhere; it returns the
+    events completed by each chunk. Blank lines are dropped. A line longer
+    than ``max_line`` bytes is cut into pieces of that length, so garbage
+    without line ends cannot grow memory.
+    """
+
+    def __init__(self, max_line: int = DEFAULT_MAX_LINE) -> None:
+        if max_line < 16:
+            raise AclValueError(f"max_line = {max_line} is too small (at least 16 bytes)")
+        self._max_line = max_line
+        self._buf = bytearray()
+        self._after_cr = False
+
+    @property
+    def partial(self) -> bytes:
+        """Bytes of the line not yet terminated (for diagnostics)."""
+        return bytes(self._buf)
+
+    def feed(self, data: bytes) -> list[Event]:
+        """Consume ``data`` and return the events it completes, in order."""
+        events: list[Event] = []
+        buf = self._buf
+        for byte in data:
+            if byte == LF and self._after_cr:
+                self._after_cr = False
+                continue  # the LF of a CRLF, possibly split across chunks
+            self._after_cr = byte == CR
+            if byte in (CR, LF):
+                self._flush(events)
+            elif byte in (XON, XOFF, NUL):
+                continue
+            elif byte == PROMPT and not buf.strip():
+                buf.clear()
+                events.append(Prompt())
+            else:
+                buf.append(byte)
+                if byte == ord(">") and _PAGE_RE.search(buf):
+                    buf.clear()
+                    events.append(PageBreak())
+                elif len(buf) >= self._max_line:
+                    self._flush(events)
+        return events
+
+    def _flush(self, events: list[Event]) -> None:
+        text = self._buf.decode("ascii", errors="replace").strip()
+        self._buf.clear()
+        if text:
+            events.append(Line(text))
+
+
+# --- reply readers ------------------------------------------------------------------
+
+
+def is_error(line: str) -> bool:
+    """True for an error line: starts with ``*** `` and is not a warning."""
+    return line.startswith("***") and not is_warning(line)
+
+
+def is_warning(line: str) -> bool:
+    """True for a warning line (``*** WARNING *** ...``)."""
+    return line.startswith("***") and "WARNING" in line.upper()
+
+
+def is_done(line: str) -> bool:
+    """True for the ``Done.`` line."""
+    return line.strip().lower() == "done."
+
+
+def is_homed(line: str) -> bool:
+    """True for ``Homing complete(robot).`` (any case, any spacing)."""
+    return normalize(line).startswith("HOMING COMPLETE")
+
+
+def is_system_ready(line: str) -> bool:
+    """True for the banner's last line ``SYSTEM READY!``."""
+    return normalize(line).startswith("SYSTEM READY")
+
+
+def error_axis(line: str) -> int | None:
+    """The axis number an error line names (``... AXIS n``), or None."""
+    match = _AXIS_IN_ERROR_RE.search(line)
+    return int(match.group(1)) if match else None
+
+
+def parse_axis_counts(lines: Iterable[str]) -> dict[int, int]:
+    """Axis counts from LISTPV lines: ``1:c1 2:c2 ...`` in any spacing, over several lines.
+
+    Cartesian values (``X:x`` ...) and error lines are ignored; a later value
+    of an axis overrides an earlier one.
+    """
+    counts: dict[int, int] = {}
+    for line in lines:
+        if is_error(line):
+            continue
+        for axis, value in _AXIS_RE.findall(_CART_RE.sub(" ", line)):
+            counts[int(axis)] = int(value)
+    return counts
+
+
+def parse_cartesian(lines: Iterable[str]) -> dict[str, float]:
+    """Cartesian values from LISTPV lines: ``X Y Z`` (mm) ``P R`` (degrees), any spacing."""
+    values: dict[str, float] = {}
+    for line in lines:
+        for key, value in _CART_RE.findall(line):
+            values[key.upper()] = float(value)
+    return values
+
+
+# --- the session --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The lines a command produced before its prompt (echo removed)."""
+
+    command: Command
+    lines: tuple[str, ...]
+
+    @property
+    def error(self) -> str | None:
+        """The first error line, or None."""
+        return next((ln for ln in self.lines if is_error(ln)), None)
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """The warning lines."""
+        return tuple(ln for ln in self.lines if is_warning(ln))
+
+
+@dataclass
+class _Pending:
+    command: Command
+    lines: list[str] = field(default_factory=list)
+    echo_seen: bool = False
+
+
+class AclSession:
+    """Sans-I/O exchange state: commands out, replies in, matched in order.
+
+    Use: ``data = session.send(commands)``; write ``data``; for every chunk
+    read, ``reply_bytes = session.receive(chunk)`` (write ``reply_bytes`` if
+    not empty: CR answering a page break); take finished replies with
+    :meth:`pop_replies`.
+
+    A prompt closes the oldest pending command's reply only when that reply
+    has at least one line (every command of the table prints one); a prompt
+    with nothing before it is an idle or stale prompt and is skipped. A line
+    equal to the pending command (normalised) seen before any other line is
+    its echo and is dropped, so the session works with echo on or off. Lines
+    while nothing is pending are kept in :attr:`unsolicited`.
+    """
+
+    def __init__(self, history: int = 32, max_line: int = DEFAULT_MAX_LINE) -> None:
+        self._parser = ReplyParser(max_line)
+        self._pending: deque[_Pending] = deque()
+        self._done: deque[Reply] = deque()
+        self.history: deque[str] = deque(maxlen=history)
+        self.unsolicited: deque[str] = deque(maxlen=history)
+        self.prompts = 0
+        self.page_breaks = 0
+        self.system_ready_seen = False
+
+    @property
+    def pending(self) -> int:
+        """Commands sent whose reply has not been closed by a prompt."""
+        return len(self._pending)
+
+    def send(self, commands: Sequence[Command]) -> bytes:
+        """Register ``commands`` as sent (in order) and return their bytes."""
+        for command in commands:
+            self._pending.append(_Pending(command))
+            self.history.append(f"> {command.text}")
+        return encode_all(commands)
+
+    def note_sent(self, text: str) -> None:
+        """Record raw bytes sent outside any command (e.g. a bare CR) in the history."""
+        self.history.append(f"> {text}")
+
+    def receive(self, data: bytes) -> bytes:
+        """Consume received bytes; return bytes to send back at once (CR per page break)."""
+        answer = bytearray()
+        for event in self._parser.feed(data):
+            if isinstance(event, Line):
+                self._on_line(event.text)
+            elif isinstance(event, Prompt):
+                self.prompts += 1
+                if self._pending and self._pending[0].lines:
+                    head = self._pending.popleft()
+                    self._done.append(Reply(head.command, tuple(head.lines)))
+            else:
+                self.page_breaks += 1
+                self.history.append("< Type <cr>")
+                answer += b"\r"
+        return bytes(answer)
+
+    def _on_line(self, text: str) -> None:
+        self.history.append(f"< {text}")
+        if is_system_ready(text):
+            self.system_ready_seen = True
+        if not self._pending:
+            self.unsolicited.append(text)
+            return
+        head = self._pending[0]
+        if not head.lines and not head.echo_seen and normalize(text) == head.command.normalized:
+            head.echo_seen = True
+            return
+        head.lines.append(text)
+
+    def pop_replies(self) -> list[Reply]:
+        """The replies completed so far, oldest first (removed from the session)."""
+        replies = list(self._done)
+        self._done.clear()
+        return replies
+
+    def reset(self) -> None:
+        """Forget pending commands and partial input (after a timeout or a reconnect)."""
+        self._parser = ReplyParser(self._parser._max_line)
+        self._pending.clear()
+        self._done.clear()
+
+
+def check_reply(reply: Reply, history: Iterable[str] = ()) -> Reply:
+    """Return ``reply`` if it is the success its command expects.
+
+    Raises:
+        ControllerError: the reply holds an error line (``*** ...``).
+        AclIOError: the reply is neither the expected success nor an error
+            (garbled or out of step).
+    """
+    lines = tuple(history) or tuple(f"< {ln}" for ln in reply.lines)
+    error = reply.error
+    if error is not None:
+        raise ControllerError(error, reply.command.text, lines, axis=error_axis(error))
+    expect = reply.command.expect
+    ok: bool
+    if expect is Expect.DONE:
+        ok = any(is_done(ln) for ln in reply.lines)
+    elif expect is Expect.DONE_OR_EXISTS:
+        ok = any(is_done(ln) or "ALREADY EXISTS" in ln.upper() for ln in reply.lines)
+    elif expect is Expect.HOMED:
+        ok = any(is_homed(ln) for ln in reply.lines)
+    else:
+        ok = all(axis in parse_axis_counts(reply.lines) for axis in range(1, 6))
+    if not ok:
+        raise AclIOError(
+            f"unexpected reply to {reply.command.text!r}: {list(reply.lines)!r}", lines
+        )
+    return reply

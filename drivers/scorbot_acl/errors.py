@@ -1,0 +1,66 @@
+"""The errors of ``scorbot_acl``: one base, subclasses by phase.
+
+Every error carries ``lines``: the last raw ACL lines seen on the link
+(``"> "`` prefix: sent by us, ``"< "`` prefix: received), so a log of the
+failure shows what the controller actually said (compare python-can's
+``can/exceptions.py`` and pymodbus's last-frames log). Errors are re-raised
+``from`` the foreign exception (pyserial, OS) when there is one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+
+class AclError(Exception):
+    """Base of every error raised on purpose by scorbot_acl.
+
+    Attributes:
+        lines: the last raw lines exchanged on the link, oldest first.
+    """
+
+    def __init__(self, message: str, lines: Iterable[str] = ()) -> None:
+        super().__init__(message)
+        self.message = message
+        self.lines: tuple[str, ...] = tuple(lines)
+
+    def __str__(self) -> str:
+        if not self.lines:
+            return self.message
+        tail = " | ".join(self.lines[-6:])
+        return f"{self.message} (last lines: {tail})"
+
+
+class AclValueError(AclError, ValueError):
+    """A parameter (command argument, calibration, driver option) is invalid."""
+
+
+class DriverUnavailable(AclError):  # noqa: N818 (name fixed by the driver contract)
+    """The serial port cannot be opened, or the link was lost and not re-established."""
+
+
+class AclIOError(AclError):
+    """Reading or writing the link failed, or the reply could not be understood."""
+
+
+class AclTimeout(AclError, TimeoutError):  # noqa: N818 (name fixed by the driver contract)
+    """An exchange did not complete (no prompt) within its timeout."""
+
+
+class ControllerError(AclError):
+    """The controller answered with an error line (``*** ...``).
+
+    Attributes:
+        line: the controller's ``***`` line, verbatim.
+        command: the ACL command it answered.
+        axis: the axis number named by the error (``OUT OF RANGE AXIS n``,
+            ``IMPACT PROTECTION AXIS n``), or None.
+    """
+
+    def __init__(
+        self, line: str, command: str, lines: Iterable[str] = (), axis: int | None = None
+    ) -> None:
+        super().__init__(f"controller error on {command!r}: {line}", lines)
+        self.line = line
+        self.command = command
+        self.axis = axis

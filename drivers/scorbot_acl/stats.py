@@ -1,0 +1,119 @@
+"""Per-tick use of the serial line: bytes each way and seconds, against the tick's budget.
+
+At ``baud`` (8N1) the line carries ``baud / 10`` bytes per second each way:
+192 bytes per 0.2 s tick at 9600 baud (DESIGN.md §7). A streamed tick is
+within budget when both directions use at most ``budget_fraction`` (80 %) of
+that.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TickStats:
+    """One streamed tick: bytes sent and received, seconds from first write to last prompt."""
+
+    tick: int
+    bytes_out: int
+    bytes_in: int
+    seconds: float
+    commands: int
+    read: bool
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """A snapshot of the driver's line statistics (``as_dict`` for publishing)."""
+
+    baud: int
+    tick_period_s: float
+    capacity_bytes_per_tick: float
+    budget_bytes_per_tick: float
+    ticks: int
+    last: TickStats | None
+    mean_bytes_out: float
+    mean_bytes_in: float
+    max_bytes_out: int
+    max_bytes_in: int
+    mean_seconds: float
+    max_seconds: float
+    over_budget_ticks: int
+    total_bytes_out: int
+    total_bytes_in: int
+    timeouts: int
+    retries: int
+    resyncs: int
+    reconnects: int
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict."""
+        return asdict(self)
+
+
+class StatsRecorder:
+    """Accumulates :class:`TickStats` (keeps the last ``window`` ticks for the means)."""
+
+    def __init__(
+        self, baud: int, tick_period_s: float, budget_fraction: float, window: int = 250
+    ) -> None:
+        self.baud = baud
+        self.tick_period_s = tick_period_s
+        self.capacity = tick_period_s * baud / 10.0
+        self.budget = budget_fraction * self.capacity
+        self._recent: deque[TickStats] = deque(maxlen=window)
+        self.ticks = 0
+        self.max_out = 0
+        self.max_in = 0
+        self.max_seconds = 0.0
+        self.over_budget = 0
+        self.total_out = 0
+        self.total_in = 0
+        self.timeouts = 0
+        self.retries = 0
+        self.resyncs = 0
+        self.reconnects = 0
+
+    def record(self, tick: TickStats) -> None:
+        """Add one streamed tick."""
+        self._recent.append(tick)
+        self.ticks += 1
+        self.max_out = max(self.max_out, tick.bytes_out)
+        self.max_in = max(self.max_in, tick.bytes_in)
+        self.max_seconds = max(self.max_seconds, tick.seconds)
+        if max(tick.bytes_out, tick.bytes_in) > self.budget:
+            self.over_budget += 1
+
+    def count_bytes(self, out: int = 0, into: int = 0) -> None:
+        """Add to the link totals (every exchange, streamed or not)."""
+        self.total_out += out
+        self.total_in += into
+
+    def snapshot(self) -> LinkStats:
+        """The current statistics."""
+        recent = self._recent
+        n = len(recent)
+        return LinkStats(
+            baud=self.baud,
+            tick_period_s=self.tick_period_s,
+            capacity_bytes_per_tick=self.capacity,
+            budget_bytes_per_tick=self.budget,
+            ticks=self.ticks,
+            last=recent[-1] if recent else None,
+            mean_bytes_out=sum(t.bytes_out for t in recent) / n if n else 0.0,
+            mean_bytes_in=sum(t.bytes_in for t in recent) / n if n else 0.0,
+            max_bytes_out=self.max_out,
+            max_bytes_in=self.max_in,
+            mean_seconds=sum(t.seconds for t in recent) / n if n else 0.0,
+            max_seconds=self.max_seconds,
+            over_budget_ticks=self.over_budget,
+            total_bytes_out=self.total_out,
+            total_bytes_in=self.total_in,
+            timeouts=self.timeouts,
+            retries=self.retries,
+            resyncs=self.resyncs,
+            reconnects=self.reconnects,
+        )

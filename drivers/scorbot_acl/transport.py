@@ -1,0 +1,146 @@
+"""The serial link as a thin asyncio shell over pyserial.
+
+The port is opened only with ``serial.serial_for_url`` (a device path, a pty,
+``socket://host:port``, ``spy://...``). One reader thread per open port
+(``scorbot-acl-reader``) blocks in ``read`` with a short timeout and hands
+every chunk to the event loop with ``call_soon_threadsafe``; writes, the
+open and the close run on one worker thread of our own (``scorbot-acl-io``),
+so the loop never blocks and writes keep their order. :meth:`close` stops
+and joins both threads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import serial
+
+from scorbot_acl.errors import AclIOError, DriverUnavailable
+
+#: How long a blocking read waits before checking the stop flag (s).
+_READ_POLL_S = 0.05
+
+
+class SerialTransport:
+    """An open serial port with a reader thread; create with :meth:`open`."""
+
+    def __init__(
+        self,
+        port: Any,
+        loop: asyncio.AbstractEventLoop,
+        executor: ThreadPoolExecutor,
+        on_data: Callable[[bytes], None],
+        on_error: Callable[[BaseException], None],
+    ) -> None:
+        self._port = port
+        self._loop = loop
+        self._executor = executor
+        self._on_data = on_data
+        self._on_error = on_error
+        self._stop = threading.Event()
+        self._closed = False
+        self.bytes_written = 0
+        self.bytes_read = 0
+        self._thread = threading.Thread(target=self._read_loop, name="scorbot-acl-reader")
+        self._thread.daemon = True
+
+    @classmethod
+    async def open(
+        cls,
+        url: str,
+        *,
+        baud: int,
+        xonxoff: bool,
+        write_timeout_s: float,
+        on_data: Callable[[bytes], None],
+        on_error: Callable[[BaseException], None],
+    ) -> SerialTransport:
+        """Open ``url`` (8N1) and start reading.
+
+        Raises:
+            DriverUnavailable: the port cannot be opened.
+        """
+        loop = asyncio.get_running_loop()
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="scorbot-acl-io")
+
+        def _open() -> Any:
+            return serial.serial_for_url(
+                url,
+                baudrate=baud,
+                bytesize=serial.EIGHTBITS,
+                parity=serial.PARITY_NONE,
+                stopbits=serial.STOPBITS_ONE,
+                xonxoff=xonxoff,
+                rtscts=False,
+                timeout=_READ_POLL_S,
+                write_timeout=write_timeout_s,
+            )
+
+        try:
+            port = await loop.run_in_executor(executor, _open)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            executor.shutdown(wait=False)
+            raise DriverUnavailable(f"cannot open serial port {url!r}: {exc}") from exc
+        except BaseException:
+            executor.shutdown(wait=False)
+            raise
+        transport = cls(port, loop, executor, on_data, on_error)
+        transport._thread.start()
+        return transport
+
+    def _read_loop(self) -> None:
+        port = self._port
+        while not self._stop.is_set():
+            try:
+                data = port.read(max(1, port.in_waiting))
+            except Exception as exc:  # handed to the loop, which raises AclIOError
+                if not self._stop.is_set():
+                    self._post(self._on_error, exc)
+                return
+            if data:
+                self.bytes_read += len(data)
+                self._post(self._on_data, bytes(data))
+
+    def _post(self, callback: Callable[[Any], None], arg: Any) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody listens
+            self._loop.call_soon_threadsafe(callback, arg)
+
+    async def write(self, data: bytes) -> None:
+        """Write ``data`` (on the I/O thread).
+
+        Raises:
+            AclIOError: the write failed or timed out (e.g. held by XOFF).
+        """
+        if self._closed:
+            raise AclIOError("write on a closed port")
+
+        def _write() -> None:
+            self._port.write(data)
+
+        try:
+            await self._loop.run_in_executor(self._executor, _write)
+        except (serial.SerialException, OSError) as exc:
+            raise AclIOError(f"serial write failed: {exc}") from exc
+        self.bytes_written += len(data)
+
+    async def close(self) -> None:
+        """Stop the reader, close the port, end the I/O thread (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+
+        def _shutdown() -> None:
+            self._thread.join()
+            with contextlib.suppress(Exception):
+                self._port.close()
+
+        try:
+            await self._loop.run_in_executor(self._executor, _shutdown)
+        finally:
+            self._executor.shutdown(wait=False)

@@ -1,0 +1,123 @@
+"""Byte-level fault injection on the emulator's line (after pymodbus ``NullModem.set_manipulator``).
+
+:class:`LineFaults` transforms the controller's outgoing bytes before they
+go on the (paced) line and decides whether incoming bytes are heard:
+
+* ``split_bytes`` -- send output in pieces of at most this many bytes, each a
+  separate write ``split_gap_s`` apart (a driver must reassemble lines).
+* ``delay_s`` -- hold every output chunk this long before sending it.
+* ``drop_rate`` / ``garble_rate`` -- lose / replace each output byte with
+  this probability (seeded ``random.Random(seed)``: reproducible).
+* ``mute`` -- stop answering: input is read and thrown away, nothing is sent
+  (a hung controller or a cut TX wire).
+* one-shot rules: :meth:`drop_next` / :meth:`garble_next` remove or replace
+  the next occurrence of a byte pattern in the output (deterministic faults
+  for tests: "lose the next prompt", "garble the next Done.").
+* a manipulator: any ``Callable[[bytes], list[bytes]]`` applied last to each
+  output chunk, returning the chunks to write.
+
+What it does not model: framing/parity errors and break conditions (a pty
+has no UART), faults on the host-to-controller direction other than
+``mute`` (input drops would only show up as UNKNOWN COMMAND replies, which
+``inject_error`` covers), modem lines (DTR/RTS/CTS), partial unplugging.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from sim_backend.errors import SimConfigError
+
+Manipulator = Callable[[bytes], list[bytes]]
+
+
+@dataclass
+class _OneShot:
+    pattern: bytes
+    replacement: bytes
+
+
+@dataclass
+class LineFaults:
+    """The faults currently applied to the line (mutate through the controller's lock)."""
+
+    split_bytes: int | None = None
+    split_gap_s: float = 0.002
+    delay_s: float = 0.0
+    drop_rate: float = 0.0
+    garble_rate: float = 0.0
+    mute: bool = False
+    seed: int = 0
+    manipulator: Manipulator | None = None
+    _one_shots: list[_OneShot] = field(default_factory=list)
+    _rng: random.Random = field(default_factory=random.Random)
+
+    def __post_init__(self) -> None:
+        self.validate()
+        self._rng.seed(self.seed)
+
+    def validate(self) -> None:
+        """Raise :class:`SimConfigError` naming a field with an invalid value."""
+        if self.split_bytes is not None and self.split_bytes < 1:
+            raise SimConfigError(f"split_bytes = {self.split_bytes} must be >= 1 or None")
+        for name in ("split_gap_s", "delay_s"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 60.0:
+                raise SimConfigError(f"{name} = {value} must be within 0..60 s")
+        for name in ("drop_rate", "garble_rate"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise SimConfigError(f"{name} = {value} must be within 0..1")
+
+    def reset(self) -> None:
+        """Remove every fault."""
+        self.split_bytes = None
+        self.delay_s = 0.0
+        self.drop_rate = 0.0
+        self.garble_rate = 0.0
+        self.mute = False
+        self.manipulator = None
+        self._one_shots.clear()
+
+    def drop_next(self, pattern: bytes) -> None:
+        """Remove the next occurrence of ``pattern`` from the output."""
+        self.garble_next(pattern, b"")
+
+    def garble_next(self, pattern: bytes, replacement: bytes) -> None:
+        """Replace the next occurrence of ``pattern`` in the output by ``replacement``."""
+        if not pattern:
+            raise SimConfigError("pattern must not be empty")
+        self._one_shots.append(_OneShot(pattern, replacement))
+
+    @property
+    def pending_one_shots(self) -> int:
+        """One-shot rules not yet triggered."""
+        return len(self._one_shots)
+
+    def apply(self, data: bytes) -> list[bytes]:
+        """The chunks to send for controller output ``data`` (possibly none)."""
+        if self.mute or not data:
+            return []
+        for rule in list(self._one_shots):
+            at = data.find(rule.pattern)
+            if at >= 0:
+                data = data[:at] + rule.replacement + data[at + len(rule.pattern) :]
+                self._one_shots.remove(rule)
+        if self.drop_rate or self.garble_rate:
+            out = bytearray()
+            for byte in data:
+                if self._rng.random() < self.drop_rate:
+                    continue
+                if self._rng.random() < self.garble_rate:
+                    byte = self._rng.randrange(32, 127)
+                out.append(byte)
+            data = bytes(out)
+        if self.split_bytes is not None:
+            chunks = [data[i : i + self.split_bytes] for i in range(0, len(data), self.split_bytes)]
+        else:
+            chunks = [data] if data else []
+        if self.manipulator is not None:
+            chunks = [piece for chunk in chunks for piece in self.manipulator(chunk)]
+        return [c for c in chunks if c]
