@@ -20,6 +20,8 @@ import threading
 import time
 from typing import Any
 
+from pydantic import ValidationError
+
 from spp_service.cli.common import add_report_flags, fail, print_json
 from spp_service.errors import ConfigError, ServiceError
 from spp_service.ops import view
@@ -129,6 +131,20 @@ def _choose_and_send(
 
 
 def _dispatch(args: argparse.Namespace) -> int:
+    try:  # refuse a malformed request before any connection is made
+        msg.JobRequest(job_id=args.job_id, pick=args.pick, place=args.place)
+        if args.robot is not None:
+            msg.jobs_key(args.cell, args.robot)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"--{'-'.join(str(p) for p in e['loc']).replace('_', '-')} {e['input']!r}: "
+            f"{e['msg'].removeprefix('Value error, ')}"
+            for e in exc.errors(include_url=False)
+        )
+        return fail(f"invalid job request: {problems}", EXIT_USAGE)
+    except ValueError as exc:
+        return fail(f"invalid job request: {exc}", EXIT_USAGE)
+
     def body(client: OperatorClient) -> int:
         events: queue.SimpleQueue[msg.JobEvent] = queue.SimpleQueue()
         # Subscribe before sending, so a fast job's events are not missed.

@@ -1,0 +1,96 @@
+"""Operator tools without a cell: argument checks, robot choice, the status table."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import pytest
+
+from spp_service.cli import ops
+from spp_service.errors import ConfigError
+from spp_service.ops import view
+from spp_service.ops.client import ConnectOptions, RobotStatus
+from spp_service.service import messages as msg
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="spp")
+    ops.register(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def _run(*argv: str) -> int:
+    args = _parser().parse_args(argv)
+    status: int = args.func(args)
+    return status
+
+
+def _status(
+    robot: str, mode: msg.Mode, queue: int = 0, tables: tuple[str, ...] | None = None
+) -> RobotStatus:
+    state = msg.RobotState(
+        robot=robot, seq=3, stamp=time.time(), q=(0.0,) * 5, q_cmd=(0.0,) * 5, mode=mode,
+        job=None, clearance=0.25,
+    )  # type: ignore[arg-type]  # fmt: skip
+    entries = tuple(
+        msg.QueueEntry(job_id=f"{robot}-{i}", pick="L1", place="L2", status=msg.JobStatus.QUEUED)
+        for i in range(queue)
+    )
+    reply = msg.StatusReply(state=state, active=None, queue=entries)
+    return RobotStatus(robot=robot, reply=reply, tables=tables, raw={})
+
+
+def test_malformed_requests_are_refused_before_connecting(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # An endpoint nobody listens on: a usage error must come first (exit 2, not 3).
+    far = ("--connect", "tcp/127.0.0.1:9")
+    assert _run("dispatch", *far, "--pick", "L 1", "--place", "L2") == ops.EXIT_USAGE
+    assert "--pick 'L 1'" in capsys.readouterr().err
+    assert _run("dispatch", *far, "--pick", "L1", "--place", "L2", "--job-id", "x" * 65) == 2
+    assert "--job-id" in capsys.readouterr().err
+    assert _run("dispatch", *far, "--robot", "r/1", "--pick", "L1", "--place", "L2") == 2
+    assert "robot 'r/1'" in capsys.readouterr().err
+
+
+def test_unreachable_cell_is_exit_3(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _run("status", "--connect", "tcp/127.0.0.1:9", "--timeout", "1") == ops.EXIT_UNREACHABLE
+    assert "tcp/127.0.0.1:9" in capsys.readouterr().err
+
+
+def test_connect_options_validate() -> None:
+    with pytest.raises(ConfigError, match="endpoints must not be empty"):
+        ConnectOptions(endpoints=())
+    with pytest.raises(ConfigError, match="not a Zenoh locator"):
+        ConnectOptions(endpoints=("127.0.0.1:7447",))
+    with pytest.raises(ConfigError, match="timeout_s"):
+        ConnectOptions(timeout_s=0.0)
+    conf = ConnectOptions(endpoints=("tcp/127.0.0.1:7447",), mode="peer").zenoh_config()
+    assert '"peer"' in conf.get_json("mode")
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+
+
+def test_robot_choice_prefers_idle_then_short_queue_and_serving_both() -> None:
+    statuses = {
+        "r1": _status("r1", msg.Mode.MOVING, queue=2),
+        "r2": _status("r2", msg.Mode.IDLE),
+        "r3": _status("r3", msg.Mode.MOVING, queue=1),
+        "r4": _status("r4", msg.Mode.IDLE, tables=("L3", "L4")),
+        "r5": _status("r5", msg.Mode.IDLE, tables=("L1", "L2")),
+    }
+    order = [s.robot for s in ops._candidates(statuses, "L1", "L2")]
+    assert order == ["r2", "r5", "r3", "r1"]  # r4 says it does not serve L1/L2
+
+
+def test_status_table_lines() -> None:
+    now = time.time()
+    views = {
+        "r1": view.RobotView(robot="r1", alive=True, status=_status("r1", msg.Mode.IDLE, queue=1)),
+        "r2": view.RobotView(robot="r2", alive=False),
+    }
+    lines = view.table("lab", views, now)
+    assert lines[0].startswith("cell lab: 2 robot(s)")
+    r1 = lines[2].split()
+    assert r1[:3] == ["r1", "yes", "idle"] and "250" in r1 and r1[-1] == "1"
+    assert lines[3].split()[:2] == ["r2", "NO"]
