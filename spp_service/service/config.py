@@ -15,7 +15,7 @@ relative to the config file's folder. Example (see ``deploy/config/r1.toml``)::
     [serial]
     port = "/dev/ttyUSB0"     # any pyserial URL: /dev/ttyS0, socket://host:port, spy://...
     baud = 9600
-    flow_control = "none"     # none | xonxoff | rtscts
+    flow_control = "none"     # none | xonxoff
 
     [zenoh]
     mode = "peer"
@@ -91,7 +91,7 @@ class CellConfig(_Section):
 
 
 class Calibration(_Section):
-    """Encoder calibration: counts = zero_counts + counts_per_deg * degrees (per axis 1-5)."""
+    """Encoder calibration, per axis 1-5: counts = zero_counts + sign * counts_per_deg * degrees."""
 
     counts_per_deg: tuple[float, float, float, float, float] = Field(
         default=(1219.0, 1402.0, 1213.0, 1027.0, 569.0),
@@ -101,14 +101,19 @@ class Calibration(_Section):
         default=(0, 0, 0, 0, 0),
         description="encoder counts at q = 0 of axes 1-5",
     )
+    signs: tuple[int, int, int, int, int] = Field(
+        default=(1, 1, 1, 1, 1),
+        description="+1 if an axis's counts rise with q (DESIGN.md §2 sense), -1 otherwise",
+    )
 
     @model_validator(mode="after")
     def _nonzero_scale(self) -> Calibration:
         for i, c in enumerate(self.counts_per_deg):
-            if not (abs(c) > 1e-6 and abs(c) < 1e6):
-                raise ValueError(
-                    f"counts_per_deg[{i}] = {c}: must be non-zero and below 1e6 in magnitude"
-                )
+            if not (c > 1e-6 and c < 1e6):
+                raise ValueError(f"counts_per_deg[{i}] = {c}: must be > 0 and below 1e6")
+        for i, sign in enumerate(self.signs):
+            if sign not in (1, -1):
+                raise ValueError(f"signs[{i}] = {sign}: must be 1 or -1")
         return self
 
 
@@ -120,7 +125,9 @@ class SerialConfig(_Section):
         description="pyserial URL or device: /dev/ttyUSB0, a pty path, socket://host:port, spy://...",
     )
     baud: int = Field(default=9600, description=f"baud rate, one of {_BAUDS}")
-    flow_control: Literal["none", "xonxoff", "rtscts"] = "none"
+    flow_control: Literal["none", "xonxoff"] = Field(
+        default="none", description="XON/XOFF software flow control or none (DESIGN.md §7)"
+    )
     timeout_s: float = Field(
         default=2.0, gt=0.0, le=60.0, description="reply timeout of one ACL command, s"
     )
@@ -175,11 +182,17 @@ class TickConfig(_Section):
 class PlannerConfig(_Section):
     """The on-line planner (DESIGN.md §4) and its strategy table (§5)."""
 
-    delta_rad: float = Field(
-        default=0.1, gt=0.0, le=0.5, description="step length Δ in the R-subspace, rad"
+    delta_rad: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=0.5,
+        description="step length Δ in the R-subspace, rad; none = the planner's default",
     )
-    h_m: float = Field(
-        default=0.10, gt=0.0, le=0.5, description="clearance threshold h, m (DESIGN.md §4)"
+    h_m: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=0.5,
+        description="clearance threshold h, m (DESIGN.md §4); none = the planner's default",
     )
     strategy_table: str | None = Field(
         default=None,

@@ -48,6 +48,11 @@ CREATE TABLE IF NOT EXISTS jobs (
     updated  REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS jobs_open ON jobs (status, seq);
+CREATE TABLE IF NOT EXISTS flags (
+    name     TEXT PRIMARY KEY,
+    value    TEXT NOT NULL,
+    updated  REAL NOT NULL
+);
 """
 
 
@@ -184,6 +189,26 @@ class Journal:
             if record.job_id == job_id:
                 return i
         return 0
+
+    def get_flag(self, name: str) -> str | None:
+        """A durable flag (e.g. the latched e-stop and its reason), or None when clear."""
+        row = self.db.execute("SELECT value FROM flags WHERE name = ?", (name,)).fetchone()
+        return str(row[0]) if row is not None else None
+
+    def set_flag(self, name: str, value: str | None) -> None:
+        """Set (a string) or clear (None) a durable flag; committed before returning."""
+        try:
+            if value is None:
+                self.db.execute("DELETE FROM flags WHERE name = ?", (name,))
+            else:
+                self.db.execute(
+                    "INSERT INTO flags (name, value, updated) VALUES (?, ?, ?) "
+                    "ON CONFLICT (name) DO UPDATE SET value = excluded.value, "
+                    "updated = excluded.updated",
+                    (name, value, time.time()),
+                )
+        except sqlite3.Error as exc:
+            raise ServiceError(f"job journal write failed for flag {name!r}: {exc}") from exc
 
     # --- changes ------------------------------------------------------------------
 

@@ -72,6 +72,7 @@ class ErrorCode(StrEnum):
     INVALID = "invalid"  #: a field is missing, of the wrong type or out of range
     UNKNOWN_TABLE = "unknown_table"  #: pick/place is not a table this robot serves
     CONFLICT = "conflict"  #: same job_id already accepted with other content
+    QUEUE_FULL = "queue_full"  #: too many unfinished jobs on this robot
     UNAVAILABLE = "unavailable"  #: the service cannot take jobs now (shutting down)
     INTERNAL = "internal"  #: a bug on the service side; the detail says what
 
@@ -175,11 +176,18 @@ class JobRequest(_Message):
 
 
 class JobAccepted(_Message):
-    """Reply to a job request: ``queued`` is the job's place (0 = runs next)."""
+    """Reply to a job request: ``queued`` is the job's place (0 = runs next).
+
+    A re-submit of a finished job (same id and content) is accepted again with
+    ``queued`` 0 and its ``status`` (done or failed); it does not run again.
+    """
 
     accepted: Literal[True] = True
     job_id: Name
     queued: int = Field(ge=0)
+    status: JobStatus | None = Field(
+        default=None, description="extra: the job's status (a re-submit may find it done)"
+    )
 
 
 class ErrorReply(_Message):
@@ -202,7 +210,8 @@ class TickStats(_Message):
     """Tick timing of a service (an extra of the status reply, not in the contract).
 
     Times in microseconds; ``overruns`` counts ticks whose work ended after
-    the next deadline.
+    the next deadline; ``jitter`` is wake-up time minus deadline; ``serial_*``
+    is what the driver used on the line in the last tick (bytes both ways, s).
     """
 
     period_s: float
@@ -212,6 +221,10 @@ class TickStats(_Message):
     compute_us_p50: float
     compute_us_p99: float
     compute_us_max: float
+    jitter_us_p50: float = 0.0
+    jitter_us_p99: float = 0.0
+    serial_bytes_last: int = 0
+    serial_s_last: float = 0.0
 
 
 class StatusReply(_Message):

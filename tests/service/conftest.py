@@ -65,3 +65,20 @@ async def client() -> AsyncIterator[Callable[[str], Awaitable[zenoh.Session]]]:
     yield open_session
     for session in sessions:
         await asyncio.to_thread(session.close)
+
+
+@pytest.fixture
+def spp_config_cli() -> Callable[[list[str]], int]:
+    """Run ``spp config ...`` through its own module (independent of other groups)."""
+    import argparse
+
+    from spp_service.cli import config as config_cli
+
+    def run(argv: list[str]) -> int:
+        parser = argparse.ArgumentParser(prog="spp")
+        config_cli.register(parser.add_subparsers(dest="command", required=True))
+        args = parser.parse_args(argv)
+        status: int = args.func(args)
+        return status
+
+    return run

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from spp_service.cli.main import main
 from spp_service.errors import ConfigError
 from spp_service.service.config import load_config, parse_config
 
@@ -59,21 +59,23 @@ def test_bad_config_names_field_and_value(patch: dict[str, object], needle: str)
     assert needle in str(info.value)
 
 
-def test_cli_check_and_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_check_and_schema(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], spp_config_cli: Callable[[list[str]], int]
+) -> None:
     good = tmp_path / "good.toml"
     good.write_text(_GOOD)
     bad = tmp_path / "bad.toml"
     bad.write_text(_GOOD.replace('port = "/dev/ttyUSB0"', "port = 5"))
-    assert main(["config", "check", str(good)]) == 0
-    assert main(["config", "check", "--json", str(good), str(bad)]) == 2
+    assert spp_config_cli(["config", "check", str(good)]) == 0
+    assert spp_config_cli(["config", "check", "--json", str(good), str(bad)]) == 2
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert doc["ok"] is False and doc["files"][0]["ok"] is True
     assert "serial.port = 5" in doc["files"][1]["error"]
     broken = tmp_path / "broken.toml"
     broken.write_text("robot = ")
-    assert main(["config", "check", str(broken)]) == 2
+    assert spp_config_cli(["config", "check", str(broken)]) == 2
     assert "not valid TOML" in capsys.readouterr().err
-    assert main(["config", "schema"]) == 0
+    assert spp_config_cli(["config", "schema"]) == 0
     schema = json.loads(capsys.readouterr().out)
     assert schema["additionalProperties"] is False
     assert "robot" in schema["required"]

@@ -126,8 +126,8 @@ def test_error_reply_and_status_shapes() -> None:
     doc = json.loads(m.encode(status))
     assert set(doc) >= {"state", "active", "queue"}
     assert doc["active"]["status"] == "active"
-    accepted = json.loads(m.encode(m.JobAccepted(job_id="j1", queued=0)))
-    assert accepted == {"accepted": True, "job_id": "j1", "queued": 0}
+    accepted = json.loads(m.encode(m.JobAccepted(job_id="j1", queued=0, status=m.JobStatus.QUEUED)))
+    assert accepted == {"accepted": True, "job_id": "j1", "queued": 0, "status": "queued"}
     estop = m.decode(m.EStop, b'{"engage": true, "reason": "door"}')
     assert estop.engage and estop.reason == "door"
     with pytest.raises(m.MessageError):

@@ -1,0 +1,120 @@
+"""The service's :class:`~spp_service.service.arm.Arm` over the Scorbot ACL driver.
+
+A thin adapter: the ``[serial]`` section of the service config becomes a
+``scorbot_acl`` :class:`~scorbot_acl.config.DriverConfig` (baud, flow
+control, reply timeout, calibration, tick period for the line budget), every
+driver error (:class:`~scorbot_acl.errors.AclError`) and every fault the
+driver reports (impact, servo off, link lost, no answer, controller
+restarted) becomes an :class:`~spp_service.service.arm.ArmFaultError` whose text
+says what happened, including the controller's last lines.
+
+The driver's own reconnection is switched off: after a fault the service
+closes this arm and opens a new one (:mod:`spp_service.service.app`), so
+there is one place that decides when to try again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Awaitable
+from typing import TypeVar
+
+import numpy as np
+from scorbot_acl.config import DriverConfig
+from scorbot_acl.driver import ScorbotDriver
+from scorbot_acl.errors import AclError
+from scorbot_acl.units import AxisCalibration, Calibration
+
+from spp_service.errors import ConfigError
+from spp_service.service.arm import ArmFaultError, Array
+from spp_service.service.config import SerialConfig
+
+T = TypeVar("T")
+
+
+def driver_config(serial: SerialConfig, tick_period_s: float) -> DriverConfig:
+    """The ACL driver options of a service config; ConfigError if the driver refuses one."""
+    cal = serial.calibration
+    try:
+        calibration = Calibration(
+            axes=tuple(  # type: ignore[arg-type]
+                AxisCalibration(counts_per_deg=c, zero_offset_counts=float(z), sign=s)  # type: ignore[arg-type]
+                for c, z, s in zip(cal.counts_per_deg, cal.zero_counts, cal.signs, strict=True)
+            )
+        )
+        return DriverConfig(
+            baud=serial.baud,
+            flow_control=serial.flow_control,
+            calibration=calibration,
+            timeout_s=serial.timeout_s,
+            tick_period_s=tick_period_s,
+            auto_reconnect=False,
+        )
+    except ValueError as exc:  # pydantic ValidationError is a ValueError
+        raise ConfigError(f"serial: the ACL driver refuses these settings: {exc}") from exc
+
+
+class AclArm:
+    """One ACL controller on ``serial.port`` (any pyserial URL)."""
+
+    def __init__(self, serial: SerialConfig, tick_period_s: float) -> None:
+        self._serial = serial
+        self._config = driver_config(serial, tick_period_s)
+        self._driver = ScorbotDriver(serial.port, config=self._config)
+        self._bytes_seen = 0
+        self._io_s = 0.0
+
+    async def _call(self, what: str, awaitable: Awaitable[T]) -> T:
+        start = time.perf_counter()
+        try:
+            result = await awaitable
+        except AclError as exc:
+            raise ArmFaultError(f"{what}: {exc}") from exc
+        finally:
+            self._io_s += time.perf_counter() - start
+        fault = self._driver.fault
+        if fault is not None:
+            line = f" ({fault.line})" if fault.line else ""
+            raise ArmFaultError(f"{what}: {fault.kind}: {fault.detail}{line}")
+        return result
+
+    async def open(self) -> Array:
+        await self._call(f"connect {self._serial.port}", self._driver.connect())
+        await self._call("servo on", self._driver.servo(True))
+        if self._serial.home_on_start:
+            await self._call("home", self._driver.home())
+        return await self.read()
+
+    async def close(self) -> None:
+        with contextlib.suppress(AclError):  # closing a line that is already gone
+            await self._driver.close()
+
+    async def read(self) -> Array:
+        reading = await self._call("read joints", self._driver.read_joints())
+        return np.asarray(reading.q, dtype=np.float64)
+
+    async def move(self, q: Array, duration_s: float) -> Array:
+        waypoint = [float(v) for v in np.asarray(q, dtype=np.float64).reshape(5)]
+        reading = await self._call("waypoint", self._driver.send_waypoint(waypoint, duration_s))
+        if reading is None:
+            reading = self._driver.joints
+        if reading is None:
+            return await self.read()
+        return np.asarray(reading.q, dtype=np.float64)
+
+    async def grip(self, closed: bool) -> None:
+        await self._call(
+            "close gripper" if closed else "open gripper", self._driver.gripper(open=not closed)
+        )
+
+    async def stop(self) -> None:
+        await self._call("abort", self._driver.abort())
+
+    def take_usage(self) -> tuple[int, float]:
+        stats = self._driver.stats
+        total = stats.total_bytes_out + stats.total_bytes_in
+        used = total - self._bytes_seen
+        self._bytes_seen = total
+        seconds, self._io_s = self._io_s, 0.0
+        return used, seconds
