@@ -1,0 +1,93 @@
+"""``spp sim-controller --link PATH``: an emulated Scorbot controller on a pty.
+
+Makes a pseudo-terminal speaking the DESIGN.md §7 dialect, points the symlink
+PATH at it, prints ``sim-controller: ready ...`` on stderr and runs until
+Ctrl-C or SIGTERM, then removes the link and exits 0. Open PATH like a serial
+device, e.g. ``spp acl --port PATH home``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from pydantic import ValidationError
+from scorbot_acl import AclValueError, Calibration
+
+from sim_backend import SimConfig, SimController, SimError
+from spp_service.cli.common import fail
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "sim-controller",
+        help="run an emulated Scorbot ACL controller on a pty",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    parser.add_argument(
+        "--link", required=True, type=Path, metavar="PATH", help="symlink to make to the pty"
+    )
+    parser.add_argument("--baud", type=int, default=9600, help="paced line rate (default 9600)")
+    parser.add_argument("--xonxoff", action="store_true", help="honour XON/XOFF from the host")
+    parser.add_argument(
+        "--homing-s", type=float, default=3.0, help="time HOME takes (s, default 3)"
+    )
+    parser.add_argument("--no-banner", action="store_true", help="print no power-up banner")
+    parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration JSON")
+    parser.add_argument(
+        "--config", type=Path, metavar="FILE", help="full SimConfig JSON (overrides the above)"
+    )
+    parser.set_defaults(func=run)
+
+
+def _config(args: argparse.Namespace) -> SimConfig:
+    if args.config is not None:
+        return SimConfig.from_file(args.config)
+    fields: dict[str, Any] = {
+        "baud": args.baud,
+        "xonxoff": args.xonxoff,
+        "homing_s": args.homing_s,
+    }
+    if args.no_banner:
+        fields["banner"] = ()
+    if args.calibration is not None:
+        fields["calibration"] = Calibration.from_file(args.calibration)
+    return SimConfig(**fields)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``spp sim-controller``."""
+    try:
+        config = _config(args)
+    except (ValidationError, AclValueError, SimError) as exc:
+        return fail(f"sim-controller: {exc}")
+    if args.link.exists() and not args.link.is_symlink():
+        return fail(f"sim-controller: --link {str(args.link)!r} exists and is not a symlink")
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with SimController(config, link=args.link) as sim:
+            print(
+                f"sim-controller: ready on {sim.slave_path} linked at {args.link} "
+                f"({config.baud} baud); Ctrl-C to stop",
+                file=sys.stderr,
+                flush=True,
+            )
+            while not stop.wait(0.5):
+                pass
+    except SimError as exc:
+        return fail(f"sim-controller: {exc}", status=1)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print("sim-controller: stopped, link removed", file=sys.stderr, flush=True)
+    return 0
