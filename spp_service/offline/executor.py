@@ -1,0 +1,393 @@
+"""Where the off-line stage's batches run: in-process, a local process pool, or Dask.
+
+The off-line stage (the Problem-1 sweep, the Nelder–Mead search of Section
+2.2.3) is cut into *batches* of simulations — a batch per task or per group of
+situations, never a task per simulation — and each batch is one call
+``fn(item)``. A :class:`BatchExecutor` maps ``fn`` over the items and returns
+the results in input order, whichever machine did the work.
+
+Determinism is the caller's side of the bargain: every item carries its own
+seed, derived with :func:`batch_seed` / :func:`batch_seeds` from the run seed
+and the batch index (numpy ``SeedSequence`` with a spawn key), so a batch's
+result depends only on the item, never on which worker ran it or how many
+workers there were. The executors only have to keep the order.
+
+Three executors, chosen by :func:`open_executor`:
+
+- :class:`InlineExecutor` — in this process (``workers=1``; debugging, tests).
+- :class:`ProcessPoolBatchExecutor` — a local pool, all cores by default
+  (``concurrent.futures.ProcessPoolExecutor``, ``spawn`` start method so that
+  threads of the parent (Zenoh, Dask, logging) can never deadlock a child).
+- :class:`DaskBatchExecutor` — a Dask cluster (``distributed.Client``) at a
+  scheduler address such as ``tcp://scheduler:8786``, or, with ``dask="local"``,
+  a ``LocalCluster`` of its own (processes, loopback only, dashboard off) that
+  is shut down on :meth:`close` — for tests and benchmarks.
+
+``fn`` and the items must be picklable: a module-level function (or a
+``functools.partial`` of one) and plain data. Every executor is a context
+manager and :meth:`close` is idempotent; after it no worker process and no
+thread of the executor is left running.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Generic, Protocol, Self, TypeVar, runtime_checkable
+
+import numpy as np
+
+from spp_service.errors import ConfigError, SppError
+
+__all__ = [
+    "LOCAL_CLUSTER",
+    "BatchExecutor",
+    "DaskBatchExecutor",
+    "ExecutorClosedError",
+    "InlineExecutor",
+    "ProcessPoolBatchExecutor",
+    "SeededBatch",
+    "available_cores",
+    "batch_seed",
+    "batch_seeds",
+    "map_seeded",
+    "open_executor",
+    "run_seeded",
+]
+
+T = TypeVar("T")
+R = TypeVar("R")
+S = TypeVar("S")
+
+#: The ``dask`` value that asks for a private ``LocalCluster`` instead of an address.
+LOCAL_CLUSTER = "local"
+
+
+class ExecutorClosedError(SppError, RuntimeError):
+    """``map`` was called on an executor after :meth:`BatchExecutor.close`."""
+
+
+@runtime_checkable
+class BatchExecutor(Protocol):
+    """Maps a picklable function over batches; a context manager.
+
+    ``map`` returns ``[fn(item) for item in items]`` — the results in input
+    order — and re-raises the first (in input order) exception of a batch.
+    """
+
+    @property
+    def workers(self) -> int:
+        """How many batches can run at the same time (processes or Dask threads)."""
+        ...
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]: ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+
+def available_cores() -> int:
+    """The number of cores this process may run on (CPU affinity; at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def batch_seed(run_seed: int, index: int, stream: int = 0) -> int:
+    """The seed of batch ``index`` of a run, a 63-bit non-negative integer.
+
+    Derived with ``numpy.random.SeedSequence(run_seed, spawn_key=(stream,
+    index))``, so batches are statistically independent of each other and of
+    the run's other streams (``stream`` 0 for the search, 1 for the fresh
+    re-estimate, ...), and the value depends only on ``(run_seed, stream,
+    index)`` — never on the executor or the number of workers.
+
+    Raises:
+        ConfigError: ``run_seed``, ``stream`` or ``index`` is negative.
+    """
+    for name, value in (("run_seed", run_seed), ("stream", stream), ("index", index)):
+        if value < 0:
+            raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+    sequence = np.random.SeedSequence(run_seed, spawn_key=(stream, index))
+    state = sequence.generate_state(1, dtype=np.uint64)
+    return int(state[0] >> np.uint64(1))
+
+
+def batch_seeds(run_seed: int, count: int, stream: int = 0) -> list[int]:
+    """Seeds of batches ``0 .. count-1`` of a run (see :func:`batch_seed`).
+
+    Raises:
+        ConfigError: ``count`` or ``run_seed`` or ``stream`` is negative.
+    """
+    if count < 0:
+        raise ConfigError(f"count must be a non-negative integer, got {count!r}")
+    return [batch_seed(run_seed, index, stream) for index in range(count)]
+
+
+class _ExecutorBase:
+    """Context-manager plumbing and the closed flag shared by the executors."""
+
+    _closed: bool = False
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ExecutorClosedError(f"{type(self).__name__} is closed")
+
+    def close(self) -> None:
+        self._closed = True
+
+
+class InlineExecutor(_ExecutorBase):
+    """Runs every batch in the calling process, one after the other."""
+
+    @property
+    def workers(self) -> int:
+        return 1
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+        self._check_open()
+        return [fn(item) for item in items]
+
+    def __repr__(self) -> str:
+        return "InlineExecutor()"
+
+
+class ProcessPoolBatchExecutor(_ExecutorBase):
+    """A local process pool of ``workers`` processes (``spawn`` start method).
+
+    The pool starts lazily on the first :meth:`map`, with no more processes
+    than there are items, so a small run does not pay for idle workers.
+    """
+
+    def __init__(self, workers: int, start_method: str = "spawn") -> None:
+        if workers < 1:
+            raise ConfigError(f"workers must be at least 1, got {workers!r}")
+        self._workers = workers
+        self._context = multiprocessing.get_context(start_method)
+        self._pool: ProcessPoolExecutor | None = None
+        self._pool_size = 0
+
+    @property
+    def workers(self) -> int:
+        return self._workers
+
+    def _ensure_pool(self, wanted: int) -> ProcessPoolExecutor:
+        size = min(self._workers, max(1, wanted))
+        if self._pool is not None and self._pool_size >= size:
+            return self._pool
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        self._pool = ProcessPoolExecutor(max_workers=size, mp_context=self._context)
+        self._pool_size = size
+        return self._pool
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+        self._check_open()
+        if not items:
+            return []
+        pool = self._ensure_pool(len(items))
+        futures = [pool.submit(fn, item) for item in items]
+        try:
+            return [future.result() for future in futures]
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        super().close()
+
+    def __repr__(self) -> str:
+        return f"ProcessPoolBatchExecutor(workers={self._workers})"
+
+
+def _probe_scheduler(address: str, timeout_s: float) -> None:
+    """Connect to a Dask scheduler once and hang up; raise OSError if it is not there.
+
+    ``distributed.Client`` leaves its event-loop thread running when it fails
+    to connect, so the address is probed first on a private, closed-after-use
+    event loop (any comm protocol Dask knows: tcp://, tls://, ...).
+    """
+    comm_module: Any = importlib.import_module("distributed.comm")
+
+    async def probe() -> None:
+        comm = await comm_module.connect(address, timeout=timeout_s)
+        await comm.close()
+
+    try:
+        asyncio.run(probe())
+    except (ValueError, TypeError) as exc:  # malformed address
+        raise OSError(str(exc)) from exc
+
+
+class DaskBatchExecutor(_ExecutorBase):
+    """Batches on a Dask cluster through ``distributed.Client``.
+
+    ``address`` is a scheduler address (``tcp://host:8786``) or
+    :data:`LOCAL_CLUSTER`, which starts a private ``LocalCluster`` of
+    ``workers`` single-threaded worker processes on 127.0.0.1 with the
+    dashboard off; that cluster is closed with the executor. Tasks are
+    submitted with ``pure=False`` (every call is its own task; a batch is
+    never served from another run's cache).
+
+    Raises:
+        ConfigError: ``workers`` < 1, or the scheduler cannot be reached
+            (the address is named in the message).
+    """
+
+    def __init__(self, address: str, workers: int | None = None, timeout_s: float = 10.0) -> None:
+        # distributed is typed only in part; treat it as dynamic at this boundary.
+        distributed: Any = importlib.import_module("distributed")
+
+        if workers is not None and workers < 1:
+            raise ConfigError(f"workers must be at least 1, got {workers!r}")
+        self._address = address
+        self._cluster: Any = None
+        try:
+            if address == LOCAL_CLUSTER:
+                self._cluster = distributed.LocalCluster(
+                    n_workers=workers or available_cores(),
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                    scheduler_kwargs={"dashboard": False},
+                )
+                self._client: Any = distributed.Client(self._cluster, timeout=timeout_s)
+            else:
+                _probe_scheduler(address, timeout_s)
+                self._client = distributed.Client(address, timeout=timeout_s)
+        except OSError as exc:
+            if self._cluster is not None:
+                self._cluster.close()
+            raise ConfigError(
+                f"cannot reach the Dask scheduler at dask={address!r}: {exc}"
+            ) from exc
+
+    @property
+    def workers(self) -> int:
+        threads = self._client.nthreads()
+        return max(1, int(sum(threads.values())))
+
+    def map(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+        self._check_open()
+        if not items:
+            return []
+        futures = self._client.map(fn, list(items), pure=False)
+        try:
+            results: list[R] = self._client.gather(futures)
+        except BaseException:
+            self._client.cancel(futures)
+            raise
+        return results
+
+    def close(self) -> None:
+        if not self._closed:
+            try:
+                self._client.close()
+            finally:
+                if self._cluster is not None:
+                    self._cluster.close()
+                    self._cluster = None
+        super().close()
+
+    def __repr__(self) -> str:
+        return f"DaskBatchExecutor(address={self._address!r})"
+
+
+@dataclass(frozen=True)
+class SeededBatch(Generic[S, R]):
+    """One batch: ``fn(spec, seed)`` with the batch's own seed (picklable)."""
+
+    fn: Callable[[S, int], R]
+    spec: S
+    seed: int
+
+
+def run_seeded(batch: SeededBatch[S, R]) -> R:
+    """Run one :class:`SeededBatch` (the function the executors map)."""
+    return batch.fn(batch.spec, batch.seed)
+
+
+def map_seeded(
+    executor: BatchExecutor,
+    fn: Callable[[S, int], R],
+    specs: Sequence[S],
+    run_seed: int,
+    stream: int = 0,
+) -> list[R]:
+    """Run ``fn(specs[i], batch_seed(run_seed, i, stream))`` for every i on ``executor``.
+
+    The usual way to fan out seeded batches (e.g. sim's ``run_batch(spec,
+    seed)``): the results are in input order and bit-identical whatever the
+    executor and its number of workers. ``fn`` must be a module-level
+    function (or a ``functools.partial`` of one).
+
+    Raises:
+        ConfigError: a negative ``run_seed`` or ``stream``; whatever ``fn`` raises.
+    """
+    seeds = batch_seeds(run_seed, len(specs), stream)
+    batches = [SeededBatch(fn, spec, seed) for spec, seed in zip(specs, seeds, strict=True)]
+    return executor.map(run_seeded, batches)
+
+
+def open_executor(
+    dask: str | None = None, workers: int | None = None
+) -> InlineExecutor | ProcessPoolBatchExecutor | DaskBatchExecutor:
+    """Open the executor a command line asks for (``--dask ADDR --workers N``).
+
+    - ``dask=None``: a local process pool with ``workers`` processes (default:
+      every core this process may use); ``workers=1`` runs in-process.
+    - ``dask="tcp://host:8786"`` (any scheduler address): that cluster;
+      ``workers`` is ignored (the cluster has its own).
+    - ``dask="local"``: a private Dask ``LocalCluster`` with ``workers``
+      single-threaded worker processes on loopback.
+
+    Use it as a context manager so that processes are shut down on errors
+    and Ctrl-C.
+
+    Raises:
+        ConfigError: ``workers`` < 1, an empty ``dask`` address, or an
+            unreachable scheduler.
+    """
+    if workers is not None and workers < 1:
+        raise ConfigError(f"workers must be at least 1, got {workers!r}")
+    if dask is not None:
+        if not dask.strip():
+            raise ConfigError(
+                f"dask must be a scheduler address or {LOCAL_CLUSTER!r}, got {dask!r}"
+            )
+        return DaskBatchExecutor(dask.strip(), workers=workers)
+    count = available_cores() if workers is None else workers
+    if count == 1:
+        return InlineExecutor()
+    return ProcessPoolBatchExecutor(count)

@@ -1,0 +1,158 @@
+"""The batch executors: order, determinism across executors, errors, clean shutdown."""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Iterator
+
+import pytest
+
+from spp_service.errors import ConfigError
+from spp_service.offline.executor import (
+    DaskBatchExecutor,
+    ExecutorClosedError,
+    InlineExecutor,
+    ProcessPoolBatchExecutor,
+    SeededBatch,
+    batch_seed,
+    batch_seeds,
+    map_seeded,
+    open_executor,
+    run_seeded,
+)
+from spp_service.offline.stats import CoverageSpec, coverage_batch
+
+
+def _specs(count: int) -> list[CoverageSpec]:
+    """Batches of simulated binomial experiments (a real, seeded, picklable batch)."""
+    return [CoverageSpec(p=0.03 + 0.01 * i, n=157, trials=40) for i in range(count)]
+
+
+def _work(run_seed: int, count: int) -> list[SeededBatch[CoverageSpec, dict[str, int | float]]]:
+    seeds = batch_seeds(run_seed, count)
+    return [
+        SeededBatch(coverage_batch, s, seed) for s, seed in zip(_specs(count), seeds, strict=True)
+    ]
+
+
+_run = run_seeded
+
+
+@pytest.fixture
+def reference() -> list[dict[str, int | float]]:
+    with InlineExecutor() as executor:
+        return executor.map(_run, _work(7, 6))
+
+
+def test_batch_seeds_depend_only_on_run_seed_stream_and_index() -> None:
+    seeds = batch_seeds(11, 5)
+    assert seeds == [batch_seed(11, i) for i in range(5)]
+    assert len(set(seeds)) == 5
+    assert all(0 <= s < 2**63 for s in seeds)
+    assert batch_seeds(12, 5) != seeds
+    fresh = batch_seeds(11, 5, stream=1)
+    assert not set(fresh) & set(seeds)
+    assert batch_seeds(11, 8)[:5] == seeds  # adding batches does not change earlier ones
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [({"run_seed": -1, "index": 0}, "run_seed"), ({"run_seed": 1, "index": -2}, "index")],
+)
+def test_batch_seed_rejects_negative_values(kwargs: dict[str, int], name: str) -> None:
+    with pytest.raises(ConfigError, match=name):
+        batch_seed(**kwargs)
+
+
+def test_process_pool_matches_inline_bit_for_bit(
+    reference: list[dict[str, int | float]],
+) -> None:
+    with open_executor(workers=2) as executor:
+        assert isinstance(executor, ProcessPoolBatchExecutor)
+        assert executor.workers == 2
+        results = executor.map(_run, _work(7, 6))
+    assert results == reference
+    assert multiprocessing.active_children() == []
+
+
+def test_map_seeded_derives_the_seeds_per_batch(reference: list[dict[str, int | float]]) -> None:
+    with open_executor(workers=2) as executor:
+        assert map_seeded(executor, coverage_batch, _specs(6), run_seed=7) == reference
+        fresh = map_seeded(executor, coverage_batch, _specs(6), run_seed=7, stream=1)
+    assert fresh != reference
+
+
+def test_results_keep_input_order() -> None:
+    items = _work(3, 5)
+    with open_executor(workers=2) as executor:
+        forward = executor.map(_run, items)
+        backward = executor.map(_run, items[::-1])
+    assert backward == forward[::-1]
+
+
+@pytest.fixture(params=[1, 2], ids=["dask-1-worker", "dask-2-workers"])
+def dask_executor(request: pytest.FixtureRequest) -> Iterator[DaskBatchExecutor]:
+    executor = open_executor(dask="local", workers=request.param)
+    assert isinstance(executor, DaskBatchExecutor)
+    with executor:
+        assert executor.workers == request.param
+        yield executor
+    assert multiprocessing.active_children() == []
+
+
+def test_dask_local_cluster_matches_local_pool_bit_for_bit(
+    dask_executor: DaskBatchExecutor, reference: list[dict[str, int | float]]
+) -> None:
+    assert dask_executor.map(_run, _work(7, 6)) == reference
+    # a second map on the same cluster is not served from a cache of the first
+    assert dask_executor.map(_run, _work(8, 6)) != reference
+
+
+def test_dask_reraises_the_batch_error(dask_executor: DaskBatchExecutor) -> None:
+    bad = [CoverageSpec(p=0.1, n=10, trials=3), CoverageSpec(p=1.5, n=10, trials=3)]
+    with pytest.raises(ConfigError, match=r"p must be a probability in \[0, 1\], got 1.5"):
+        map_seeded(dask_executor, coverage_batch, bad, run_seed=1)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_executors_reraise_the_batch_error(workers: int) -> None:
+    bad = [CoverageSpec(p=0.1, n=0, trials=3)]
+    with (
+        open_executor(workers=workers) as executor,
+        pytest.raises(ConfigError, match=r"N .* at least 1, got 0"),
+    ):
+        map_seeded(executor, coverage_batch, bad, run_seed=1)
+
+
+def test_workers_one_runs_in_process() -> None:
+    executor = open_executor(workers=1)
+    assert isinstance(executor, InlineExecutor)
+    executor.close()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_close_is_idempotent_and_map_after_close_fails(workers: int) -> None:
+    executor = open_executor(workers=workers)
+    assert executor.map(_run, []) == []
+    executor.close()
+    executor.close()
+    with pytest.raises(ExecutorClosedError):
+        executor.map(_run, _work(1, 1))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"workers": 0}, "workers must be at least 1, got 0"),
+        ({"dask": "  "}, "dask must be a scheduler address"),
+        ({"dask": "local", "workers": -1}, "workers must be at least 1, got -1"),
+    ],
+)
+def test_open_executor_rejects_bad_parameters(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        open_executor(**kwargs)  # type: ignore[arg-type]
+
+
+def test_unreachable_scheduler_is_a_config_error_naming_the_address() -> None:
+    with pytest.raises(ConfigError, match=r"tcp://127\.0\.0\.1:9"):
+        DaskBatchExecutor("tcp://127.0.0.1:9", timeout_s=1.0)
