@@ -1,0 +1,57 @@
+"""The peer table: latest state per peer, staleness, liveliness, the motion problem."""
+
+from __future__ import annotations
+
+from spp_service.service import messages as m
+from spp_service.service.peers import PeerTable
+
+Q0 = (0.0, 0.0, 0.0, 0.0, 0.0)
+Q1 = (0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def _state(robot: str, seq: int, mode: m.Mode = m.Mode.MOVING) -> bytes:
+    return m.encode(m.RobotState(robot=robot, seq=seq, stamp=0.0, q=Q0, q_cmd=Q1, mode=mode))
+
+
+def test_keeps_only_newer_states_and_rejects_bad_ones() -> None:
+    table = PeerTable("r1")
+    assert table.update("r2", _state("r2", 5), 1.0)
+    assert not table.update("r2", _state("r2", 5), 1.1)  # repeat
+    assert not table.update("r2", _state("r2", 4), 1.2)  # older
+    assert table.update("r2", _state("r2", 9), 1.3)
+    assert not table.update("r2", b'{"robot": "r2"}', 1.4)
+    assert not table.update("r2", _state("r3", 10), 1.5)  # key and payload disagree
+    assert table.rejected == 2 and table.out_of_order == 2
+    state = table.peers["r2"].state
+    assert state is not None and state.seq == 9
+
+
+def test_problem_stale_and_gone() -> None:
+    table = PeerTable("r1")
+    table.set_alive("r2", True, 0.0)
+    table.set_alive("r3", True, 0.0)
+    table.update("r2", _state("r2", 1, m.Mode.MOVING), 0.0)
+    table.update("r3", _state("r3", 1, m.Mode.IDLE), 0.0)
+    view = table.view(0.5, stale_after_s=1.0)
+    assert view.problem() is m.Problem.P2 and view.moving == ("r2",)
+    assert not view.stale and view.obstacles.shape == (4, 5)
+    table.update("r3", _state("r3", 2, m.Mode.HOLDING), 0.6)
+    assert table.view(0.7, 1.0).problem() is m.Problem.P3
+    # r2 falls silent: stale -> the robot must hold
+    table.update("r3", _state("r3", 3, m.Mode.MOVING), 1.9)
+    view = table.view(2.0, 1.0)
+    assert view.stale == ("r2",) and view.moving == ("r3",)
+    # r2's token goes: no longer stale, a stopped obstacle at q and q_cmd
+    table.set_alive("r2", False, 2.0)
+    view = table.view(2.0, 1.0)
+    assert view.stale == () and view.gone == ("r2",)
+    assert view.problem() is m.Problem.P2
+    assert view.obstacle_robots[:2] == ("r2", "r2")
+    assert view.obstacles[0].tolist() == list(Q0) and view.obstacles[1].tolist() == list(Q1)
+    # back after a restart: its seq may start lower, it is accepted again
+    table.set_alive("r2", True, 3.0)
+    assert table.update("r2", _state("r2", 1), 3.1)
+    # alive without any state for too long: stale
+    table.set_alive("r4", True, 3.0)
+    assert "r4" not in table.view(3.5, 1.0).stale
+    assert "r4" in table.view(4.5, 1.0).stale
