@@ -30,10 +30,12 @@ from spp_service.errors import ConfigError
 
 __all__ = [
     "Box",
+    "BoxSet",
     "Capsules",
     "FclScene",
     "capsule_box_clearance",
     "capsule_clearance",
+    "capsule_clearances",
     "segment_box_distance",
     "segment_distance",
 ]
@@ -187,15 +189,15 @@ class Capsules:
         return int(self.radii.shape[0])
 
 
-def capsule_clearance(
+def capsule_clearances(
     starts: ArrayLike, ends: ArrayLike, radii: ArrayLike, obstacles: Capsules
 ) -> FloatArray:
-    """Smallest surface distance from a batch of capsule sets to all obstacle capsules.
+    """Each capsule's smallest surface distance to all obstacle capsules.
 
-    ``starts``, ``ends`` (..., n, 3) and ``radii`` (n,) are e.g. a robot's four
-    capsules at a batch of configurations. Returns (...,) metres (negative =
-    overlap, ``inf`` when there are no obstacles). One broadcast evaluation
-    over (..., n, m) pairs, no Python loop. The squared distance comes from
+    ``starts``, ``ends`` (..., 3) and ``radii`` (broadcastable to ``...``)
+    describe any batch of capsules; returns (...) metres (negative = overlap,
+    ``inf`` when there are no obstacles). One broadcast evaluation over all
+    (capsule, obstacle) pairs, no Python loop. The squared distance comes from
     the expanded quadratic, so it is exact to rounding for separated segments
     but only to about 1e-8 m where two segments touch (deep overlap), which
     no decision depends on.
@@ -203,16 +205,16 @@ def capsule_clearance(
     s = np.asarray(starts, dtype=np.float64)
     e = np.asarray(ends, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)
-    batch = s.shape[:-2]
+    batch = s.shape[:-1]
     if len(obstacles) == 0:
         return np.full(batch, np.inf)
     # Component-wise (x, y, z separately): cheaper than einsum on these small arrays.
-    d1 = (e - s)[..., :, None, :]  # (..., n, 1, 3)
-    d1x, d1y, d1z = d1[..., 0], d1[..., 1], d1[..., 2]
-    d2x, d2y, d2z = obstacles._dirs.T
-    rx = s[..., :, None, 0] - obstacles.starts[:, 0]  # (..., n, m)
-    ry = s[..., :, None, 1] - obstacles.starts[:, 1]
-    rz = s[..., :, None, 2] - obstacles.starts[:, 2]
+    d1 = e - s
+    d1x, d1y, d1z = d1[..., 0, None], d1[..., 1, None], d1[..., 2, None]  # (..., 1)
+    d2x, d2y, d2z = obstacles._dirs.T  # (m,)
+    rx = s[..., 0, None] - obstacles.starts[:, 0]  # (..., m)
+    ry = s[..., 1, None] - obstacles.starts[:, 1]
+    rz = s[..., 2, None] - obstacles.starts[:, 2]
     sq = _min_sq_distance(
         d1x * d1x + d1y * d1y + d1z * d1z,
         d1x * d2x + d1y * d2y + d1z * d2z,
@@ -221,8 +223,22 @@ def capsule_clearance(
         rx * d2x + ry * d2y + rz * d2z,
         rx * rx + ry * ry + rz * rz,
     )
-    surface = np.sqrt(sq) - (rad[:, None] + obstacles.radii)
-    result: FloatArray = surface.reshape(*batch, -1).min(axis=-1)
+    surface = np.sqrt(sq) - obstacles.radii
+    result: FloatArray = surface.min(axis=-1) - rad
+    return result
+
+
+def capsule_clearance(
+    starts: ArrayLike, ends: ArrayLike, radii: ArrayLike, obstacles: Capsules
+) -> FloatArray:
+    """Smallest surface distance from a batch of capsule sets to all obstacle capsules.
+
+    ``starts``, ``ends`` (..., n, 3) and ``radii`` (n,) are e.g. a robot's four
+    capsules at a batch of configurations. Returns (...,) metres (negative =
+    overlap, ``inf`` when there are no obstacles); see :func:`capsule_clearances`.
+    """
+    per_capsule = capsule_clearances(starts, ends, radii, obstacles)
+    result: FloatArray = per_capsule.min(axis=-1)
     return result
 
 
@@ -249,11 +265,40 @@ class Box:
         object.__setattr__(self, "yaw_rad", float(self.yaw_rad))
 
 
-def _stack_boxes(boxes: Sequence[Box]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    centers = np.array([b.center for b in boxes]).reshape(-1, 3)
-    halves = np.array([b.size / 2.0 for b in boxes]).reshape(-1, 3)
-    yaw = np.array([b.yaw_rad for b in boxes], dtype=np.float64)
-    return centers, halves, np.cos(yaw), np.sin(yaw)
+class BoxSet:
+    """Boxes stacked into arrays for batched queries (built once per scene)."""
+
+    def __init__(self, boxes: Sequence[Box]) -> None:
+        self.boxes = tuple(boxes)
+        self.centers = np.array([b.center for b in self.boxes]).reshape(-1, 3)
+        self.halves = np.array([b.size / 2.0 for b in self.boxes]).reshape(-1, 3)
+        yaw = np.array([b.yaw_rad for b in self.boxes], dtype=np.float64)
+        self.cos_yaw = np.cos(yaw)
+        self.sin_yaw = np.sin(yaw)
+        self.tops = self.centers[:, 2] + self.halves[:, 2]
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def segment_distances(self, p0: ArrayLike, p1: ArrayLike) -> FloatArray:
+        """Exact distances from segments ``p0-p1`` (..., 3) to every box -> (..., nb), metres."""
+        p0a = np.asarray(p0, dtype=np.float64)[..., None, :]
+        p1a = np.asarray(p1, dtype=np.float64)[..., None, :]
+        return _segment_box_distance_stacked(
+            p0a, p1a, self.centers, self.halves, self.cos_yaw, self.sin_yaw
+        )
+
+    def top_below(self, points: ArrayLike) -> FloatArray:
+        """The highest top (...) of the boxes whose footprint holds each point (..., 3);
+        ``-inf`` where none does. Metres."""
+        pts = np.asarray(points, dtype=np.float64)
+        dx = pts[..., 0, None] - self.centers[:, 0]
+        dy = pts[..., 1, None] - self.centers[:, 1]
+        over = (np.abs(self.cos_yaw * dx + self.sin_yaw * dy) <= self.halves[:, 0]) & (
+            np.abs(self.cos_yaw * dy - self.sin_yaw * dx) <= self.halves[:, 1]
+        )
+        result: FloatArray = np.where(over, self.tops, -np.inf).max(axis=-1, initial=-np.inf)
+        return result
 
 
 def _segment_box_distance_stacked(
@@ -317,14 +362,11 @@ def _segment_box_distance_stacked(
 
 def segment_box_distance(p0: ArrayLike, p1: ArrayLike, box: Box) -> FloatArray:
     """Exact distance from segments ``p0-p1`` (..., 3) to a box, metres (0 if they touch)."""
-    centers, halves, c, s = _stack_boxes([box])
-    p0a = np.asarray(p0, dtype=np.float64)[..., None, :]
-    p1a = np.asarray(p1, dtype=np.float64)[..., None, :]
-    return _segment_box_distance_stacked(p0a, p1a, centers, halves, c, s)[..., 0]
+    return BoxSet([box]).segment_distances(p0, p1)[..., 0]
 
 
 def capsule_box_clearance(
-    starts: ArrayLike, ends: ArrayLike, radii: ArrayLike, boxes: Sequence[Box]
+    starts: ArrayLike, ends: ArrayLike, radii: ArrayLike, boxes: Sequence[Box] | BoxSet
 ) -> FloatArray:
     """Smallest surface distance from capsule sets (..., n, 3) with radii (n,) to boxes.
 
@@ -333,17 +375,12 @@ def capsule_box_clearance(
     measured deeper than that: for the planner any overlap is a refusal).
     """
     s = np.asarray(starts, dtype=np.float64)
-    e = np.asarray(ends, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)
-    batch = s.shape[:-2]
-    if not boxes:
-        return np.full(batch, np.inf)
-    centers, halves, c, sn = _stack_boxes(boxes)
-    dist = _segment_box_distance_stacked(
-        s[..., :, None, :], e[..., :, None, :], centers, halves, c, sn
-    )  # (..., n, nb)
-    surface = dist - rad[:, None]
-    result: FloatArray = surface.reshape(*batch, -1).min(axis=-1)
+    box_set = boxes if isinstance(boxes, BoxSet) else BoxSet(boxes)
+    if len(box_set) == 0:
+        return np.full(s.shape[:-2], np.inf)
+    dist = box_set.segment_distances(s, ends)  # (..., n, nb)
+    result: FloatArray = (dist - rad[:, None]).min(axis=(-2, -1))
     return result
 
 

@@ -56,23 +56,26 @@ class RobotParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    d1_m: _Length = Field(0.372, description=f"floor to shoulder height, m; {_URDF}")
+    d1_m: _Length = Field(default=0.372, description=f"floor to shoulder height, m; {_URDF}")
     a1_m: float = Field(
-        0.070, ge=0.0, allow_inf_nan=False, description=f"waist axis to shoulder offset, m; {_URDF}"
+        default=0.070,
+        ge=0.0,
+        allow_inf_nan=False,
+        description=f"waist axis to shoulder offset, m; {_URDF}",
     )
-    a2_m: _Length = Field(0.280, description=f"upper arm, shoulder to elbow, m; {_URDF}")
-    a3_m: _Length = Field(0.230, description=f"forearm, elbow to wrist, m; {_URDF}")
+    a2_m: _Length = Field(default=0.280, description=f"upper arm, shoulder to elbow, m; {_URDF}")
+    a3_m: _Length = Field(default=0.230, description=f"forearm, elbow to wrist, m; {_URDF}")
     lt_m: _Length = Field(
-        0.266,
+        default=0.266,
         description="wrist to tool tip, m; chosen so that a1+a2+a3+lt is the paper's "
         "0.846 m reach (Section 3.1)",
     )
     radii_m: tuple[_Length, _Length, _Length, _Length] = Field(
-        (0.10, 0.06, 0.05, 0.04),
+        default=(0.10, 0.06, 0.05, 0.04),
         description="capsule radii of base, upper arm, forearm, tool, m (estimates, DESIGN.md §2)",
     )
     lower_rad: _Joint5 = Field(
-        (
+        default=(
             math.radians(-150.0),
             math.radians(-15.0),
             math.radians(-150.0),
@@ -83,7 +86,7 @@ class RobotParams(BaseModel):
         "others DESIGN.md §2",
     )
     upper_rad: _Joint5 = Field(
-        (
+        default=(
             math.radians(150.0),
             math.radians(130.0),
             math.radians(60.0),
@@ -93,7 +96,7 @@ class RobotParams(BaseModel):
         description="upper joint limits, rad (DESIGN.md §2)",
     )
     max_speed_rad_s: tuple[_Length, _Length, _Length, _Length, _Length] = Field(
-        (math.radians(100.0),) * 5,
+        default=(math.radians(100.0),) * 5,
         description="maximum joint speeds, rad/s; about 100°/s (uncertain, DESIGN.md §2)",
     )
 

@@ -1,0 +1,154 @@
+"""What one robot must keep clear of during one tick (DESIGN.md §4 "Clearance").
+
+A :class:`Scene` holds the robot (geometry, base, yaw), the obstacle
+capsules (peers at their current and commanded configurations, stopped
+robots) and the cell's static boxes (tables). It answers two batched
+questions about candidate configurations:
+
+- ``clearance(q)``: the smallest surface distance, metres, from the robot to
+  every obstacle: all four of its capsules against the obstacle capsules,
+  and the upper arm and forearm against the boxes. The tool is not checked
+  against the boxes: it has to come down to the table to pick, and
+  ``valid`` keeps it above the tables instead. The base does not move, so
+  its distance to the boxes is the cell validator's business.
+- ``valid(q)``: joint limits, and tool tip ``T`` and wrist ``W`` above the
+  working surface — above ``table_top_z_m`` everywhere, and above a table's
+  own top wherever they are over its footprint.
+
+``q`` may be 5-DoF, or 3-DoF (Problem 1), which is expanded with
+``q4 = q5 = 0`` (:func:`spp_service.model.robot.expand`). The numpy backend
+is the hot path; ``backend="fcl"`` answers ``clearance`` with python-fcl
+instead (same scene, same result within fcl's tolerances; slower).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from spp_service.errors import ConfigError
+from spp_service.model.geometry import Box, BoxSet, Capsules, FclScene, capsule_clearances
+from spp_service.model.robot import RobotParams, capsules, expand, joint_points, within_limits
+
+__all__ = ["Backend", "Scene"]
+
+Backend = Literal["numpy", "fcl"]
+FloatArray = NDArray[np.float64]
+
+# Capsule indices (spp_service.model.robot.capsules): base, upper arm, forearm, tool.
+_MOVING = slice(1, 4)
+_BOX_CHECKED = slice(1, 3)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One robot's obstacles for one tick; see the module docstring.
+
+    ``base_m`` (3,) metres, ``yaw_rad`` radians, ``table_top_z_m`` metres
+    (``-inf``: no working surface). Raises ConfigError for a bad backend or
+    base.
+    """
+
+    robot: RobotParams
+    base_m: FloatArray
+    yaw_rad: float
+    obstacles: Capsules
+    boxes: tuple[Box, ...] = ()
+    table_top_z_m: float = -math.inf
+    backend: Backend = "numpy"
+    _radii: FloatArray = field(init=False, repr=False, compare=False)
+    _base_clearance: float = field(init=False, repr=False, compare=False)
+    _box_set: BoxSet = field(init=False, repr=False, compare=False)
+    _fcl: FclScene | None = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        base = np.asarray(self.base_m, dtype=np.float64)
+        if base.shape != (3,) or not np.all(np.isfinite(base)):
+            raise ConfigError(f"Scene.base_m must be 3 finite numbers, got {base.tolist()}")
+        if self.backend not in ("numpy", "fcl"):
+            raise ConfigError(f"Scene.backend must be 'numpy' or 'fcl', got {self.backend!r}")
+        object.__setattr__(self, "base_m", base)
+        object.__setattr__(self, "boxes", tuple(self.boxes))
+        object.__setattr__(self, "_radii", np.asarray(self.robot.radii_m, dtype=np.float64))
+        object.__setattr__(self, "_box_set", BoxSet(self.boxes))
+        fcl_scene = FclScene(self.obstacles, self.boxes) if self.backend == "fcl" else None
+        object.__setattr__(self, "_fcl", fcl_scene)
+        # The base capsule never moves: its clearance to the obstacles is one number.
+        s, e = capsules(self.robot, base, self.yaw_rad, np.zeros(5))
+        if fcl_scene is not None:
+            base_gap = float(
+                fcl_scene.capsule_clearance(s[None, :1], e[None, :1], self._radii[:1])[0]
+            )
+        else:
+            base_gap = float(capsule_clearances(s[0], e[0], self._radii[0], self.obstacles))
+        object.__setattr__(self, "_base_clearance", base_gap)
+
+    def _full(self, q: ArrayLike) -> FloatArray:
+        arr = np.asarray(q, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] not in (3, 5):
+            raise ConfigError(f"Scene: q must have shape (k, 5) or (k, 3), got shape {arr.shape}")
+        return expand(arr) if arr.shape[1] == 3 else arr
+
+    def _moving_clearance(self, starts: FloatArray, ends: FloatArray) -> FloatArray:
+        """Clearance (k,) of the moving capsules (k, 4, 3) to obstacles and boxes."""
+        k = starts.shape[0]
+        if self._fcl is not None:
+            fcl_obs = self._fcl.capsule_clearance(
+                starts[:, _MOVING], ends[:, _MOVING], self._radii[_MOVING]
+            )
+            fcl_box = self._fcl.box_clearance(
+                starts[:, _BOX_CHECKED], ends[:, _BOX_CHECKED], self._radii[_BOX_CHECKED]
+            )
+            fcl_result: FloatArray = np.minimum(fcl_obs, fcl_box)
+            return fcl_result
+        obs: FloatArray = capsule_clearances(
+            starts[:, _MOVING], ends[:, _MOVING], self._radii[_MOVING], self.obstacles
+        ).min(axis=1)
+        if not self.boxes:
+            return obs
+        dist = self._box_set.segment_distances(
+            starts[:, _BOX_CHECKED], ends[:, _BOX_CHECKED]
+        )  # (k, 2, nb)
+        box: FloatArray = (dist - self._radii[_BOX_CHECKED, None]).reshape(k, -1).min(axis=1)
+        result: FloatArray = np.minimum(obs, box)
+        return result
+
+    def _valid_points(self, q5: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
+        ok = within_limits(self.robot, q5)
+        tip_wrist = points[:, [5, 4], :]  # (k, 2, 3)
+        floor = np.full(tip_wrist.shape[:2], self.table_top_z_m)
+        if self.boxes:
+            floor = np.maximum(floor, self._box_set.top_below(tip_wrist))
+        result: NDArray[np.bool_] = ok & np.all(tip_wrist[..., 2] >= floor, axis=-1)
+        return result
+
+    def evaluate(self, q: ArrayLike) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """``(clearance(q), valid(q))`` from one forward-kinematics pass.
+
+        q (k, 5) or (k, 3) -> clearance (k,) metres, valid (k,) bools.
+        """
+        q5 = self._full(q)
+        pts = joint_points(self.robot, self.base_m, self.yaw_rad, q5)
+        starts = pts[:, [0, 2, 3, 4], :]
+        ends = pts[:, [1, 3, 4, 5], :]
+        clearance = np.minimum(self._moving_clearance(starts, ends), self._base_clearance)
+        return clearance, self._valid_points(q5, pts)
+
+    def clearance(self, q: ArrayLike) -> FloatArray:
+        """Smallest distance (k,) from the robot at each q (k, 5|3) to the obstacles, metres.
+
+        ``inf`` when there is nothing at all; negative means overlap.
+        """
+        q5 = self._full(q)
+        s, e = capsules(self.robot, self.base_m, self.yaw_rad, q5)
+        return np.minimum(self._moving_clearance(s, e), self._base_clearance)
+
+    def valid(self, q: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each q (k, 5|3) is within the joint limits with tool tip and wrist above
+        the working surface (module docstring)."""
+        q5 = self._full(q)
+        return self._valid_points(q5, joint_points(self.robot, self.base_m, self.yaw_rad, q5))
