@@ -67,7 +67,12 @@ class AuditEvent:
 class AuditReport:
     """Result of :func:`audit_trace`.
 
-    ``min_distance_m``: smallest sampled surface distance over all pairs (m);
+    ``min_distance_m``: smallest sampled surface distance over all pairs (m),
+    ``min_robot_distance_m`` the same over robot–robot pairs only,
+    ``min_box_distance_m`` over robot–box pairs only (inf where there are none);
+    ``tool_contacts`` counts (interval, robot, box) where the tool capsule
+    touches a box (picking; not an overlap), ``min_tool_box_distance_m`` the
+    smallest tool-to-box distance;
     ``min_lower_bound_m``: the certified lower bound of the distance over the
     whole continuous motion. ``events`` lists at most ``max_events`` entries.
     """
@@ -79,6 +84,10 @@ class AuditReport:
     min_distance_m: float
     min_lower_bound_m: float
     samples: int
+    min_robot_distance_m: float = float("inf")
+    min_box_distance_m: float = float("inf")
+    tool_contacts: int = 0
+    min_tool_box_distance_m: float = float("inf")
     events: tuple[AuditEvent, ...] = field(default=())
 
     @property
@@ -158,12 +167,16 @@ def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
     return out
 
 
-def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 60) -> Array:
-    """Distance from segments p0-p1 (..., 3) to a solid upright box, m (0 if touching or inside).
+def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 30) -> Array:
+    """Lower bound, tight to 1e-6 of the segment length, of the distance from segments p0-p1
+    (..., 3) to a solid upright box, m (0 when touching or inside).
 
     The distance from a point moving along a line to a convex set is convex
-    in the line parameter, so a golden-section search on [0, 1] finds the
-    minimum; 60 iterations shrink the bracket below 1e-12 of the segment.
+    in the line parameter, so a golden-section search on [0, 1] brackets the
+    minimum; after ``iterations`` the bracket has width w = 0.618^iterations
+    (5e-7 for 30), and since the distance is Lipschitz with the segment
+    length L in the parameter, the smallest value found minus L·w is a
+    guaranteed lower bound (what a conservative audit needs).
     """
     c, s = np.cos(box.yaw_rad), np.sin(box.yaw_rad)
     center = np.asarray(box.center_m)
@@ -204,7 +217,9 @@ def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 
             np.where(left, f1, f_new),
         )
     ends = np.minimum(dist(np.zeros_like(lo)), dist(np.ones_like(lo)))
-    result: Array = np.minimum(np.minimum(f1, f2), ends)
+    length = np.sqrt(np.einsum("...i,...i->...", seg, seg))
+    found = np.minimum(np.minimum(f1, f2), ends)
+    result: Array = np.minimum(ends, np.maximum(found - length * (hi - lo), 0.0))
     return result
 
 
@@ -221,23 +236,25 @@ def _lever_arms(robot: TraceRobot) -> Array:
     )
 
 
-@dataclass
-class _PairAccumulator:
-    overlaps: int = 0
-    uncertified: int = 0
-    min_distance: float = np.inf
-    min_lower: float = np.inf
-    samples: int = 0
-    events: list[AuditEvent] = field(default_factory=list)
+@dataclass(frozen=True)
+class _Pair:
+    """What is checked against what: robot ia's capsules ``links`` against robot ib or a box."""
+
+    ia: int
+    ib: int | None
+    box: TraceBox | None
+    name_a: str
+    name_b: str
+    links: tuple[int, ...] = (0, 1, 2, 3)
+    tool_contact: bool = False  # tool against a box: a contact, not an overlap
 
 
-def _pair_distance(
-    header: TraceHeader, ia: int, ib: int | None, box: TraceBox | None, qa: Array, qb: Array | None
-) -> Array:
-    """Min surface distance of robot ia at qa (n, 5) to robot ib at qb (n, 5) or to a box: (n,)."""
-    ra = header.robots[ia]
+def _pair_distance(header: TraceHeader, pair: _Pair, qa: Array, qb: Array | None) -> Array:
+    """Min surface distance of the pair at qa (n, 5) and qb (n, 5) (robot pairs): (n,)."""
+    ra = header.robots[pair.ia]
     sa, ea = _segments(ra, qa)  # (n, 4, 3)
     rad_a = np.asarray(ra.radii_m)
+    ib, box = pair.ib, pair.box
     if ib is not None and qb is not None:
         rb = header.robots[ib]
         sb, eb = _segments(rb, qb)
@@ -249,7 +266,8 @@ def _pair_distance(
         out: Array = d.reshape(d.shape[0], -1).min(axis=1)
         return out
     assert box is not None
-    d = segment_box_distance(sa, ea, box) - rad_a[None, :]
+    links = list(pair.links)
+    d = segment_box_distance(sa[:, links], ea[:, links], box) - rad_a[None, links]
     out = d.min(axis=1)
     return out
 
@@ -262,6 +280,13 @@ def audit_trace(
     max_events: int = 100,
 ) -> AuditReport:
     """Audit the continuous, joint-linear motion of a trace for capsule overlaps.
+
+    Robot pairs: all four capsules of each against all four of the other.
+    Robots and boxes: base, upper arm and forearm against every box are
+    overlaps; the tool against a box is counted apart as a *tool contact*
+    (picking brings the gripper down to the table top; the planner keeps
+    the tool tip and wrist above the tables instead of checking the tool's
+    capsule, see :mod:`spp_service.model.scene`).
 
     Args:
         trace: the trace (header and q of shape (ticks, robots, 5)).
@@ -283,10 +308,9 @@ def audit_trace(
     n_rob = len(header.robots)
     if q.ndim != 3 or q.shape[1:] != (n_rob, 5):
         raise ConfigError(f"audit: q must have shape (ticks, {n_rob}, 5), got {q.shape}")
-    n_ticks = q.shape[0]
-    if n_ticks == 0:
+    if q.shape[0] == 0:
         return AuditReport(0, 0, 0, 0, float("inf"), float("inf"), 0)
-    if n_ticks == 1:
+    if q.shape[0] == 1:
         q = np.concatenate([q, q], axis=0)
     n_int = q.shape[0] - 1
     levers = [_lever_arms(r) for r in header.robots]
@@ -294,63 +318,96 @@ def audit_trace(
     motion = np.stack(
         [np.abs(np.diff(q[:, i, :], axis=0)) @ levers[i] for i in range(n_rob)], axis=1
     )
-
-    pairs: list[tuple[int, int | None, TraceBox | None, str, str]] = []
-    for ra in range(n_rob):
-        for rb in range(ra + 1, n_rob):
-            pairs.append((ra, rb, None, header.robots[ra].id, header.robots[rb].id))
+    ids = header.robot_ids
+    robot_pairs = [
+        _Pair(ra, rb, None, ids[ra], ids[rb]) for ra in range(n_rob) for rb in range(ra + 1, n_rob)
+    ]
+    box_pairs: list[_Pair] = []
+    tool_pairs: list[_Pair] = []
     if check_boxes:
         for ra in range(n_rob):
             for j, bx in enumerate(header.boxes):
-                pairs.append((ra, None, bx, header.robots[ra].id, f"box{j}"))
+                box_pairs.append(_Pair(ra, None, bx, ids[ra], f"box{j}", links=(0, 1, 2)))
+                tool_pairs.append(
+                    _Pair(ra, None, bx, ids[ra], f"box{j}", links=(3,), tool_contact=True)
+                )
 
-    acc = _PairAccumulator()
-    for ia, ib, box, name_a, name_b in pairs:
-        m_pair = motion[:, ia] + (motion[:, ib] if ib is not None else 0.0)
-        _audit_pair(
-            header, q, ia, ib, box, name_a, name_b, m_pair, resolution_m, split, acc, max_events
-        )
-
+    overlaps = uncertified = contacts = samples = 0
+    min_robot = min_box = min_tool = min_lower = float("inf")
+    events: list[AuditEvent] = []
+    for pair in robot_pairs + box_pairs + tool_pairs:
+        m_pair = motion[:, pair.ia] + (motion[:, pair.ib] if pair.ib is not None else 0.0)
+        out = _audit_pair(header, q, pair, m_pair, resolution_m, split)
+        samples += out.samples
+        if pair.tool_contact:
+            contacts += int((out.overlap | out.unproven).sum())
+            min_tool = min(min_tool, float(out.min_distance.min()))
+            continue
+        overlaps += int(out.overlap.sum())
+        uncertified += int(out.unproven.sum())
+        min_lower = min(min_lower, float(out.lower.min()))
+        if pair.ib is not None:
+            min_robot = min(min_robot, float(out.min_distance.min()))
+        else:
+            min_box = min(min_box, float(out.min_distance.min()))
+        for kk in np.flatnonzero(out.overlap | out.unproven):
+            if len(events) >= max_events:
+                break
+            events.append(
+                AuditEvent(
+                    k=int(kk),
+                    a=pair.name_a,
+                    b=pair.name_b,
+                    min_distance_m=float(out.min_distance[kk]),
+                    certified=bool(out.overlap[kk]),
+                )
+            )
     return AuditReport(
         intervals=n_int,
-        pairs=len(pairs),
-        overlaps=acc.overlaps,
-        uncertified=acc.uncertified,
-        min_distance_m=float(acc.min_distance),
-        min_lower_bound_m=float(acc.min_lower),
-        samples=acc.samples,
-        events=tuple(acc.events),
+        pairs=len(robot_pairs) + len(box_pairs),
+        overlaps=overlaps,
+        uncertified=uncertified,
+        min_distance_m=min(min_robot, min_box),
+        min_lower_bound_m=min_lower,
+        samples=samples,
+        min_robot_distance_m=min_robot,
+        min_box_distance_m=min_box,
+        tool_contacts=contacts,
+        min_tool_box_distance_m=min_tool,
+        events=tuple(events),
     )
+
+
+@dataclass(frozen=True)
+class _PairOutcome:
+    """Per interval (n_int,): overlap, unproven, smallest sampled distance, certified bound."""
+
+    overlap: NDArray[np.bool_]
+    unproven: NDArray[np.bool_]
+    min_distance: Array
+    lower: Array
+    samples: int
 
 
 def _audit_pair(
     header: TraceHeader,
     q: Array,
-    ia: int,
-    ib: int | None,
-    box: TraceBox | None,
-    name_a: str,
-    name_b: str,
+    pair: _Pair,
     m_pair: Array,
     resolution_m: float,
     split: int,
-    acc: _PairAccumulator,
-    max_events: int,
-) -> None:
+) -> _PairOutcome:
     """Audit one pair over every interval, refining where the swept bound is not positive."""
     n_int = q.shape[0] - 1
+    ib = pair.ib
     qb_all = q[:, ib, :] if ib is not None else None
-    d_nodes = _pair_distance(header, ia, ib, box, q[:, ia, :], qb_all)
-    acc.samples += d_nodes.size
-    acc.min_distance = min(acc.min_distance, float(d_nodes.min()))
+    d_nodes = _pair_distance(header, pair, q[:, pair.ia, :], qb_all)
+    samples = d_nodes.size
     k = np.arange(n_int)
     d0, d1 = d_nodes[:-1], d_nodes[1:]
     lower = 0.5 * (d0 + d1 - m_pair)
-    # Active sub-intervals: interval index k, start fraction t0, length dt, d(t0), d(t0 + dt)
-    # and motion bound.
     bad_nodes = (d0 < 0) | (d1 < 0)
-    overl = np.zeros(n_int, dtype=bool)
-    overl |= bad_nodes
+    overl = bad_nodes.copy()
     mind = np.minimum(d0, d1)
     certified_lower = np.where(lower > 0, lower, np.inf)
     active = (lower <= 0) & ~bad_nodes
@@ -383,12 +440,12 @@ def _audit_pair(
         tn = at0[:, None] + adt[:, None] * (j[None, :] / split)  # (m, split-1)
         kk = np.repeat(ak, split - 1)
         tt = tn.reshape(-1)
-        qa = q[kk, ia] + tt[:, None] * (q[kk + 1, ia] - q[kk, ia])
+        qa = q[kk, pair.ia] + tt[:, None] * (q[kk + 1, pair.ia] - q[kk, pair.ia])
         qb = None
         if qb_all is not None:
             qb = q[kk, ib] + tt[:, None] * (q[kk + 1, ib] - q[kk, ib])
-        dn = _pair_distance(header, ia, ib, box, qa, qb).reshape(ak.size, split - 1)
-        acc.samples += dn.size
+        dn = _pair_distance(header, pair, qa, qb).reshape(ak.size, split - 1)
+        samples += dn.size
         np.minimum.at(mind, ak, dn.min(axis=1))
         neg = (dn < 0).any(axis=1)
         overl[ak[neg]] = True
@@ -409,22 +466,9 @@ def _audit_pair(
         nxt = ~proven
         ak, at0, adt, ad0, ad1, am = ck[nxt], c_t0[nxt], c_dt[nxt], c_d0[nxt], c_d1[nxt], c_m[nxt]
     unproven &= ~overl
-    acc.overlaps += int(overl.sum())
-    acc.uncertified += int(unproven.sum())
-    acc.min_distance = min(acc.min_distance, float(mind.min()))
-    # Certified lower bound of the whole motion: intervals with an overlap or unproven give <= 0.
+    # Certified lower bound per interval: an overlap or an unproven interval gives <= 0.
     cl = np.where(overl, np.minimum(mind, 0.0), certified_lower)
     cl = np.where(unproven, np.minimum(cl, -0.5 * resolution_m), cl)
-    acc.min_lower = min(acc.min_lower, float(cl.min()))
-    for kk_i in np.flatnonzero(overl | unproven):
-        if len(acc.events) >= max_events:
-            break
-        acc.events.append(
-            AuditEvent(
-                k=int(kk_i),
-                a=name_a,
-                b=name_b,
-                min_distance_m=float(mind[kk_i]),
-                certified=bool(overl[kk_i]),
-            )
-        )
+    return _PairOutcome(
+        overlap=overl, unproven=unproven, min_distance=mind, lower=cl, samples=samples
+    )

@@ -1,0 +1,92 @@
+"""The potential-field baseline: reaches a goal in free space, gets stuck in a local minimum."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from spp_service.errors import ConfigError
+from spp_service.model.geometry import Capsules
+from spp_service.model.robot import RobotParams
+from spp_service.model.scene import Scene
+from spp_service.sim.potential_fields import (
+    DEFAULT_PF,
+    PotentialFieldParams,
+    field_step,
+    repulsive_step,
+)
+
+DELTA = 0.1
+POSE = [0.3, -1.0, -0.8, 0.0]  # shoulder, elbow, wrist, roll: tool low, 0.53 m out
+Q_START = np.array([-0.7, *POSE])
+Q_GOAL = np.array([0.7, *POSE])
+# A pole 0.45 m in front of the base, 0.7 m tall, straight across the waist sweep.
+POLE = Capsules(
+    starts=np.array([[0.45, 0.0, 0.0]]), ends=np.array([[0.45, 0.0, 0.7]]), radii=np.array([0.05])
+)
+
+
+def _scene(obstacles: Capsules) -> Scene:
+    return Scene(
+        robot=RobotParams(),
+        base_m=np.zeros(3),
+        yaw_rad=0.0,
+        obstacles=obstacles,
+        boxes=(),
+        table_top_z_m=0.0,
+    )
+
+
+def _run(scene: Scene, params: PotentialFieldParams, ticks: int) -> tuple[np.ndarray, bool]:
+    q = Q_START.copy()
+    path = [q]
+    for _ in range(ticks):
+        step = field_step(scene, q, Q_GOAL, params, DELTA)
+        q = step.q_next
+        path.append(q)
+        if step.arrived:
+            return np.array(path), True
+    return np.array(path), False
+
+
+def test_free_space_goes_straight_to_the_goal() -> None:
+    path, arrived = _run(_scene(Capsules.empty()), DEFAULT_PF, 100)
+    assert arrived
+    assert np.array_equal(path[-1], Q_GOAL)
+    # the direct M-line time: ceil(|qf - qi| / Δ) ticks, every step at most Δ
+    assert len(path) - 1 == math.ceil(np.linalg.norm(Q_GOAL - Q_START) / DELTA)
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() <= DELTA + 1e-12
+    dist = np.linalg.norm(path - Q_GOAL, axis=1)
+    assert np.all(np.diff(dist) < 0)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [DEFAULT_PF, PotentialFieldParams(1e-2, 0.25, 0.3), PotentialFieldParams(1e-4, 0.08, 1.0)],
+)
+def test_pole_across_the_sweep_is_a_local_minimum(params: PotentialFieldParams) -> None:
+    path, arrived = _run(_scene(POLE), params, 300)
+    assert not arrived
+    # it never gets past the pole (waist 0 points at it) and stays far from the goal
+    assert path[:, 0].max() < 0.0
+    assert np.linalg.norm(path[-100:] - Q_GOAL, axis=1).min() > 0.5
+
+
+def test_repulsion_pushes_away_from_the_obstacle() -> None:
+    scene = _scene(POLE)
+    q = np.array([-0.25, *POSE])
+    rep, rho = repulsive_step(scene, q, DEFAULT_PF)
+    assert 0 < rho < DEFAULT_PF.rho0_m
+    assert rep[0] < 0  # the pole is at waist 0: repulsion turns the waist back
+    before = float(scene.clearance(q[None])[0])
+    after = float(scene.clearance((q + 1e-3 * rep / np.linalg.norm(rep))[None])[0])
+    assert after > before
+
+
+def test_bad_gains_are_refused() -> None:
+    with pytest.raises(ConfigError, match="rho0_m"):
+        PotentialFieldParams(eta=1e-3, rho0_m=0.0, k_att=1.0)
+    with pytest.raises(ConfigError, match="delta_rad"):
+        field_step(_scene(POLE), Q_START, Q_GOAL, DEFAULT_PF, 0.0)
