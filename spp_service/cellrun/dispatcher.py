@@ -122,10 +122,12 @@ class Dispatcher:
         client: OperatorClient,
         plan: Mapping[str, Sequence[PlannedJob]],
         retry_s: float = 1.0,
+        recheck_s: float = 10.0,
     ) -> None:
         self._client = client
         self._plan = plan
         self._retry_s = retry_s
+        self._recheck_s = recheck_s
         self._waiting: dict[str, asyncio.Future[msg.JobEvent]] = {}
         self.tally = DispatchTally(total=sum(len(jobs) for jobs in plan.values()))
         self.active: dict[str, PlannedJob | None] = {r: None for r in plan}
@@ -148,7 +150,7 @@ class Dispatcher:
             if waiter is not None and not waiter.done():
                 waiter.set_result(event)
 
-    async def _send(self, job: PlannedJob, outcome: JobOutcome) -> None:
+    async def _send(self, job: PlannedJob, outcome: JobOutcome) -> msg.JobAccepted:
         """Send until accepted; retries while the robot does not answer (restarting)."""
         while True:
             outcome.send_attempts += 1
@@ -161,16 +163,45 @@ class Dispatcher:
                 await asyncio.sleep(self._retry_s)  # back-off while the service restarts
                 continue
             except ServiceReplyError as exc:
-                if exc.code == msg.ErrorCode.UNAVAILABLE:
+                if exc.code in (msg.ErrorCode.UNAVAILABLE, msg.ErrorCode.QUEUE_FULL):
                     await asyncio.sleep(self._retry_s)
                     continue
                 raise ServiceError(
                     f"{job.robot} refused planned job {job.job_id} ({job.pick}->{job.place}): "
                     f"{exc.payload}"
                 ) from exc
-            outcome.accepted_s = time.time()
+            if outcome.accepted_s is None:
+                outcome.accepted_s = time.time()
             _log.info("job accepted", robot=job.robot, job=accepted.job_id, queued=accepted.queued)
-            return
+            return accepted
+
+    async def _finished(
+        self, job: PlannedJob, outcome: JobOutcome, waiter: asyncio.Future[msg.JobEvent]
+    ) -> msg.JobEvent:
+        """The job's done/failed event; re-asks the robot now and then.
+
+        Events are fire-and-forget: one lost (or sent while a restarted
+        service's peers reconnected) would hang the run. Re-sending the same
+        job is a safe retry that reports a finished job's status.
+        """
+        while True:
+            try:
+                return await asyncio.wait_for(asyncio.shield(waiter), self._recheck_s)
+            except TimeoutError:
+                accepted = await self._send(job, outcome)
+                if accepted.status in (msg.JobStatus.DONE, msg.JobStatus.FAILED):
+                    kind = (
+                        msg.EventKind.DONE
+                        if accepted.status == msg.JobStatus.DONE
+                        else msg.EventKind.FAILED
+                    )
+                    _log.warning(
+                        "job finished without an event seen", job=job.job_id, status=kind.value
+                    )
+                    return msg.JobEvent(
+                        robot=job.robot, job_id=job.job_id, event=kind, stamp=time.time(),
+                        detail="status from a re-sent request (event not seen)",
+                    )  # fmt: skip
 
     async def _run_robot(self, robot: str) -> None:
         for job in self._plan[robot]:
@@ -181,7 +212,7 @@ class Dispatcher:
             self.active[robot] = job
             try:
                 await self._send(job, outcome)
-                event = await waiter
+                event = await self._finished(job, outcome, waiter)
             finally:
                 del self._waiting[job.job_id]
                 self.active[robot] = None

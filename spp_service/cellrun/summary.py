@@ -13,10 +13,13 @@ say how the numbers were made:
   their status replies; each service reports its own p50/p99 and the top
   level gives the worst robot's (the maximum over robots and restarts), so
   ``p99`` is an upper bound of every robot's p99; ``per_robot`` has them all;
-- ``tick_jitter_ms``: |spacing of consecutive state stamps − tick period|;
+- ``tick_jitter_ms``: |spacing of consecutive state stamps − tick period|
+  (all robots); ``tick_wakeup_jitter_ms``: the services' own wake-up lateness
+  (worst robot's p50 and p99);
 - ``peer_latency_ms``: state stamp to receipt at the monitor (same host);
-- ``serial_per_tick``: bytes and seconds of serial line per tick, when the
-  services report it (null otherwise);
+- ``serial_per_tick``: bytes and seconds of serial line per tick, sampled
+  from the services' status at every poll (mean, max, the largest share of
+  the tick period; ``per_robot``); null when no service reported it;
 - ``strategy_faults``, ``restarts``, ``interrupted``, ``error``.
 """
 
@@ -49,6 +52,7 @@ class CellSummary:
     tick_compute_per_robot: dict[str, dict[str, Any]] = field(default_factory=dict)
     tick_jitter_ms: dict[str, float | None] = field(default_factory=dict)
     peer_latency_ms: dict[str, float | None] = field(default_factory=dict)
+    tick_wakeup_jitter_ms: dict[str, float] | None = None
     serial_per_tick: dict[str, Any] | None = None
     strategy_faults: int = 0
     restarts: dict[str, int] = field(default_factory=dict)
@@ -89,6 +93,7 @@ class CellSummary:
             "tick_compute_us": {**self.tick_compute_us, "per_robot": self.tick_compute_per_robot},
             "tick_jitter_ms": self.tick_jitter_ms,
             "peer_latency_ms": self.peer_latency_ms,
+            "tick_wakeup_jitter_ms": self.tick_wakeup_jitter_ms,
             "serial_per_tick": self.serial_per_tick,
             "strategy_faults": self.strategy_faults,
             "restarts": self.restarts,
@@ -122,8 +127,12 @@ class CellSummary:
             f"  peer latency    p50 {num(lat.get('p50'), '.2f')} ms, "
             f"p99 {num(lat.get('p99'), '.2f')} ms",
         ]
-        if self.serial_per_tick is not None:
-            lines.append(f"  serial per tick {self.serial_per_tick}")
+        ser = self.serial_per_tick
+        if ser is not None:
+            lines.append(
+                f"  serial per tick mean {ser['bytes_mean']:.0f} B, max {ser['bytes_max']} B, "
+                f"max {num(ser.get('s_max'))} s of the tick (sampled)"
+            )
         if any(self.restarts.values()):
             lines.append(f"  restarts        {self.restarts}")
         if self.trace:

@@ -155,7 +155,7 @@ class Supervisor:
         if self._stopping:
             return
         restarting = child.spec.restart and child.restarts < child.spec.max_restarts
-        _log.warning(
+        _log.info(
             "child exited", child=child.spec.name, pid=process.pid, code=code, restarting=restarting
         )
         if self._on_exit is not None:

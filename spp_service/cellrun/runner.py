@@ -1,0 +1,594 @@
+"""``spp cell``: the whole simulated cell as separate OS processes, run to completion.
+
+What runs (DESIGN.md §1, §8–§10):
+
+1. a Zenoh peer session of the runner itself, listening on ``--listen``
+   (where outside clients connect), carrying the dispatcher and the monitor;
+2. per robot, one emulated controller ``spp sim-controller --link <pty link>``
+   (started at the robot's spot on its first side table, so the arms begin
+   parked and apart), then one ``spp service --config <generated>`` on it;
+3. the dispatcher (:mod:`spp_service.cellrun.dispatcher`) feeding every robot
+   back-and-forth jobs, and the monitor (:mod:`spp_service.cellrun.monitor`)
+   checking pairwise clearance of the published states, writing the trace
+   and keeping the configuration of minimum clearance for the snapshot.
+
+It ends when every job has finished (or, with ``jobs_per_robot = 0``, after
+``duration_s``), or at the time limit, on Ctrl-C/SIGTERM, or when a child
+fails for good. In every case the services are stopped first (SIGTERM: they
+stop their arms and exit), then the controllers; the run folder (configs,
+links, journals, logs) is removed unless ``keep_dir``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+
+from spp_service.cellrun import layout as lay
+from spp_service.cellrun.dispatcher import Dispatcher, job_plan
+from spp_service.cellrun.monitor import CellMonitor, Placement
+from spp_service.cellrun.process import READY_PREFIX
+from spp_service.cellrun.summary import CellSummary
+from spp_service.cellrun.supervisor import Child, ChildSpec, Supervisor, spp_command
+from spp_service.errors import ConfigError, ServiceError
+from spp_service.model.cell import Cell, load_cell
+from spp_service.ops.client import (
+    DEFAULT_ENDPOINT,
+    ConnectOptions,
+    NoReplyError,
+    OperatorClient,
+    RobotStatus,
+)
+from spp_service.service import messages as msg
+from spp_service.sim.trace import TraceBox, TraceHeader, TraceRobot, TraceWriter
+
+_log = structlog.get_logger(__name__)
+
+
+@dataclass(frozen=True)
+class CellRunOptions:
+    """The flags of ``spp cell`` (DESIGN.md §10), validated by :meth:`check`.
+
+    ``jobs_per_robot``: jobs per robot (total = robots × jobs); 0 = idle cell.
+    ``duration_s``: with jobs, the time limit of the run (None: 60 s plus 40 s
+    per job per robot); with no jobs, how long the idle cell runs (None: 10 s).
+    """
+
+    robots: int = 3
+    jobs_per_robot: int = 3
+    name: str = "lab"
+    listen: str = DEFAULT_ENDPOINT
+    duration_s: float | None = None
+    trace: Path | None = None
+    seed: int = 1
+    snapshot: Path | None = None
+    layout: str = "paper-1.1"
+    max_delay_s: float = 2.0
+    tick_period_s: float = 0.2
+    restart: bool = True
+    restart_delay_s: float = 1.0
+    startup_timeout_s: float = 90.0
+    keep_dir: bool = False
+    progress: bool = True
+
+    def check(self) -> None:
+        """Raise ConfigError naming the flag and value when an option is invalid."""
+        if self.robots < 1:
+            raise ConfigError(f"--robots must be >= 1, got {self.robots}")
+        if self.jobs_per_robot < 0:
+            raise ConfigError(f"--jobs must be >= 0, got {self.jobs_per_robot}")
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and self.duration_s > 0
+        ):
+            raise ConfigError(
+                f"--duration must be a positive number of seconds, got {self.duration_s}"
+            )
+        try:
+            msg.cell_prefix(self.name)
+        except ValueError as exc:
+            raise ConfigError(f"--name: {exc}") from exc
+        ConnectOptions(endpoints=(), listen=(self.listen,))  # raises on a malformed endpoint
+
+    def time_limit_s(self) -> float:
+        if self.duration_s is not None:
+            return self.duration_s
+        return 10.0 if self.jobs_per_robot == 0 else 60.0 + 40.0 * self.jobs_per_robot
+
+
+@dataclass
+class _TickStatsTrack:
+    """Each service's tick statistics across restarts (a restart resets its counters).
+
+    ``serial`` collects the sampled per-tick serial use (bytes, seconds) of
+    every status poll: a sample of ticks, not every tick.
+    """
+
+    current: dict[str, msg.TickStats] = field(default_factory=dict)
+    previous: dict[str, list[msg.TickStats]] = field(default_factory=dict)
+    serial_bytes: dict[str, list[int]] = field(default_factory=dict)
+    serial_s: dict[str, list[float]] = field(default_factory=dict)
+
+    def update(self, status: RobotStatus) -> None:
+        tick = status.reply.tick
+        if tick is None:
+            return
+        old = self.current.get(status.robot)
+        if old is not None and tick.ticks < old.ticks:
+            self.previous.setdefault(status.robot, []).append(old)
+        self.current[status.robot] = tick
+        if tick.ticks > 0:
+            self.serial_bytes.setdefault(status.robot, []).append(tick.serial_bytes_last)
+            self.serial_s.setdefault(status.robot, []).append(tick.serial_s_last)
+
+    def all_stats(self) -> dict[str, list[msg.TickStats]]:
+        out: dict[str, list[msg.TickStats]] = {}
+        for robot in sorted(set(self.current) | set(self.previous)):
+            latest = [self.current[robot]] if robot in self.current else []
+            out[robot] = [*self.previous.get(robot, []), *latest]
+        return out
+
+    def serial_summary(self, period_s: float) -> dict[str, Any] | None:
+        """Sampled serial use per tick: bytes and seconds (mean, max) and the line share."""
+        if not self.serial_bytes:
+            return None
+        per_robot: dict[str, Any] = {}
+        for robot in sorted(self.serial_bytes):
+            b = self.serial_bytes[robot]
+            t = self.serial_s.get(robot, [])
+            per_robot[robot] = {
+                "bytes_mean": float(np.mean(b)),
+                "bytes_max": int(max(b)),
+                "s_mean": float(np.mean(t)) if t else None,
+                "s_max": float(max(t)) if t else None,
+                "samples": len(b),
+            }
+        all_s = [x for xs in self.serial_s.values() for x in xs]
+        all_b = [x for xs in self.serial_bytes.values() for x in xs]
+        return {
+            "bytes_mean": float(np.mean(all_b)),
+            "bytes_max": int(max(all_b)),
+            "s_max": float(max(all_s)) if all_s else None,
+            "busy_fraction_max": float(max(all_s)) / period_s if all_s else None,
+            "per_robot": per_robot,
+        }
+
+
+def _placements(cell: Cell, robots: list[str]) -> list[Placement]:
+    out = []
+    for rid in robots:
+        p = cell.placement(rid)
+        base = tuple(float(v) for v in p.base_m)
+        out.append(
+            Placement(robot=rid, base_m=(base[0], base[1], base[2]), yaw_rad=float(p.yaw_rad))
+        )
+    return out
+
+
+def _trace_header(cell: Cell, placements: list[Placement], tick_s: float) -> TraceHeader:
+    rp = cell.robot
+    robots = tuple(
+        TraceRobot(
+            id=p.robot,
+            base_m=p.base_m,
+            yaw_rad=p.yaw_rad,
+            d1_m=rp.d1_m,
+            a1_m=rp.a1_m,
+            a2_m=rp.a2_m,
+            a3_m=rp.a3_m,
+            lt_m=rp.lt_m,
+            radii_m=rp.radii_m,
+        )
+        for p in placements
+    )
+    boxes = tuple(
+        TraceBox(
+            center_m=(float(b.center[0]), float(b.center[1]), float(b.center[2])),
+            size_m=(float(b.size[0]), float(b.size[1]), float(b.size[2])),
+            yaw_rad=float(b.yaw_rad),
+        )
+        for b in cell.boxes()
+    )
+    return TraceHeader(tick_s=tick_s, robots=robots, boxes=boxes)
+
+
+class CellRun:
+    """One run of the simulated cell; :meth:`run` returns the summary."""
+
+    def __init__(
+        self, options: CellRunOptions, progress_out: Callable[[str], None] | None = None
+    ) -> None:
+        options.check()
+        self.options = options
+        self.cell = load_cell(options.layout)
+        all_ids = [r.id for r in self.cell.robots]
+        if options.robots > len(all_ids):
+            raise ConfigError(
+                f"--robots {options.robots}: cell {options.layout!r} has only "
+                f"{len(all_ids)} robots ({', '.join(all_ids)})"
+            )
+        self.robot_ids = all_ids[: options.robots]
+        self.placements = _placements(self.cell, self.robot_ids)
+        self.monitor = CellMonitor(self.cell.robot, self.placements, options.tick_period_s)
+        tables = {r: list(self.cell.placement(r).tables) for r in self.robot_ids}
+        self.plan = job_plan(tables, options.jobs_per_robot, options.seed, options.max_delay_s)
+        self.summary = CellSummary(
+            seed=options.seed,
+            name=options.name,
+            robots=self.robot_ids,
+            jobs_per_robot=options.jobs_per_robot,
+            listen=options.listen,
+        )
+        self._progress_out = progress_out or (lambda line: print(line, file=sys.stderr, flush=True))
+        self._ticks = _TickStatsTrack()
+        self._alive: dict[str, bool] = {}
+        self._all_states = asyncio.Event()
+        self._dispatcher: Dispatcher | None = None
+        self._client: OperatorClient | None = None
+        self._folder: Path | None = None
+        self.supervisor: Supervisor | None = None
+
+    # --- Zenoh hand-over (called on Zenoh's threads: only schedule on the loop) ----------
+
+    def _on_state(
+        self, loop: asyncio.AbstractEventLoop, state: msg.RobotState, received: float
+    ) -> None:
+        loop.call_soon_threadsafe(self._take_state, state, received)
+
+    def _take_state(self, state: msg.RobotState, received: float) -> None:
+        self.monitor.on_state(state, received)
+        if not self._all_states.is_set() and self.monitor.have_all():
+            self._all_states.set()
+
+    def _on_event(
+        self, loop: asyncio.AbstractEventLoop, event: msg.JobEvent, _received: float
+    ) -> None:
+        loop.call_soon_threadsafe(self._take_event, event)
+
+    def _take_event(self, event: msg.JobEvent) -> None:
+        _log.info(
+            "event",
+            robot=event.robot,
+            job=event.job_id,
+            event=event.event.value,
+            detail=event.detail,
+        )
+        if self._dispatcher is not None:
+            self._dispatcher.on_event(event)
+
+    def _on_alive(self, loop: asyncio.AbstractEventLoop, robot: str, alive: bool) -> None:
+        loop.call_soon_threadsafe(self._alive.__setitem__, robot, alive)
+
+    def _on_child_exit(self, child: Child, code: int, restarting: bool) -> None:
+        self._progress_out(
+            f"spp cell: {child.spec.name} (pid {child.pid}) exited with status {code}"
+            + ("; restarting it" if restarting else "")
+        )
+
+    # --- phases ----------------------------------------------------------------------------
+
+    async def _start_controllers(self, folder: Path) -> None:
+        assert self.supervisor is not None
+        from sim_backend.config import SimConfig  # the emulator's own config model
+
+        children = []
+        for place in self.placements:
+            files = lay.RobotFiles(place.robot, folder / place.robot)
+            files.folder.mkdir(parents=True, exist_ok=True)
+            first_table = self.cell.placement(place.robot).tables[0]
+            start = np.degrees(self.cell.spot(place.robot, first_table))
+            sim_config = SimConfig(initial_deg=tuple(float(v) for v in start))  # type: ignore[arg-type]
+            sim_path = files.folder / "controller.json"
+            sim_path.write_text(sim_config.model_dump_json(), encoding="utf-8")
+            spec = ChildSpec(
+                name=f"controller-{place.robot}",
+                argv=spp_command(
+                    "sim-controller", "--link", str(files.link), "--config", str(sim_path)
+                ),
+                log=files.controller_log,
+            )
+            children.append((await self.supervisor.start(spec), files))
+        deadline = time.monotonic() + self.options.startup_timeout_s
+        for child, files in children:
+            # The link is a symlink the emulator makes once its pty is open; a
+            # file system has no cheap event for that, so look every 20 ms.
+            while not files.link.exists():
+                if not child.running:
+                    raise ServiceError(
+                        self.supervisor.failure or f"{child.spec.name} exited at start"
+                    )
+                if time.monotonic() > deadline:
+                    raise ServiceError(f"{child.spec.name} made no pty link {files.link} in time")
+                await asyncio.sleep(0.02)
+
+    async def _start_services(self, folder: Path) -> None:
+        assert self.supervisor is not None
+        endpoints = {r: f"tcp/127.0.0.1:{lay.free_tcp_port()}" for r in self.robot_ids}
+        for rid in self.robot_ids:
+            files = lay.RobotFiles(rid, folder / rid)
+            files.state_dir.mkdir(parents=True, exist_ok=True)
+            connect = [self.options.listen, *(endpoints[o] for o in self.robot_ids if o != rid)]
+            config = lay.service_config(
+                rid,
+                self.options.name,
+                self.options.layout,
+                files,
+                endpoints[rid],
+                connect,
+                self.options.tick_period_s,
+            )
+            lay.write_service_config(config, files.config)
+            await self.supervisor.start(
+                ChildSpec(
+                    name=f"service-{rid}",
+                    argv=spp_command("service", "--config", str(files.config)),
+                    log=files.service_log,
+                    restart=self.options.restart,
+                    restart_delay_s=self.options.restart_delay_s,
+                )
+            )
+
+    async def _wait_failure(self) -> None:
+        assert self.supervisor is not None
+        await self.supervisor.failed.wait()
+        raise ServiceError(self.supervisor.failure or "a child process failed")
+
+    async def _wait_ready(self) -> None:
+        try:
+            async with asyncio.timeout(self.options.startup_timeout_s):
+                await self._all_states.wait()
+        except TimeoutError:
+            missing = [r for r in self.robot_ids if self.monitor.latest(r) is None]
+            raise ServiceError(
+                f"no state from {missing} within {self.options.startup_timeout_s} s of start"
+            ) from None
+
+    async def _poll_status(self) -> None:
+        assert self._client is not None
+        while True:
+            await self._status_once()
+            await asyncio.sleep(2.0)  # a sampling period for tick statistics
+
+    async def _status_once(self) -> None:
+        assert self._client is not None
+        try:
+            statuses = await asyncio.to_thread(self._client.status, None, 1.0, ())
+        except NoReplyError:
+            return
+        except ServiceError as exc:
+            _log.warning("status poll failed", error=str(exc))
+            return
+        for status in statuses.values():
+            self._ticks.update(status)
+
+    async def _write_trace(self, writer: TraceWriter) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.options.tick_period_s
+        next_at = loop.time()
+        while True:
+            commanded = self.monitor.commanded()
+            if commanded is not None:
+                writer.write_tick(commanded)
+            next_at += period
+            await asyncio.sleep(max(next_at - loop.time(), 0.0))  # absolute deadlines
+
+    def _progress_line(self, start: float) -> str:
+        parts = [f"[{time.monotonic() - start:6.1f}s]"]
+        d = self._dispatcher
+        if d is not None:
+            t = d.tally
+            parts.append(f"jobs {t.done}/{t.total} done {t.failed} failed")
+        for rid in self.robot_ids:
+            st = self.monitor.latest(rid)
+            alive = self._alive.get(rid, True)
+            if st is None:
+                parts.append(f"{rid} -")
+            else:
+                parts.append(f"{rid} {st.mode.value if alive else 'DOWN'} {st.job or ''}".rstrip())
+        mc = self.monitor.min_clearance_m()
+        parts.append(f"min clear {'n/a' if mc is None else f'{mc:.3f} m'}")
+        parts.append(f"overlaps {self.monitor.overlaps}")
+        return " | ".join(parts)
+
+    async def _progress(self, start: float) -> None:
+        while True:
+            await asyncio.sleep(1.0)  # a display refresh, not a wait for an event
+            if self.options.progress:
+                self._progress_out(self._progress_line(start))
+
+    async def _work(self) -> None:
+        if self._dispatcher is None:
+            await asyncio.sleep(self.options.time_limit_s())  # the idle cell's duration
+            return
+        try:
+            async with asyncio.timeout(self.options.time_limit_s()):
+                await self._dispatcher.run()
+        except TimeoutError:
+            t = self._dispatcher.tally
+            self.summary.error = (
+                f"time limit {self.options.time_limit_s():.0f} s reached with "
+                f"{t.total - t.finished} of {t.total} jobs unfinished"
+            )
+
+    async def _main(self, start: float) -> None:
+        loop = asyncio.get_running_loop()
+        self._folder = Path(tempfile.mkdtemp(prefix=f"spp-cell-{self.options.name}-"))
+        _log.info("run folder", folder=str(self._folder))
+        self.supervisor = Supervisor(on_exit=self._on_child_exit)
+        self._client = OperatorClient(
+            self.options.name,
+            ConnectOptions(endpoints=(), listen=(self.options.listen,), mode="peer", timeout_s=2.0),
+        )
+        client = self._client
+        subs = [
+            client.subscribe_states(lambda s, t: self._on_state(loop, s, t)),
+            client.subscribe_events(lambda e, t: self._on_event(loop, e, t)),
+            client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)),
+        ]
+        writer = (
+            TraceWriter(
+                self.options.trace,
+                _trace_header(self.cell, self.placements, self.options.tick_period_s),
+            )
+            if self.options.trace is not None
+            else None
+        )
+        try:
+            await self._start_controllers(self._folder)
+            await self._start_services(self._folder)
+            failure = loop.create_task(self._wait_failure(), name="child-failure")
+            try:
+                ready = loop.create_task(self._wait_ready(), name="wait-ready")
+                done, _ = await asyncio.wait({ready, failure}, return_when=asyncio.FIRST_COMPLETED)
+                if failure in done:
+                    ready.cancel()
+                    failure.result()
+                ready.result()
+                self._progress_out(
+                    f"{READY_PREFIX} {len(self.robot_ids)} robots up in "
+                    f"{time.monotonic() - start:.1f} s; outside clients connect to "
+                    f"{self.options.listen} (cell {self.options.name!r})"
+                )
+                if self.plan and self.options.jobs_per_robot > 0:
+                    self._dispatcher = Dispatcher(client, self.plan)
+                    self.summary.jobs_total = self._dispatcher.tally.total
+                async with asyncio.TaskGroup() as group:
+                    work = group.create_task(self._work(), name="work")
+                    background = [
+                        group.create_task(self._poll_status(), name="status-poll"),
+                        group.create_task(self._progress(start), name="progress"),
+                    ]
+                    if writer is not None:
+                        background.append(
+                            group.create_task(self._write_trace(writer), name="trace")
+                        )
+                    watcher = group.create_task(self._watch_work(work, failure), name="watch")
+                    await watcher
+                    for task in background:
+                        task.cancel()
+                await self._status_once()  # the services' final tick statistics
+            finally:
+                failure.cancel()
+        finally:
+            for sub in subs:
+                sub.close()
+            await self.supervisor.stop_all(groups=[("service-",), ("controller-",)])
+            if writer is not None:
+                writer.close()
+            client.close()
+            if not self.options.keep_dir:
+                shutil.rmtree(self._folder, ignore_errors=True)
+            else:
+                self._progress_out(f"spp cell: run folder kept at {self._folder}")
+
+    async def _watch_work(self, work: asyncio.Task[None], failure: asyncio.Task[None]) -> None:
+        done, _ = await asyncio.wait({work, failure}, return_when=asyncio.FIRST_COMPLETED)
+        if failure in done:
+            work.cancel()
+            failure.result()  # raises the child's failure
+
+    def _finish_summary(self, start: float) -> None:
+        s = self.summary
+        s.wall_s = time.monotonic() - start
+        m = self.monitor
+        s.overlaps = m.overlaps
+        s.overlap_samples = m.overlap_samples
+        s.min_clearance_m = m.min_clearance_m()
+        s.min_clearance_pair = list(m.minimum.pair) if m.minimum is not None else None
+        s.tick_jitter_ms = m.jitter_ms()
+        s.peer_latency_ms = m.latency_ms()
+        s.states = m.per_robot()
+        if self._dispatcher is not None:
+            t = self._dispatcher.tally
+            s.jobs_done, s.jobs_failed = t.done, t.failed
+            s.strategy_faults = t.strategy_faults
+            per: dict[str, dict[str, int]] = {}
+            for outcome in t.outcomes.values():
+                row = per.setdefault(outcome.job.robot, {"done": 0, "failed": 0, "planned": 0})
+                row["planned"] += 1
+                if outcome.event == msg.EventKind.DONE.value:
+                    row["done"] += 1
+                elif outcome.event == msg.EventKind.FAILED.value:
+                    row["failed"] += 1
+            s.jobs_per_robot_result = dict(sorted(per.items()))
+        stats = self._ticks.all_stats()
+        s.tick_compute_per_robot = {
+            r: {
+                "p50": max(x.compute_us_p50 for x in xs),
+                "p99": max(x.compute_us_p99 for x in xs),
+                "max": max(x.compute_us_max for x in xs),
+                "ticks": sum(x.ticks for x in xs),
+                "overruns": sum(x.overruns for x in xs),
+            }
+            for r, xs in stats.items()
+            if xs
+        }
+        if s.tick_compute_per_robot:
+            s.tick_compute_us = {
+                "p50": max(v["p50"] for v in s.tick_compute_per_robot.values()),
+                "p99": max(v["p99"] for v in s.tick_compute_per_robot.values()),
+            }
+        s.serial_per_tick = self._ticks.serial_summary(self.options.tick_period_s)
+        wakeups = [x for xs in stats.values() for x in xs]
+        if wakeups:
+            s.tick_wakeup_jitter_ms = {
+                "p50": max(x.jitter_us_p50 for x in wakeups) / 1e3,
+                "p99": max(x.jitter_us_p99 for x in wakeups) / 1e3,
+            }
+        if self.supervisor is not None:
+            s.restarts = {
+                c.spec.name.removeprefix("service-"): c.restarts
+                for c in self.supervisor.children
+                if c.spec.name.startswith("service-")
+            }
+        s.trace = str(self.options.trace) if self.options.trace else None
+
+    def _snapshot(self) -> None:
+        from spp_service.cellrun.snapshot import draw_cell  # matplotlib only when asked
+
+        target = self.options.snapshot
+        minimum = self.monitor.minimum
+        if target is None or minimum is None:
+            return
+        draw_cell(
+            target,
+            self.cell.robot,
+            self.placements,
+            minimum.q,
+            self.cell.boxes(),
+            title=f"cell {self.options.name}: minimum clearance {minimum.clearance_m:.3f} m "
+            f"({minimum.pair[0]}-{minimum.pair[1]})",
+        )
+        self.summary.snapshot = str(target)
+
+    async def run(self) -> CellSummary:
+        """Run the cell; returns the summary (also on failure: ``error`` says why).
+
+        Cancellation (Ctrl-C/SIGTERM in the CLI) stops everything and marks the
+        summary ``interrupted``, then re-raises.
+        """
+        start = time.monotonic()
+        try:
+            try:
+                await self._main(start)
+            except* (ServiceError, ConfigError) as group:
+                self.summary.error = "; ".join(str(e) for e in group.exceptions)
+        except asyncio.CancelledError:
+            self.summary.interrupted = True
+            self._finish_summary(start)
+            raise
+        self._finish_summary(start)
+        with contextlib.suppress(ConfigError):
+            self._snapshot()
+        return self.summary

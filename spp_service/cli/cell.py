@@ -1,0 +1,159 @@
+"""``spp cell``: run the simulated cell (the main job, README's first command).
+
+Flags and JSON keys are a contract (DESIGN.md §10); see
+:mod:`spp_service.cellrun.runner` for what runs and
+:mod:`spp_service.cellrun.summary` for every key of the summary.
+Exit status: 0 when every job is done and no overlap was seen; 1 otherwise
+(failed or unfinished jobs, an overlap, a child that failed for good); 2 bad
+arguments; 130 on Ctrl-C and 143 on SIGTERM (children are stopped first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import atexit
+import signal
+import sys
+from pathlib import Path
+
+from spp_service.cellrun.runner import CellRun, CellRunOptions
+from spp_service.cellrun.summary import CellSummary
+from spp_service.cli.common import add_report_flags, fail, print_json
+from spp_service.errors import ConfigError
+from spp_service.ops.client import DEFAULT_ENDPOINT
+
+
+def _duration(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
+async def _run_with_signals(run: CellRun) -> tuple[CellSummary, int | None]:
+    """Run the cell; the first SIGINT/SIGTERM cancels it (clean stop), later ones are ignored."""
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    caught: list[int] = []
+
+    def on_signal(signum: int) -> None:
+        if not caught:
+            caught.append(signum)
+            print("spp cell: stopping (children first) ...", file=sys.stderr, flush=True)
+            task.cancel()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, on_signal, signum)
+    try:
+        summary = await run.run()
+        return summary, None
+    except asyncio.CancelledError:
+        if not caught:
+            raise
+        return run.summary, caught[0]
+    finally:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(signum)
+
+
+def _cell(args: argparse.Namespace) -> int:
+    options = CellRunOptions(
+        robots=args.robots,
+        jobs_per_robot=args.jobs,
+        name=args.name,
+        listen=args.listen,
+        duration_s=args.duration,
+        trace=args.trace,
+        seed=args.seed,
+        snapshot=args.snapshot,
+        layout=args.layout,
+        max_delay_s=args.max_delay,
+        restart=not args.no_restart,
+        keep_dir=args.keep,
+        progress=not args.quiet,
+    )
+    try:
+        run = CellRun(options)
+    except ConfigError as exc:
+        return fail(str(exc))
+
+    def last_resort() -> None:  # interpreter exit with children still there
+        if run.supervisor is not None:
+            run.supervisor.kill_all_now()
+
+    atexit.register(last_resort)
+    try:
+        summary, signum = asyncio.run(_run_with_signals(run))
+    finally:
+        last_resort()
+        atexit.unregister(last_resort)
+    if args.json:
+        print_json(summary.to_json())
+    else:
+        for line in summary.to_text():
+            print(line)
+    if signum is not None:
+        return 128 + signum
+    return 0 if summary.success else 1
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``spp cell``."""
+    p = subparsers.add_parser(
+        "cell",
+        help="run the simulated cell: emulated controllers, services, dispatcher, monitor",
+        description="Run the simulated multi-robot cell to completion (DESIGN.md §10).",
+    )
+    add_report_flags(p)
+    p.add_argument(
+        "--robots", type=int, default=3, help="robots to run (default 3, the paper's cell)"
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=3,
+        help="pick-and-place jobs PER ROBOT, back and forth between its side tables "
+        "(default 3; 0 = idle cell for --duration)",
+    )
+    p.add_argument("--name", default="lab", help="cell name, keys under spp/<name>/ (default lab)")
+    p.add_argument(
+        "--listen",
+        default=DEFAULT_ENDPOINT,
+        help=f"Zenoh endpoint for outside clients like spp dispatch (default {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument(
+        "--duration",
+        type=_duration,
+        default=None,
+        help="seconds: how long an idle cell (--jobs 0) runs (default 10); with jobs, the time "
+        "limit of the run (default 60 + 40 per job)",
+    )
+    p.add_argument(
+        "--trace", type=Path, default=None, help="write a trace (JSON Lines, DESIGN.md §10)"
+    )
+    p.add_argument(
+        "--snapshot",
+        type=Path,
+        default=None,
+        help="PNG of the cell at the moment of minimum clearance",
+    )
+    p.add_argument(
+        "--layout", default="paper-1.1", help="built-in cell or cell TOML file (default paper-1.1)"
+    )
+    p.add_argument(
+        "--max-delay",
+        type=float,
+        default=2.0,
+        help="random pause before each job, 0..S s (default 2)",
+    )
+    p.add_argument("--no-restart", action="store_true", help="do not restart a crashed service")
+    p.add_argument(
+        "--keep", action="store_true", help="keep the run folder (configs, journals, logs)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=_cell)
