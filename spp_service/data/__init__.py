@@ -1,0 +1,1 @@
+"""Data shipped with spp: the default strategy table (strategies.json)."""
