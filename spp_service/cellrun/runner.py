@@ -421,76 +421,74 @@ class CellRun:
                 f"{t.total - t.finished} of {t.total} jobs unfinished"
             )
 
+    def _remove_folder(self) -> None:
+        if self._folder is None:
+            return
+        if self.options.keep_dir:
+            self._progress_out(f"spp cell: run folder kept at {self._folder}")
+        else:
+            shutil.rmtree(self._folder, ignore_errors=True)
+
     async def _main(self, start: float) -> None:
+        """Open everything in order, run, and close in reverse order whatever happens."""
         loop = asyncio.get_running_loop()
-        self._folder = Path(tempfile.mkdtemp(prefix=f"spp-cell-{self.options.name}-"))
-        _log.info("run folder", folder=str(self._folder))
-        self.supervisor = Supervisor(on_exit=self._on_child_exit)
-        self._client = OperatorClient(
-            self.options.name,
-            ConnectOptions(endpoints=(), listen=(self.options.listen,), mode="peer", timeout_s=2.0),
-        )
-        client = self._client
-        subs = [
-            client.subscribe_states(lambda s, t: self._on_state(loop, s, t)),
-            client.subscribe_events(lambda e, t: self._on_event(loop, e, t)),
-            client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)),
-        ]
-        writer = (
-            TraceWriter(
-                self.options.trace,
-                _trace_header(self.cell, self.placements, self.options.tick_period_s),
+        async with contextlib.AsyncExitStack() as stack:
+            # The listening session first: a taken --listen port fails before
+            # any file or process exists.
+            client = self._client = OperatorClient(
+                self.options.name,
+                ConnectOptions(
+                    endpoints=(), listen=(self.options.listen,), mode="peer", timeout_s=2.0
+                ),
             )
-            if self.options.trace is not None
-            else None
-        )
-        try:
+            stack.callback(client.close)
+            self._folder = Path(tempfile.mkdtemp(prefix=f"spp-cell-{self.options.name}-"))
+            stack.callback(self._remove_folder)
+            _log.info("run folder", folder=str(self._folder))
+            supervisor = self.supervisor = Supervisor(on_exit=self._on_child_exit)
+            stack.push_async_callback(supervisor.stop_all, 5.0, [("service-",), ("controller-",)])
+            stack.enter_context(client.subscribe_states(lambda s, t: self._on_state(loop, s, t)))
+            stack.enter_context(client.subscribe_events(lambda e, t: self._on_event(loop, e, t)))
+            stack.enter_context(client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)))
+            writer = None
+            if self.options.trace is not None:
+                header = _trace_header(self.cell, self.placements, self.options.tick_period_s)
+                try:
+                    writer = stack.enter_context(TraceWriter(self.options.trace, header))
+                except OSError as exc:
+                    raise ConfigError(
+                        f"--trace {str(self.options.trace)!r}: cannot write: {exc}"
+                    ) from exc
             await self._start_controllers(self._folder)
             await self._start_services(self._folder)
             failure = loop.create_task(self._wait_failure(), name="child-failure")
-            try:
-                ready = loop.create_task(self._wait_ready(), name="wait-ready")
-                done, _ = await asyncio.wait({ready, failure}, return_when=asyncio.FIRST_COMPLETED)
-                if failure in done:
-                    ready.cancel()
-                    failure.result()
-                ready.result()
-                self._progress_out(
-                    f"{READY_PREFIX} {len(self.robot_ids)} robots up in "
-                    f"{time.monotonic() - start:.1f} s; outside clients connect to "
-                    f"{self.options.listen} (cell {self.options.name!r})"
-                )
-                if self.plan and self.options.jobs_per_robot > 0:
-                    self._dispatcher = Dispatcher(client, self.plan)
-                    self.summary.jobs_total = self._dispatcher.tally.total
-                async with asyncio.TaskGroup() as group:
-                    work = group.create_task(self._work(), name="work")
-                    background = [
-                        group.create_task(self._poll_status(), name="status-poll"),
-                        group.create_task(self._progress(start), name="progress"),
-                    ]
-                    if writer is not None:
-                        background.append(
-                            group.create_task(self._write_trace(writer), name="trace")
-                        )
-                    watcher = group.create_task(self._watch_work(work, failure), name="watch")
-                    await watcher
-                    for task in background:
-                        task.cancel()
-                await self._status_once()  # the services' final tick statistics
-            finally:
-                failure.cancel()
-        finally:
-            for sub in subs:
-                sub.close()
-            await self.supervisor.stop_all(groups=[("service-",), ("controller-",)])
-            if writer is not None:
-                writer.close()
-            client.close()
-            if not self.options.keep_dir:
-                shutil.rmtree(self._folder, ignore_errors=True)
-            else:
-                self._progress_out(f"spp cell: run folder kept at {self._folder}")
+            stack.callback(failure.cancel)
+            ready = loop.create_task(self._wait_ready(), name="wait-ready")
+            stack.callback(ready.cancel)
+            done, _ = await asyncio.wait({ready, failure}, return_when=asyncio.FIRST_COMPLETED)
+            if failure in done:
+                failure.result()  # raises the child's failure
+            ready.result()
+            self._progress_out(
+                f"{READY_PREFIX} {len(self.robot_ids)} robots up in "
+                f"{time.monotonic() - start:.1f} s; outside clients connect to "
+                f"{self.options.listen} (cell {self.options.name!r})"
+            )
+            if self.options.jobs_per_robot > 0:
+                self._dispatcher = Dispatcher(client, self.plan)
+                self.summary.jobs_total = self._dispatcher.tally.total
+            async with asyncio.TaskGroup() as group:
+                work = group.create_task(self._work(), name="work")
+                background = [
+                    group.create_task(self._poll_status(), name="status-poll"),
+                    group.create_task(self._progress(start), name="progress"),
+                ]
+                if writer is not None:
+                    background.append(group.create_task(self._write_trace(writer), name="trace"))
+                await group.create_task(self._watch_work(work, failure), name="watch")
+                for task in background:
+                    task.cancel()
+            await self._status_once()  # the services' final tick statistics
 
     async def _watch_work(self, work: asyncio.Task[None], failure: asyncio.Task[None]) -> None:
         done, _ = await asyncio.wait({work, failure}, return_when=asyncio.FIRST_COMPLETED)

@@ -92,6 +92,8 @@ def _cell(args: argparse.Namespace) -> int:
     finally:
         last_resort()
         atexit.unregister(last_resort)
+    if summary.error is not None:
+        print(f"spp cell: error: {summary.error}", file=sys.stderr)
     if args.json:
         print_json(summary.to_json())
     else:
