@@ -210,6 +210,12 @@ class SimController:
                 "errors_answered": m.errors_answered,
             }
 
+    @property
+    def idle(self) -> bool:
+        """True when no byte waits to cross the line in either direction."""
+        with self._lock:
+            return not self._rx and not self._tx
+
     def wait_for(self, predicate: Callable[[SimController], bool], timeout_s: float) -> bool:
         """Block until ``predicate(self)`` holds (checked after every step); False on timeout."""
         deadline = self._clock() + timeout_s

@@ -323,8 +323,8 @@ class ScorbotDriver(ArmDriver):
             if attempt:
                 self._stats.retries += 1
                 _log.info("acl.retry", commands=[c.text for c in commands], error=str(last))
-            await self._ensure_ready()
             try:
+                await self._ensure_ready()
                 replies = await self._roundtrip(commands, extra_s)
             except AclTimeout as exc:
                 self._on_timeout(exc)

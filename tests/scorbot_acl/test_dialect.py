@@ -1,0 +1,257 @@
+"""The dialect (DESIGN.md §7) as pure code: encoding, the byte parser, the session."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scorbot_acl import dialect
+from scorbot_acl.dialect import (
+    AclSession,
+    Line,
+    PageBreak,
+    Prompt,
+    ReplyParser,
+    check_reply,
+    parse_axis_counts,
+    parse_cartesian,
+)
+from scorbot_acl.errors import AclIOError, AclValueError, ControllerError
+
+# --- encoding -----------------------------------------------------------------------------
+
+
+def test_commands_encode_as_ascii_ending_in_cr() -> None:
+    assert dialect.encode(dialect.con()) == b"CON\r"
+    assert dialect.encode(dialect.setpv("W", 3, 2, -123456)) == b"SETPV W[3] 2 -123456\r"
+    assert dialect.encode(dialect.move("W", 1, 20)) == b"MOVE W[1] 20\r"
+    assert dialect.encode(dialect.move("P")) == b"MOVE P\r"
+    assert dialect.encode(dialect.moved("W", 2)) == b"MOVED W[2]\r"
+    assert dialect.encode(dialect.dimp("W", 4)) == b"DIMP W[4]\r"
+    assert dialect.encode(dialect.defp("HOMEP")) == b"DEFP HOMEP\r"
+    assert dialect.encode(dialect.listpv_position()) == b"LISTPV POSITION\r"
+    assert dialect.encode(dialect.abort()) == b"A\r"
+    assert dialect.encode(dialect.speed(30)) == b"SPEED 30\r"
+    assert dialect.encode_all([dialect.open_gripper(), dialect.close_gripper()]) == (
+        b"OPEN\rCLOSE\r"
+    )
+
+
+@pytest.mark.parametrize(
+    ("build", "word"),
+    [
+        (lambda: dialect.setpv("W", 1, 0, 5), "axis"),
+        (lambda: dialect.setpv("W", 1, 9, 5), "axis"),
+        (lambda: dialect.setpv("W", 1, 1, 10**8), "counts"),
+        (lambda: dialect.setpv("W", 1, 1, True), "counts"),
+        (lambda: dialect.setpv("1W", 1, 1, 5), "position name"),
+        (lambda: dialect.setpv("W X", 1, 1, 5), "position name"),
+        (lambda: dialect.move("W", 0), "position index"),
+        (lambda: dialect.move("W", 1, 0), "duration_cs"),
+        (lambda: dialect.speed(101), "speed percent"),
+        (lambda: dialect.dimp("W", 0), "vector length"),
+    ],
+)
+def test_bad_arguments_are_refused_naming_the_parameter(build: object, word: str) -> None:
+    with pytest.raises(AclValueError, match=word):
+        build()  # type: ignore[operator]
+
+
+# --- the byte parser ------------------------------------------------------------------------
+
+ECHO_STREAM = (
+    b"SCORBOT-ER IX\r\nSYSTEM READY!\r\n>"
+    b"NOECHO\r\nDone.\r\n>"
+    b"LISTPV POSITION\r\n 1:100 2:-200 3:300 4:-400 5:500\r\n"
+    b" X:169.31 Y:0.00 Z:504.60 P:-63.12 R:0.00\r\n>"
+    b"MOVE W[1]\r\n*** POSITION NOT DEFINED\r\n>"
+    b"DEFP A\r\n*** WARNING *** point already exists.\r\n>"
+)
+ECHO_EVENTS = [
+    Line("SCORBOT-ER IX"),
+    Line("SYSTEM READY!"),
+    Prompt(),
+    Line("NOECHO"),
+    Line("Done."),
+    Prompt(),
+    Line("LISTPV POSITION"),
+    Line("1:100 2:-200 3:300 4:-400 5:500"),
+    Line("X:169.31 Y:0.00 Z:504.60 P:-63.12 R:0.00"),
+    Prompt(),
+    Line("MOVE W[1]"),
+    Line("*** POSITION NOT DEFINED"),
+    Prompt(),
+    Line("DEFP A"),
+    Line("*** WARNING *** point already exists."),
+    Prompt(),
+]
+CR_ONLY_STREAM = b"Done.\r>Done.\r>\x11 1 : 7  2:8 3:  9 4:10 5:11\rX:1 Y:2 Z:3 P:4 R:5\r>"
+PAGED_STREAM = b" 1:1 2:2 3:3 4:4 5:5\r\nType <cr>\r\n X:1 Y:2 Z:3 P:4 R:5\r\n>"
+
+
+def _feed_split(stream: bytes, cuts: list[int]) -> list[object]:
+    parser = ReplyParser()
+    events: list[object] = []
+    start = 0
+    for cut in [*cuts, len(stream)]:
+        events += parser.feed(stream[start:cut])
+        start = cut
+    return events
+
+
+def test_parser_reads_an_echoed_crlf_stream() -> None:
+    assert ReplyParser().feed(ECHO_STREAM) == ECHO_EVENTS
+
+
+@pytest.mark.parametrize("stream", [ECHO_STREAM, CR_ONLY_STREAM, PAGED_STREAM])
+def test_parser_gives_the_same_events_for_every_split(stream: bytes) -> None:
+    whole = ReplyParser().feed(stream)
+    for cut in range(len(stream) + 1):
+        assert _feed_split(stream, [cut]) == whole, f"split at {cut}"
+    for first in range(0, len(stream) + 1, 7):
+        for second in range(first, len(stream) + 1, 5):
+            assert _feed_split(stream, [first, second]) == whole
+    assert _feed_split(stream, list(range(1, len(stream)))) == whole  # byte by byte
+
+
+def test_parser_accepts_cr_only_and_drops_xon_xoff() -> None:
+    events = ReplyParser().feed(CR_ONLY_STREAM)
+    assert events[:4] == [Line("Done."), Prompt(), Line("Done."), Prompt()]
+    assert isinstance(events[4], Line)
+    assert parse_axis_counts([events[4].text]) == {1: 7, 2: 8, 3: 9, 4: 10, 5: 11}
+
+
+def test_parser_reports_page_breaks() -> None:
+    events = ReplyParser().feed(PAGED_STREAM)
+    assert events == [
+        Line("1:1 2:2 3:3 4:4 5:5"),
+        PageBreak(),
+        Line("X:1 Y:2 Z:3 P:4 R:5"),
+        Prompt(),
+    ]
+
+
+def test_a_crlf_split_between_chunks_is_one_line_end() -> None:
+    parser = ReplyParser()
+    assert parser.feed(b"Done.\r") == [Line("Done.")]
+    assert parser.feed(b"\n\r\n>") == [Prompt()]
+
+
+def test_over_long_garbage_is_cut_into_bounded_lines() -> None:
+    parser = ReplyParser(max_line=64)
+    events = parser.feed(b"\xff" * 1000)
+    assert len(events) == 1000 // 64
+    assert all(isinstance(e, Line) and len(e.text) <= 64 for e in events)
+    assert len(parser.partial) < 64
+
+
+def test_a_greater_than_inside_a_line_is_not_a_prompt() -> None:
+    assert ReplyParser().feed(b"a > b\r\n>") == [Line("a > b"), Prompt()]
+
+
+# --- reply readers ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        " 1:100 2:-200 3:300 4:-400 5:500",
+        "1: 100  2: -200  3: 300  4: -400  5: 500",
+        "1 :100\t2 : -200 3:+300 4:-400 5:500",
+    ],
+)
+def test_listpv_joint_line_in_any_spacing(text: str) -> None:
+    assert parse_axis_counts([text]) == {1: 100, 2: -200, 3: 300, 4: -400, 5: 500}
+
+
+def test_listpv_over_two_lines_and_cartesian() -> None:
+    lines = [" 1:1 2:2 3:3", " 4:4 5:5", " X: 169.31 Y:0.00 Z:504.6 P:-63.12 R:.5"]
+    assert parse_axis_counts(lines) == {1: 1, 2: 2, 3: 3, 4: 4, 5: 5}
+    assert parse_cartesian(lines) == {"X": 169.31, "Y": 0.0, "Z": 504.6, "P": -63.12, "R": 0.5}
+
+
+@given(
+    counts=st.lists(st.integers(-999_999, 999_999), min_size=5, max_size=5),
+    gaps=st.lists(st.sampled_from(["", " ", "  ", "\t"]), min_size=15, max_size=15),
+)
+def test_listpv_round_trip_property(counts: list[int], gaps: list[str]) -> None:
+    parts = [
+        f"{gaps[3 * i]}{i + 1}{gaps[3 * i + 1]}:{gaps[3 * i + 2]}{c}" for i, c in enumerate(counts)
+    ]
+    line = " ".join(parts)
+    assert parse_axis_counts([line]) == {i + 1: c for i, c in enumerate(counts)}
+
+
+# --- the session ------------------------------------------------------------------------
+
+
+def test_session_pipelined_replies_without_echo() -> None:
+    session = AclSession()
+    commands = [dialect.setpv("W", 1, 1, 5), dialect.move("W", 1, 20), dialect.listpv_position()]
+    assert session.send(commands) == b"SETPV W[1] 1 5\rMOVE W[1] 20\rLISTPV POSITION\r"
+    session.receive(b">Done.\r\n>Do")  # a stale prompt first: skipped
+    session.receive(b"ne.\r\n> 1:1 2:2 3:3 4:4 5:5\r\n X:1 Y:2 Z:3 P:4 R:5\r\n>")
+    replies = session.pop_replies()
+    assert [r.lines for r in replies] == [
+        ("Done.",),
+        ("Done.",),
+        ("1:1 2:2 3:3 4:4 5:5", "X:1 Y:2 Z:3 P:4 R:5"),
+    ]
+    for reply in replies:
+        check_reply(reply)
+    assert session.pending == 0
+
+
+def test_session_removes_the_echo() -> None:
+    session = AclSession()
+    session.send([dialect.con()])
+    session.receive(b"con\r\nDone.\r\n>")  # echo in another case still counts as echo
+    (reply,) = session.pop_replies()
+    assert reply.lines == ("Done.",)
+
+
+def test_session_answers_page_breaks_with_cr() -> None:
+    session = AclSession()
+    session.send([dialect.listpv_position()])
+    cut = PAGED_STREAM.index(b"<cr>") + 4
+    assert session.receive(PAGED_STREAM[:cut]) == b"\r"
+    assert session.receive(PAGED_STREAM[cut:]) == b""
+    (reply,) = session.pop_replies()
+    assert parse_axis_counts(reply.lines) == {1: 1, 2: 2, 3: 3, 4: 4, 5: 5}
+
+
+def test_session_keeps_unsolicited_lines_and_history() -> None:
+    session = AclSession()
+    session.receive(b"SYSTEM READY!\r\n>")
+    assert list(session.unsolicited) == ["SYSTEM READY!"]
+    assert session.system_ready_seen
+    session.send([dialect.con()])
+    session.receive(b"Done.\r\n>")
+    assert list(session.history)[-2:] == ["> CON", "< Done."]
+
+
+def test_check_reply_raises_controller_error_with_axis_and_lines() -> None:
+    session = AclSession()
+    session.send([dialect.move("W", 1, 20)])
+    session.receive(b"*** OUT OF RANGE AXIS 3\r\n>")
+    (reply,) = session.pop_replies()
+    with pytest.raises(ControllerError) as info:
+        check_reply(reply, session.history)
+    assert info.value.line == "*** OUT OF RANGE AXIS 3"
+    assert info.value.axis == 3
+    assert "< *** OUT OF RANGE AXIS 3" in info.value.lines
+
+
+def test_check_reply_accepts_the_exists_warning_for_dimp_only() -> None:
+    warning = ("*** WARNING *** point already exists.",)
+    check_reply(dialect.Reply(dialect.dimp("W", 4), warning))
+    with pytest.raises(AclIOError):
+        check_reply(dialect.Reply(dialect.con(), warning))
+
+
+def test_check_reply_flags_garbled_replies() -> None:
+    with pytest.raises(AclIOError, match="unexpected reply"):
+        check_reply(dialect.Reply(dialect.con(), ("Dxne.",)))
+    with pytest.raises(AclIOError):
+        check_reply(dialect.Reply(dialect.listpv_position(), ("1:1 2:2 3:3 4:4",)))
+    check_reply(dialect.Reply(dialect.home(), ("Homing complete(robot).",)))

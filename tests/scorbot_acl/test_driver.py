@@ -1,0 +1,226 @@
+"""Every driver operation against the emulator, over real pyserial on a real pty."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+import pytest
+import serial
+from scorbot_acl import (
+    AclValueError,
+    ControllerError,
+    DriverConfig,
+    DriverUnavailable,
+    ScorbotDriver,
+)
+
+from sim_backend import SimConfig, SimController
+
+
+def _counts_close(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1.0) -> bool:
+    return all(abs(x - y) <= tol for x, y in zip(a, b, strict=True))
+
+
+async def test_connect_during_the_banner(tmp_path: Path, config: DriverConfig) -> None:
+    with SimController(SimConfig(homing_s=0.2), link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            sim.power_cycle()  # banner now, echo back on
+            await arm.read_joints()  # the driver notices, resyncs, and reads
+            assert arm.fault is not None and arm.fault.kind == "controller_restarted"
+            assert sim.state()["echo"] is False
+            await arm.servo(True)
+            assert arm.fault is None
+
+
+async def test_connect_without_banner_and_echo_off(tmp_path: Path, config: DriverConfig) -> None:
+    cfg = SimConfig(banner=(), echo_at_power_up=False)
+    with SimController(cfg, link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            assert not arm.banner_seen
+            assert "W" in sim.state()["points"]
+
+
+async def test_connect_with_garbage_in_the_controller_buffer(
+    sim: SimController, config: DriverConfig
+) -> None:
+    assert sim.wait_for(lambda s: s.idle, 5.0)
+    port = serial.serial_for_url(sim.port, timeout=0.1)
+    port.write(b"XYZZY")  # a half-typed line left in the controller
+    port.close()
+    async with ScorbotDriver(sim.port, config=config) as arm:
+        await arm.connect()
+        assert sim.state()["echo"] is False
+        await arm.servo(True)
+        assert sim.state()["servo"] is True
+
+
+async def test_servo_home_read(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.servo(True)
+    assert sim.state()["servo"] is True
+    await arm.home()
+    assert sim.state()["homed"] is True
+    reading = await arm.read_joints()
+    assert reading.counts == (0, 0, 0, 0, 0)
+    assert reading.q == (0.0,) * 5
+    assert dict(reading.cartesian)["X"] == pytest.approx(846.0)
+    await arm.servo(False)
+    assert sim.state()["servo"] is False
+
+
+async def test_read_matches_the_true_state(tmp_path: Path, config: DriverConfig) -> None:
+    cfg = SimConfig(initial_deg=(10.0, 20.0, -30.0, 40.0, -50.0))
+    with SimController(cfg, link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            reading = await arm.read_joints()
+            assert _counts_close(tuple(float(c) for c in reading.counts), sim.joint_counts())
+            for got, true in zip(reading.q, sim.joint_radians(), strict=True):
+                assert got == pytest.approx(true, abs=1e-5)
+            assert reading.q[0] == pytest.approx(math.radians(10.0), abs=1e-5)
+            assert arm.joints == reading
+
+
+async def test_move_to_arrives(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.servo(True)
+    target = [math.radians(v) for v in (15.0, 30.0, -20.0, 10.0, 45.0)]
+    await arm.move_to(target, 0.5)
+    for got, want in zip(sim.joint_radians(), target, strict=True):
+        assert got == pytest.approx(want, abs=1e-4)
+    assert not sim.state()["moving"]
+
+
+async def test_abort_stops_a_long_move(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.servo(True)
+    target = [math.radians(90.0), 0.0, 0.0, 0.0, 0.0]
+    await arm.send_waypoint(target, 5.0)
+    assert sim.wait_for(lambda s: s.joint_counts()[0] > 100, 5.0)
+    await arm.abort()
+    stopped = sim.joint_counts()[0]
+    assert not sim.state()["moving"]
+    assert 0 < stopped < 90 * 1219
+    reading = await arm.read_joints()
+    assert reading.counts[0] == round(stopped)
+
+
+async def test_gripper(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.gripper(open=False)
+    assert sim.state()["gripper_open"] is False
+    await arm.gripper(open=True)
+    assert sim.state()["gripper_open"] is True
+
+
+async def test_out_of_range_is_a_controller_error_with_the_line(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    await arm.servo(True)
+    with pytest.raises(ControllerError) as info:
+        await arm.send_waypoint([0.0, math.radians(140.0), 0.0, 0.0, 0.0], 0.2)
+    assert info.value.line == "*** OUT OF RANGE AXIS 2"
+    assert info.value.axis == 2
+    assert any("OUT OF RANGE AXIS 2" in line for line in info.value.lines)
+    assert "OUT OF RANGE AXIS 2" in str(info.value)
+    assert arm.fault is None  # a refused move is not a faulted arm
+    await arm.send_waypoint([0.0, 0.1, 0.0, 0.0, 0.0], 0.2)  # and the link is still in step
+
+
+async def test_servo_off_reports_the_arm_faulted(arm: ScorbotDriver, sim: SimController) -> None:
+    with pytest.raises(ControllerError, match="CONTROL DISABLED"):
+        await arm.send_waypoint([0.1, 0.1, 0.0, 0.0, 0.0], 0.2)
+    assert arm.fault is not None and arm.fault.kind == "control_disabled"
+    await arm.servo(True)
+    assert arm.fault is None
+    await arm.send_waypoint([0.1, 0.1, 0.0, 0.0, 0.0], 0.2)
+
+
+async def test_impact_protection_faults_the_arm(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.servo(True)
+    await arm.send_waypoint([math.radians(60.0), 0.0, 0.0, 0.0, 0.0], 3.0)
+    assert sim.wait_for(lambda s: s.joint_counts()[0] > 100, 5.0)
+    sim.inject_impact(1)
+    with pytest.raises(ControllerError) as info:
+        await arm.read_joints()
+    assert info.value.line == "*** IMPACT PROTECTION AXIS 1"
+    assert arm.fault is not None and arm.fault.kind == "impact"
+    assert arm.fault.line == "*** IMPACT PROTECTION AXIS 1"
+    assert sim.state()["servo"] is False
+    await arm.servo(True)
+    assert arm.fault is None
+
+
+async def test_injected_controller_error_is_raised_not_retried(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    sim.inject_error("*** SOMETHING ODD", command="OPEN")
+    with pytest.raises(ControllerError, match="SOMETHING ODD") as info:
+        await arm.gripper(open=True)
+    assert info.value.command == "OPEN"
+    assert arm.stats.retries == 0
+
+
+async def test_paged_output(tmp_path: Path, config: DriverConfig) -> None:
+    with SimController(SimConfig(page_lines=1), link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            reading = await arm.read_joints()
+            assert reading.counts == (0, 0, 0, 0, 0)
+            assert len(reading.cartesian) == 5
+
+
+async def test_xonxoff_and_no_pipeline(tmp_path: Path, config: DriverConfig) -> None:
+    cfg = config.model_copy(update={"flow_control": "xonxoff", "pipeline": False})
+    with SimController(SimConfig(xonxoff=True), link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=cfg) as arm:
+            await arm.connect()
+            await arm.servo(True)
+            await arm.send_waypoint([0.01, 0.02, 0.03, 0.04, 0.05], 0.2)
+            assert sim.wait_for(lambda s: not s.state()["moving"], 5.0)
+            assert sim.joint_radians()[4] == pytest.approx(0.05, abs=1e-4)
+
+
+async def test_spy_url(sim: SimController, config: DriverConfig, tmp_path: Path) -> None:
+    log = tmp_path / "spy.txt"
+    async with ScorbotDriver(f"spy://{sim.port}?file={log}", config=config) as arm:
+        await arm.connect()
+        await arm.read_joints()
+    assert "LISTPV POSITION" in log.read_text()
+
+
+async def test_unopenable_port_is_driver_unavailable(tmp_path: Path) -> None:
+    async with ScorbotDriver(str(tmp_path / "nothing")) as arm:
+        with pytest.raises(DriverUnavailable, match="cannot open serial port"):
+            await arm.connect()
+
+
+async def test_calls_before_connect_and_after_close(sim: SimController) -> None:
+    arm = ScorbotDriver(sim.port)
+    with pytest.raises(DriverUnavailable, match="connect"):
+        await arm.read_joints()
+    await arm.connect()
+    await arm.close()
+    await arm.close()  # idempotent
+    with pytest.raises(DriverUnavailable, match="closed"):
+        await arm.read_joints()
+
+
+async def test_bad_arguments_are_refused_before_sending(arm: ScorbotDriver) -> None:
+    sent = arm.stats.total_bytes_out
+    with pytest.raises(AclValueError, match="q\\[2\\]"):
+        await arm.send_waypoint([0.0, 0.0, float("nan"), 0.0, 0.0], 0.2)
+    with pytest.raises(AclValueError, match="5 values"):
+        await arm.send_waypoint([0.0, 0.0], 0.2)
+    with pytest.raises(AclValueError, match="duration_s"):
+        await arm.send_waypoint([0.0] * 5, 0.0)
+    with pytest.raises(AclValueError, match="url"):
+        ScorbotDriver("")
+    assert arm.stats.total_bytes_out == sent
+
+
+async def test_concurrent_calls_are_serialised(arm: ScorbotDriver, sim: SimController) -> None:
+    await arm.servo(True)
+    results = await asyncio.gather(*(arm.read_joints() for _ in range(4)), arm.gripper(False))
+    assert all(r is not None for r in results[:4])
+    assert sim.state()["gripper_open"] is False

@@ -1,0 +1,128 @@
+"""The emulator on a real pty, talked to with plain pyserial."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import serial
+
+from sim_backend import SimConfig, SimConfigError, SimController
+
+
+class Terminal:
+    """A pyserial port on the emulator that reads until a marker (an event, not a sleep)."""
+
+    def __init__(self, url: str) -> None:
+        self.port = serial.serial_for_url(url, baudrate=9600, timeout=0.1)
+
+    def ask(self, data: bytes, until: bytes = b">", timeout_s: float = 5.0) -> bytes:
+        self.port.write(data)
+        return self.read_until(until, timeout_s)
+
+    def read_until(self, marker: bytes, timeout_s: float = 5.0) -> bytes:
+        self.port.timeout = timeout_s
+        return bytes(self.port.read_until(marker))
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@pytest.fixture
+def sim(tmp_path: Path) -> Iterator[SimController]:
+    with SimController(SimConfig(homing_s=0.2), link=tmp_path / "scorbot") as controller:
+        yield controller
+
+
+@pytest.fixture
+def term(sim: SimController) -> Iterator[Terminal]:
+    # Let the banner go out first: opening the port discards what was received before.
+    assert sim.wait_for(lambda s: s.bytes_out > 0 and s.idle, 5.0)
+    terminal = Terminal(sim.port)
+    yield terminal
+    terminal.close()
+
+
+def test_link_points_at_the_pty_and_is_removed(tmp_path: Path) -> None:
+    link = tmp_path / "robot"
+    with SimController(link=link) as sim:
+        assert link.is_symlink()
+        assert os.readlink(link) == sim.slave_path
+        assert sim.port == str(link)
+    assert not link.exists()
+    assert not link.is_symlink()
+
+
+def test_echo_commands_and_true_state(term: Terminal, sim: SimController) -> None:
+    assert term.ask(b"CON\r", b"Done.\r\n>").endswith(b"CON\r\nDone.\r\n>")
+    assert term.ask(b"NOECHO\r", b"Done.\r\n>").endswith(b"NOECHO\r\nDone.\r\n>")
+    assert term.ask(b"DIMP W[2]\r") == b"Done.\r\n>"
+    for axis in range(1, 6):
+        assert term.ask(f"SETPV W[1] {axis} 1219\r".encode()) == b"Done.\r\n>"
+    assert term.ask(b"MOVED W[1] 30\r") == b"Done.\r\n>"
+    assert sim.joint_counts() == (1219.0,) * 5
+    assert sim.joint_radians()[0] == pytest.approx(0.017453292519943295)
+    reply = term.ask(b"LISTPV POSITION\r")
+    assert reply.startswith(b" 1:1219 2:1219 3:1219 4:1219 5:1219\r\n X:")
+    assert sim.state()["servo"] is True
+
+
+def test_bad_input_never_kills_it(term: Terminal, sim: SimController) -> None:
+    term.ask(b"NOECHO\r", b"Done.\r\n>")
+    garbage = bytes(range(256)) * 2 + b"\r" + b"Z" * 1000 + b"\r" + b"FROB 1 2 3\r"
+    reply = term.ask(garbage + b"\rOPEN\r", b"Done.\r\n>", timeout_s=20.0)
+    assert reply.endswith(b"*** UNKNOWN COMMAND\r\n>>Done.\r\n>")  # '>>': the empty line
+    assert reply.count(b"*** UNKNOWN COMMAND") >= 4
+    assert sim.internal_errors == 0
+    assert sim.state()["errors_answered"] >= 3
+
+
+def test_unplug_and_replug(sim: SimController, tmp_path: Path) -> None:
+    term = Terminal(sim.port)
+    term.ask(b"CON\r", b"Done.\r\n>")
+    old = sim.slave_path
+    sim.unplug()
+    assert not (tmp_path / "scorbot").exists()
+    with pytest.raises(serial.SerialException):
+        term.ask(b"OPEN\r")
+    term.close()
+    sim.replug()
+    assert (tmp_path / "scorbot").exists()
+    term = Terminal(sim.port)
+    assert term.ask(b"OPEN\r", b"Done.\r\n>").endswith(b"Done.\r\n>")
+    assert sim.state()["servo"] is True  # the controller kept its state
+    term.close()
+    assert sim.slave_path is not None and old is not None
+
+
+def test_power_cycle_prints_the_banner_and_resets(term: Terminal, sim: SimController) -> None:
+    term.ask(b"CON\r", b"Done.\r\n>")
+    sim.power_cycle()
+    assert term.read_until(b"SYSTEM READY!\r\n>").endswith(b"SYSTEM READY!\r\n>")
+    assert sim.state()["servo"] is False
+
+
+def test_one_shot_garble_and_mute(term: Terminal, sim: SimController) -> None:
+    sim.garble_next(b"Done.", b"Dxne.")
+    assert term.ask(b"OPEN\r", b"\r\n>").endswith(b"Dxne.\r\n>")
+    sim.set_faults(mute=True)
+    term.port.write(b"CLOSE\r")
+    assert sim.wait_for(lambda s: s.state()["gripper_open"] is True, 1.0)
+    term.port.timeout = 0.3
+    assert term.port.read(100) == b""
+    sim.clear_faults()
+    assert term.ask(b"CLOSE\r", b"Done.\r\n>").endswith(b"Done.\r\n>")
+
+
+def test_split_output_arrives_whole(term: Terminal, sim: SimController) -> None:
+    sim.set_faults(split_bytes=1)
+    assert term.ask(b"LISTPV POSITION\r", b"R:0.00\r\n>").endswith(b"R:0.00\r\n>")
+
+
+def test_fault_parameters_are_validated(sim: SimController) -> None:
+    with pytest.raises(SimConfigError, match="drop_rate"):
+        sim.set_faults(drop_rate=2.0)
+    with pytest.raises(SimConfigError, match="unknown fault"):
+        sim.set_faults(explode=True)
