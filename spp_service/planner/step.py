@@ -1,0 +1,172 @@
+"""The on-line reactive step (paper Section 2.3, eq. 12; DESIGN.md §4).
+
+Every tick (0.2 s) a robot moves at most one step of length Δ inside its
+R-subspace. In plane coordinates ``x`` (see :class:`Subspace`), with
+``uF = (xf - x)/|xf - x|`` towards the goal and ``uT = (−b, a)`` for
+``uF = (a, b)``, the candidates for local direction ``s`` are, in order::
+
+    Δ uF,   Δ (uF + s uT)/√2,   Δ s uT,   Δ (−uF + s uT)/√2,   −Δ uF
+
+The diagonals are scaled back to length Δ (÷√2), so a tick never moves more
+than Δ in joint space and h's derivation (:mod:`spp_service.planner.params`)
+holds for every candidate. ``s = −1`` is eq. 12 as printed (the paper's
+"right"); ``s = +1`` detours along +u2 first.
+
+Behaviours, in order:
+
+1. *go to goal* (GOAL): the first candidate qualifies — clearance > h and
+   :meth:`Scene.valid` (joint limits, tool above the tables). Within Δ of the
+   goal the first candidate is the goal itself: the robot arrives by stepping
+   onto ``qf`` when that is clear (``arrived=True``).
+2. *go around obstacle* (AROUND): the first qualifying later candidate.
+3. *change local direction* (DIRECTION_CHANGED): none qualifies; s = −s and
+   the candidates of −s are tried (the paper counts this as a strategy fault).
+4. HOLD: still none; stay this tick (``q_next = q``), local direction kept.
+
+All candidates of both directions and the current configuration are scored
+in one batched :meth:`Scene.evaluate` call (the 0.2 s hot path).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from spp_service.errors import ConfigError
+from spp_service.model.scene import Scene
+from spp_service.planner.subspace import Subspace
+
+__all__ = ["Behaviour", "StepParams", "StepResult", "plan_step"]
+
+FloatArray = NDArray[np.float64]
+
+_DIAG = 1.0 / math.sqrt(2.0)
+
+# Candidate rows in the plane basis (uF, uT): index 0 is shared by both local
+# directions; rows 1-4 belong to s = +1, rows 5-8 to s = -1 (uT replaced by -uT).
+_OFFSETS = np.array(
+    [
+        [1.0, 0.0],
+        [_DIAG, _DIAG],
+        [0.0, 1.0],
+        [-_DIAG, _DIAG],
+        [-1.0, 0.0],
+        [_DIAG, -_DIAG],
+        [0.0, -1.0],
+        [-_DIAG, -_DIAG],
+        [-1.0, 0.0],
+    ]
+)
+_ORDER = {1: (0, 1, 2, 3, 4), -1: (0, 5, 6, 7, 8)}
+# Row 8 repeats row 4 (−ΔuF belongs to both directions); evaluating it twice
+# keeps the index arithmetic trivial and costs one row.
+_CURRENT = len(_OFFSETS)  # the last evaluated row is q itself (for HOLD)
+
+
+class Behaviour(StrEnum):
+    """What the step did (Section 2.3)."""
+
+    GOAL = "goal"
+    AROUND = "around"
+    DIRECTION_CHANGED = "direction-changed"
+    HOLD = "hold"
+
+
+@dataclass(frozen=True)
+class StepParams:
+    """Step length ``delta_rad`` (joint-space norm per tick, rad) and clearance threshold
+    ``h_m`` (m); defaults in :func:`spp_service.planner.params.default_step_params`."""
+
+    delta_rad: float
+    h_m: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.delta_rad) and self.delta_rad > 0.0):
+            raise ConfigError(f"StepParams.delta_rad must be > 0, got {self.delta_rad}")
+        if not (math.isfinite(self.h_m) and self.h_m >= 0.0):
+            raise ConfigError(f"StepParams.h_m must be >= 0, got {self.h_m}")
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The outcome of one tick.
+
+    ``q_next`` (n,) rad; ``clearance_m`` is the clearance at ``q_next`` (at
+    ``q`` for HOLD; ``inf`` when nothing is around); ``local_direction`` the
+    direction to use next tick; ``arrived`` whether ``q_next`` is the goal.
+    """
+
+    q_next: FloatArray
+    behaviour: Behaviour
+    clearance_m: float
+    local_direction: int
+    arrived: bool
+
+
+def plan_step(
+    q: ArrayLike,
+    subspace: Subspace,
+    local_direction: int,
+    scene: Scene,
+    params: StepParams,
+) -> StepResult:
+    """One reactive step from ``q`` inside ``subspace`` (eq. 12; module docstring).
+
+    ``q`` (n,) rad has the subspace's dimension (5, or 3 for Problem 1, which
+    the scene expands). A ``q`` off the plane keeps its offset: steps are
+    added in joint space along ``u1``, ``u2``. Never returns a configuration
+    whose clearance is ≤ h or that is invalid, except by holding at ``q``.
+    Raises ConfigError for a local direction other than ±1 or a q of the
+    wrong shape.
+    """
+    if local_direction not in (1, -1):
+        raise ConfigError(f"local_direction must be +1 or -1, got {local_direction!r}")
+    qa = np.asarray(q, dtype=np.float64)
+    if qa.shape != subspace.origin.shape:
+        raise ConfigError(
+            f"q must have the subspace's shape {subspace.origin.shape}, got {qa.shape}"
+        )
+    delta = params.delta_rad
+    goal = subspace.goal
+    to_goal = subspace.goal_x - subspace.to_x(qa)
+    dist_x = math.hypot(float(to_goal[0]), float(to_goal[1]))
+    # At the goal itself any heading will do (the goal candidate is q itself).
+    uf = to_goal / dist_x if dist_x > 1e-12 else np.array([1.0, 0.0])
+    ut = np.array([-uf[1], uf[0]])
+    # Plane-frame offsets -> joint space: rows (uF, uT) mapped through (u1, u2).
+    plane = np.stack([uf, ut]) @ subspace.basis  # (2, n): uF and uT in joint space
+    cands = np.empty((_CURRENT + 1, qa.shape[0]))
+    cands[:_CURRENT] = qa + delta * (_OFFSETS @ plane)
+    cands[_CURRENT] = qa
+    within = float(np.linalg.norm(goal - qa)) <= delta
+    if within:
+        cands[0] = goal
+    clearance, valid = scene.evaluate(cands)
+    ok = (clearance > params.h_m) & valid
+    ok_list = ok.tolist()
+    for direction, behaviour_first in ((local_direction, None), (-local_direction, True)):
+        for rank, idx in enumerate(_ORDER[direction]):
+            if not ok_list[idx]:
+                continue
+            if behaviour_first:
+                behaviour = Behaviour.DIRECTION_CHANGED
+            else:
+                behaviour = Behaviour.GOAL if rank == 0 else Behaviour.AROUND
+            return StepResult(
+                q_next=cands[idx].copy(),
+                behaviour=behaviour,
+                clearance_m=float(clearance[idx]),
+                local_direction=direction,
+                arrived=within and idx == 0,
+            )
+    return StepResult(
+        q_next=qa.copy(),
+        behaviour=Behaviour.HOLD,
+        clearance_m=float(clearance[_CURRENT]),
+        local_direction=local_direction,
+        arrived=False,
+    )
