@@ -1,0 +1,89 @@
+"""Benchmark: the Problem-1 sweep at the paper's size (30 strategies x 157 situations).
+
+Includes the no-solution band (the grid search on 157 situations) and the
+best strategy re-run on the band's situations; OMPL is off unless
+``--ompl N``. Prints one JSON line: wall time, the target (≤ 60 s, aim
+≤ 30 s on the 2-core machine), the pieces' CPU time and the main results.
+
+    .venv/bin/python benchmarks/bench_sweep.py [--workers N] [--dask ADDR|local]
+        [--strategies 30] [--situations 157] [--seed 1] [--crn] [--ompl 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from spp_service.offline.complete import GridSpec
+from spp_service.offline.executor import available_cores, open_executor
+from spp_service.offline.problem1 import make_problem1
+from spp_service.offline.sweep import SweepConfig, run_sweep
+
+TARGET_S = 60.0
+AIM_S = 30.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--dask", default=None)
+    parser.add_argument("--strategies", type=int, default=30)
+    parser.add_argument("--situations", type=int, default=157)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--crn", action="store_true")
+    parser.add_argument("--ompl", type=int, default=0)
+    parser.add_argument("--grid", type=float, default=None, help="grid resolution, rad")
+    args = parser.parse_args()
+
+    t0 = time.perf_counter()
+    problem = make_problem1("paper-0.8")
+    config = SweepConfig(
+        strategies=args.strategies,
+        situations=args.situations,
+        seed=args.seed,
+        crn=args.crn,
+        grid=GridSpec() if args.grid is None else GridSpec(args.grid),
+        ompl=args.ompl,
+    )
+    with open_executor(dask=args.dask, workers=args.workers) as executor:
+        report = run_sweep(problem, config, executor)
+    wall = time.perf_counter() - t0
+    points = report["points"]
+    band = report["no_solution"]
+    evaluations = sum(p["n"] for p in points)
+    strategy_cpu = sum(p["n"] * p["compute_s_mean"] for p in points)
+    grid_cpu = band["n"] * band["compute_s_mean"]
+    best = min(points, key=lambda p: (p["p"], p["alpha"]))
+    result = {
+        "bench": "sweep-problem1",
+        "size": f"{args.strategies}x{args.situations}",
+        "cores": available_cores(),
+        "workers": report["workers"],
+        "executor": args.dask or "process-pool",
+        "wall_s": round(wall, 2),
+        "sweep_wall_s": round(report["wall_s"], 2),
+        "target_s": TARGET_S,
+        "aim_s": AIM_S,
+        "within_target": wall <= TARGET_S,
+        "within_aim": wall <= AIM_S,
+        "strategy_evaluations": evaluations,
+        "strategy_cpu_s": round(strategy_cpu, 2),
+        "strategy_ms_per_situation": round(1e3 * strategy_cpu / evaluations, 2),
+        "grid_cpu_s": round(grid_cpu, 2),
+        "grid_ms_per_situation": round(1e3 * band["compute_s_mean"], 1),
+        "grid_shape": band["grid_shape"],
+        "best_alpha": round(best["alpha"], 3),
+        "best_p": round(best["p"], 4),
+        "no_solution_p": round(band["p"], 4),
+    }
+    if "ompl" in report:
+        result["ompl"] = {
+            k: report["ompl"][k]
+            for k in ("found", "n", "planning_s_mean", "ratio_ompl_over_strategy")
+        }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,205 @@
+"""``spp epf table1`` and ``spp epf sweep``: the Problem-1 analysis (paper Section 3.1).
+
+``table1`` prints the paper's Table I from our code: for the representative
+task (robot A spot to spot) and the paper's alpha values, the u2 of eq. 8 and
+the strategy it gives (go up / fold, with the q2 and q3 arrows).
+
+``sweep --problem 1`` estimates P(alpha) for K strategies with 90 %
+intervals, the no-solution band from a complete grid planner and,
+optionally, OMPL's RRT-Connect side by side (DESIGN.md §10 for the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from spp_service.cli.common import add_report_flags, fail, print_json
+from spp_service.errors import SppError
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    """Add ``table1`` and ``sweep`` to the ``spp epf`` subparsers."""
+    table1 = subparsers.add_parser(
+        "table1", help="Table I: u2 and strategy label for the paper's alpha values"
+    )
+    add_report_flags(table1)
+    table1.add_argument("--cell", default="paper-0.8", help="cell name or TOML file")
+    table1.set_defaults(func=_table1)
+
+    sweep = subparsers.add_parser(
+        "sweep", help="P(alpha) of Problem 1 with 90 %% intervals and the no-solution band"
+    )
+    add_report_flags(sweep)
+    sweep.add_argument("--problem", type=int, choices=(1,), required=True, help="motion problem")
+    sweep.add_argument("--cell", default="paper-0.8", help="cell name or TOML file")
+    sweep.add_argument(
+        "--strategies", type=_positive_int, default=30, help="K values of alpha (default 30)"
+    )
+    sweep.add_argument(
+        "--situations", type=_positive_int, default=157, help="N situations (default 157)"
+    )
+    sweep.add_argument(
+        "--crn", action="store_true", help="common situations for every alpha (paired)"
+    )
+    sweep.add_argument(
+        "--ci",
+        choices=("wilson", "clopper-pearson", "normal"),
+        default="wilson",
+        help="interval in ci90 (default wilson; the normal one of eq. 10 is always in ci90_normal)",
+    )
+    sweep.add_argument("--plot", metavar="PNG", help="draw Fig. 4 to this PNG file")
+    sweep.add_argument(
+        "--no-solution-grid",
+        type=_positive_float,
+        default=None,
+        metavar="RES",
+        help="grid resolution of the complete planner, rad (default 0.1)",
+    )
+    sweep.add_argument(
+        "--ompl",
+        type=_non_negative_int,
+        default=0,
+        metavar="N",
+        help="run OMPL RRT-Connect on the first N band situations (default 0)",
+    )
+    sweep.add_argument(
+        "--ompl-time",
+        type=_positive_float,
+        default=1.0,
+        metavar="S",
+        help="RRT-Connect time limit per situation, s (default 1)",
+    )
+    sweep.add_argument("--dask", metavar="ADDR", help="Dask scheduler address, or 'local'")
+    sweep.add_argument(
+        "--workers", type=_positive_int, default=None, help="worker processes (default all cores)"
+    )
+    sweep.set_defaults(func=_sweep)
+
+
+def _table1(args: argparse.Namespace) -> int:
+    from spp_service.offline.problem1 import make_problem1, table1_rows
+
+    try:
+        problem = make_problem1(args.cell)
+        rows = table1_rows(problem)
+    except SppError as exc:
+        return fail(str(exc))
+    if args.json:
+        print_json({"seed": args.seed, "cell": problem.cell.name, "rows": rows})
+        return 0
+    print("Table I (our code): representative task robot A, spot to spot")
+    print(f"{'alpha (rad)':>11}  {'u2 (q1, q2, q3)':<26} strategy")
+    for row in rows:
+        u2 = " ".join(f"{v:5.2f}" for v in row["u2"])  # type: ignore[attr-defined]
+        print(f"{row['alpha']:>11.2f}  ({u2})  {row['arrows']}  {row['strategy']}")
+    return 0
+
+
+def _print_table(report: dict[str, Any]) -> None:
+    method = report["ci_method"]
+    print(
+        f"Problem 1 sweep: {report['strategies']} strategies x {report['situations']} situations"
+        f" ({'common' if report['crn'] else 'fresh'} situations), seed {report['seed']},"
+        f" {report['wall_s']:.1f} s on {report['workers']} workers"
+    )
+    print(f"{'alpha':>6} {'strategy':<8} {'arrows':<10} {'faults':>7} {'P':>6}  90% {method}")
+    for p in report["points"]:
+        low, high = p["ci90"]
+        print(
+            f"{p['alpha']:6.2f} {p['strategy']:<8} {p['arrows']:<10} "
+            f"{p['faults']:>3}/{p['n']:<3} {p['p']:6.3f}  [{low:.3f}, {high:.3f}]"
+        )
+    band = report["no_solution"]
+    print(
+        f"no solution in C (grid {band['resolution_rad']} rad, margin {band['margin_m']:.3f} m): "
+        f"{band['faults']}/{band['n']} = {band['p']:.3f} [{band['ci90'][0]:.3f}, "
+        f"{band['ci90'][1]:.3f}]"
+    )
+    best = report["best_on_band_situations"]
+    print(
+        f"best alpha {best['alpha']:.2f} on the band's situations: {best['faults']}/{best['n']}"
+        f" faults; both fail {best['both_fail']}, strategy only {best['strategy_only_fail']},"
+        f" grid only {best['grid_only_fail']}"
+    )
+    ompl = report.get("ompl")
+    if ompl:
+        ratio = ompl["ratio_ompl_over_strategy"]
+        print(
+            f"OMPL RRT-Connect ({ompl['time_limit_s']} s limit): found {ompl['found']}/{ompl['n']},"
+            f" agrees with the grid on {ompl['agree_with_grid']}/{ompl['n']};"
+            f" planning {ompl['planning_s_mean'] * 1e3:.1f} ms mean vs strategy planner"
+            f" {ompl['strategy_compute_s_mean'] * 1e3:.1f} ms per situation"
+            f" (ratio {ratio:.1f})"
+            if ratio is not None
+            else ""
+        )
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from spp_service.offline.complete import GridSpec
+    from spp_service.offline.executor import open_executor
+    from spp_service.offline.problem1 import make_problem1
+    from spp_service.offline.sweep import SweepConfig, run_sweep
+
+    try:
+        grid = GridSpec() if args.no_solution_grid is None else GridSpec(args.no_solution_grid)
+        config = SweepConfig(
+            strategies=args.strategies,
+            situations=args.situations,
+            seed=args.seed,
+            crn=args.crn,
+            ci_method=args.ci,
+            grid=grid,
+            ompl=min(args.ompl, args.situations),
+            ompl_time_limit_s=args.ompl_time,
+        )
+        problem = make_problem1(args.cell)
+        with open_executor(dask=args.dask, workers=args.workers) as executor:
+            report = run_sweep(problem, config, executor)
+        if args.plot:
+            from spp_service.offline.figure import plot_sweep
+
+            report["plot"] = str(plot_sweep(report, args.plot))
+    except SppError as exc:
+        return fail(str(exc))
+    if args.json:
+        print_json(report)
+    else:
+        _print_table(report)
+        if args.plot:
+            print(f"figure: {report['plot']}", file=sys.stderr)
+    return 0
