@@ -15,7 +15,8 @@ from typing import Any
 
 from spp_service.cli.common import print_json
 from spp_service.errors import SppError
-from spp_service.service.config import check_references, config_schema, load_config
+from spp_service.service.build import check_references
+from spp_service.service.config import config_schema, load_config
 
 
 def _schema(args: argparse.Namespace) -> int:

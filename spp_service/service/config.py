@@ -29,7 +29,6 @@ config check FILE` validates a file and explains every error as
 
 from __future__ import annotations
 
-import json
 import re
 import tomllib
 from pathlib import Path
@@ -300,25 +299,15 @@ def config_schema() -> dict[str, Any]:
 
 
 def check_references(config: ServiceConfig) -> None:
-    """Check what the config names, still without opening any port or socket.
+    """Check the files the config names exist, still without opening any port or socket.
 
-    The cell layout file exists, the strategy table file exists and is a
-    strategy table. Raises ConfigError naming the field and value.
+    (The content of the cell and the strategy table is checked by
+    :func:`spp_service.service.build.check_references`.) Raises ConfigError
+    naming the field and value.
     """
     layout = config.cell.layout
     if _is_layout_file(layout) and not Path(layout).is_file():
         raise ConfigError(f"cell.layout = {layout!r}: no such file")
     table = config.planner.strategy_table
-    if table is not None:
-        try:
-            doc = json.loads(Path(table).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(
-                f"planner.strategy_table = {table!r}: cannot read: {exc.strerror or exc}"
-            ) from exc
-        except ValueError as exc:
-            raise ConfigError(f"planner.strategy_table = {table!r}: not JSON: {exc}") from exc
-        if not isinstance(doc, dict) or doc.get("format") != "spp-strategy-table/1":
-            raise ConfigError(
-                f"planner.strategy_table = {table!r}: not a spp-strategy-table/1 document"
-            )
+    if table is not None and not Path(table).is_file():
+        raise ConfigError(f"planner.strategy_table = {table!r}: no such file")

@@ -1,0 +1,230 @@
+"""One robot's on-line planning across ticks: legs, strategies, re-anchoring (DESIGN.md §4, §9).
+
+This is the live counterpart of the simulation's per-robot decision and
+calls the very same pure core (:func:`spp_service.planner.step.plan_step`
+on a :class:`spp_service.model.scene.Scene`). It keeps no I/O: the tick loop
+feeds it the robot's configuration and the peers' view and gets the next
+waypoint back.
+
+A *leg* is one move to a spot (pick spot, place spot). At the start of a
+leg, and whenever the motion problem changes mid-leg (a peer starts or
+stops moving), the R-subspace is re-anchored at the current configuration
+``q`` with the strategy the table gives for (problem, robot, task) and that
+strategy's default local direction (paper Section 2.3).
+
+Faults of a leg (paper Sections 2.2, 3.2; DESIGN.md §4), reported once each:
+``direction-changed`` (the planner had to change its local direction) and
+``slow`` (the leg took more than twice the direct time
+``ceil(|qf − qi| / Δ)`` ticks). A leg still unfinished after
+``deadline_factor`` times its direct time (at least ``min_deadline_ticks``)
+is given up: the tick loop fails the job.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spp_service.model.cell import Cell
+from spp_service.model.geometry import Capsules
+from spp_service.model.robot import capsules
+from spp_service.model.scene import Scene
+from spp_service.planner.step import Behaviour, StepParams, plan_step
+from spp_service.planner.subspace import Strategy, Subspace, make_subspace
+from spp_service.service.messages import Problem
+from spp_service.service.peers import PeerView
+
+Array = NDArray[np.float64]
+
+#: Picks the strategy for (problem, robot, task); task is "L1->L2" (from->to table).
+StrategyLookup = Callable[[Problem, str, str], Strategy]
+
+FAULT_DIRECTION = "direction-changed"
+FAULT_SLOW = "slow"
+
+
+def direct_ticks(q_from: Array, q_to: Array, delta_rad: float) -> int:
+    """Ticks of the obstacle-free straight move (the M-line), at least 1."""
+    return max(1, math.ceil(float(np.linalg.norm(q_to - q_from)) / delta_rad))
+
+
+@dataclass
+class Leg:
+    """One move to ``goal`` (5 joints, rad) for ``task`` ("from->to")."""
+
+    goal: Array
+    task: str
+    started_tick: int
+    direct: int
+    problem: Problem | None = None
+    strategy: Strategy | None = None
+    subspace: Subspace | None = None
+    local_direction: int = 1
+    faults: set[str] = field(default_factory=set)
+    anchors: int = 0
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one tick of a leg decided.
+
+    ``q_next`` is the next waypoint (rad); ``clearance_m`` the smallest
+    distance to any obstacle at ``q_next`` (inf when none); ``new_faults``
+    the faults first seen this tick; ``expired`` the leg passed its deadline.
+    """
+
+    q_next: Array
+    clearance_m: float
+    behaviour: Behaviour
+    arrived: bool
+    new_faults: tuple[str, ...]
+    reanchored: bool
+    expired: bool
+
+
+class MotionPlanner:
+    """Plans one robot's legs tick by tick in a cell; pure (no I/O, no clock)."""
+
+    def __init__(
+        self,
+        cell: Cell,
+        robot: str,
+        params: StepParams,
+        lookup: StrategyLookup,
+        *,
+        slow_factor: float = 2.0,
+        deadline_factor: float = 20.0,
+        min_deadline_ticks: int = 150,
+    ) -> None:
+        self.cell = cell
+        self.robot = robot
+        self.params = params
+        self.lookup = lookup
+        self.slow_factor = slow_factor
+        self.deadline_factor = deadline_factor
+        self.min_deadline_ticks = min_deadline_ticks
+        placement = cell.placement(robot)
+        self._base = np.asarray(placement.base_m, dtype=np.float64)
+        self._yaw = float(placement.yaw_rad)
+        self._boxes = tuple(cell.boxes())
+        self._table_top = cell.table_top_z_m(robot)
+        self._peer_geometry: dict[str, tuple[Array, float]] = {}
+        for other in cell.robots:
+            if other.id != robot:
+                self._peer_geometry[other.id] = (
+                    np.asarray(other.base_m, dtype=np.float64),
+                    float(other.yaw_rad),
+                )
+        self.leg: Leg | None = None
+
+    # --- scene ------------------------------------------------------------------------
+
+    def obstacles(self, view: PeerView) -> Capsules:
+        """Capsules of the peers at every configuration in ``view`` (q and q_cmd each).
+
+        Peers that are not in the cell are skipped (the tick loop logs them).
+        """
+        starts: list[Array] = []
+        ends: list[Array] = []
+        radii = np.asarray(self.cell.robot.radii_m, dtype=np.float64)
+        for robot, q in zip(view.obstacle_robots, view.obstacles, strict=True):
+            geometry = self._peer_geometry.get(robot)
+            if geometry is None:
+                continue
+            s, e = capsules(self.cell.robot, geometry[0], geometry[1], q)
+            starts.append(np.asarray(s, dtype=np.float64))
+            ends.append(np.asarray(e, dtype=np.float64))
+        if not starts:
+            return Capsules(starts=np.empty((0, 3)), ends=np.empty((0, 3)), radii=np.empty(0))
+        return Capsules(
+            starts=np.concatenate(starts),
+            ends=np.concatenate(ends),
+            radii=np.tile(radii, len(starts)),
+        )
+
+    def scene(self, view: PeerView) -> Scene:
+        """What this robot must keep clear of this tick."""
+        return Scene(
+            robot=self.cell.robot,
+            base_m=self._base,
+            yaw_rad=self._yaw,
+            obstacles=self.obstacles(view),
+            boxes=self._boxes,
+            table_top_z_m=self._table_top,
+        )
+
+    def clearance(self, q: Array, view: PeerView) -> float:
+        """Smallest distance (m) from the robot at ``q`` to the peers; inf if none."""
+        return float(self.scene(view).clearance(np.asarray(q, dtype=np.float64)[None, :])[0])
+
+    # --- legs -------------------------------------------------------------------------
+
+    def start_leg(self, goal: Array, task: str, tick: int, q: Array) -> Leg:
+        """Begin a move from ``q`` to ``goal``; the subspace is anchored at the first step."""
+        goal = np.asarray(goal, dtype=np.float64)
+        self.leg = Leg(
+            goal=goal,
+            task=task,
+            started_tick=tick,
+            direct=direct_ticks(np.asarray(q, dtype=np.float64), goal, self.params.delta_rad),
+        )
+        return self.leg
+
+    def cancel_leg(self) -> None:
+        self.leg = None
+
+    def _anchor(self, leg: Leg, q: Array, problem: Problem) -> None:
+        strategy = self.lookup(problem, self.robot, leg.task)
+        leg.problem = problem
+        leg.strategy = strategy
+        leg.local_direction = strategy.local_direction
+        leg.subspace = make_subspace(q, leg.goal, np.asarray(strategy.v2, dtype=np.float64))
+        leg.anchors += 1
+
+    def step(self, q: Array, view: PeerView, tick: int) -> StepOutcome:
+        """One tick of the current leg from configuration ``q`` (rad).
+
+        Raises PlanningError (from the core) when the strategy gives no
+        subspace for this move, ServiceError-free otherwise. Requires a leg.
+        """
+        leg = self.leg
+        if leg is None:
+            raise RuntimeError("MotionPlanner.step without a leg")
+        q = np.asarray(q, dtype=np.float64)
+        problem = view.problem()
+        reanchored = False
+        if leg.subspace is None or problem is not leg.problem:
+            if float(np.linalg.norm(leg.goal - q)) < 1e-9:
+                # already there: no subspace needed (and none could be made)
+                return StepOutcome(
+                    q, self.clearance(q, view), Behaviour.GOAL, True, (), False, False
+                )
+            self._anchor(leg, q, problem)
+            reanchored = True
+        assert leg.subspace is not None
+        result = plan_step(q, leg.subspace, leg.local_direction, self.scene(view), self.params)
+        new_faults: list[str] = []
+        if (
+            result.behaviour is Behaviour.DIRECTION_CHANGED
+            or result.local_direction != leg.local_direction
+        ) and FAULT_DIRECTION not in leg.faults:
+            new_faults.append(FAULT_DIRECTION)
+        leg.local_direction = result.local_direction
+        elapsed = tick + 1 - leg.started_tick
+        if elapsed > self.slow_factor * leg.direct and FAULT_SLOW not in leg.faults:
+            new_faults.append(FAULT_SLOW)
+        leg.faults.update(new_faults)
+        deadline = max(self.min_deadline_ticks, math.ceil(self.deadline_factor * leg.direct))
+        return StepOutcome(
+            q_next=np.asarray(result.q_next, dtype=np.float64),
+            clearance_m=float(result.clearance_m),
+            behaviour=result.behaviour,
+            arrived=bool(result.arrived),
+            new_faults=tuple(new_faults),
+            reanchored=reanchored,
+            expired=not result.arrived and elapsed >= deadline,
+        )

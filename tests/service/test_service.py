@@ -1,0 +1,456 @@
+"""The live service end to end: a real emulated controller on a pty, real Zenoh on loopback.
+
+Every test runs one ``Service`` (robot r1 of the paper's cell) in this
+process on its own emulator and a loopback endpoint, plus a plain Zenoh
+session in the role of an operator tool or a peer robot. Waits are on
+events (states, events, replies), never on fixed sleeps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from sim_backend.config import SimConfig
+from sim_backend.pty_controller import SimController
+from spp_service.model.cell import Cell, load_cell
+from spp_service.service import messages as m
+from spp_service.service.app import Service
+from spp_service.service.build import build_service
+from spp_service.service.config import ServiceConfig, parse_config
+
+CELL = "t"
+#: Fast line and tick so that a job takes seconds (the pacing stays real).
+BAUD = 115200
+PERIOD_S = 0.05
+
+
+@pytest.fixture(scope="module")
+def cell() -> Cell:
+    return load_cell("paper-1.1")
+
+
+def _config(tmp_path: Path, port: str, listen: str, **over: Any) -> ServiceConfig:
+    data: dict[str, Any] = {
+        "robot": "r1",
+        "state_dir": str(tmp_path / "state"),
+        "cell": {"name": CELL, "layout": "paper-1.1"},
+        "serial": {"port": port, "baud": BAUD, "timeout_s": 2.0},
+        "zenoh": {"mode": "peer", "listen": [listen], "multicast_scouting": False},
+        "tick": {"period_s": PERIOD_S, "stale_after_ticks": 10},
+        "planner": {"delta_rad": 0.06},
+    }
+    data.update(over)
+    return parse_config(data)
+
+
+def _sim(cell: Cell, tmp_path: Path, name: str = "scorbot") -> SimController:
+    start = np.degrees(cell.spot("r1", "L1"))
+    return SimController(
+        SimConfig(baud=BAUD, homing_s=0.2, initial_deg=tuple(float(x) for x in start)),
+        link=tmp_path / name,
+    )
+
+
+@dataclass
+class Observer:
+    """A plain Zenoh session watching the cell: states and events of every robot."""
+
+    session: zenoh.Session
+    loop: asyncio.AbstractEventLoop
+    states: asyncio.Queue[m.RobotState] = field(default_factory=asyncio.Queue)
+    events: asyncio.Queue[m.JobEvent] = field(default_factory=asyncio.Queue)
+    encodings: set[str] = field(default_factory=set)
+    subscribers: list[Any] = field(default_factory=list)
+
+    def start(self) -> None:
+        def on_state(sample: zenoh.Sample) -> None:
+            self.encodings.add(str(sample.encoding))
+            state = m.decode(m.RobotState, sample.payload.to_bytes())
+            self.loop.call_soon_threadsafe(self.states.put_nowait, state)
+
+        def on_event(sample: zenoh.Sample) -> None:
+            self.encodings.add(str(sample.encoding))
+            event = m.decode(m.JobEvent, sample.payload.to_bytes())
+            self.loop.call_soon_threadsafe(self.events.put_nowait, event)
+
+        self.subscribers.append(self.session.declare_subscriber(m.all_states_key(CELL), on_state))
+        self.subscribers.append(self.session.declare_subscriber(m.all_events_key(CELL), on_event))
+
+    async def state(
+        self, predicate: Callable[[m.RobotState], bool], wait_s: float = 30
+    ) -> m.RobotState:
+        async with asyncio.timeout(wait_s):
+            while True:
+                state = await self.states.get()
+                if predicate(state):
+                    return state
+
+    async def event(
+        self, predicate: Callable[[m.JobEvent], bool], wait_s: float = 60
+    ) -> m.JobEvent:
+        async with asyncio.timeout(wait_s):
+            while True:
+                event = await self.events.get()
+                if predicate(event):
+                    return event
+
+    async def query(self, key: str, payload: bytes | None = None) -> zenoh.Reply:
+        def ask() -> list[zenoh.Reply]:
+            return list(self.session.get(key, payload=payload, timeout=10.0))
+
+        replies = await asyncio.to_thread(ask)
+        assert len(replies) == 1, replies
+        return replies[0]
+
+    async def job(self, payload: dict[str, Any] | bytes) -> tuple[bool, dict[str, Any]]:
+        raw = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+        reply = await self.query(m.jobs_key(CELL, "r1"), raw)
+        if reply.ok is not None:
+            assert str(reply.ok.encoding) == m.ENCODING
+            return True, json.loads(reply.ok.payload.to_bytes())
+        assert reply.err is not None
+        assert str(reply.err.encoding) == m.ENCODING
+        return False, json.loads(reply.err.payload.to_bytes())
+
+    async def status(self) -> m.StatusReply:
+        reply = await self.query(m.status_key(CELL, "r1"))
+        assert reply.ok is not None
+        return m.decode(m.StatusReply, reply.ok.payload.to_bytes())
+
+    def put(self, key: str, message: m.BaseModel) -> None:
+        self.session.put(key, m.encode(message), encoding=m.ENCODING)
+
+
+@contextlib.asynccontextmanager
+async def running(service: Service) -> AsyncIterator[asyncio.Task[None]]:
+    """Run ``service`` until the block ends, then stop it and check it ended cleanly."""
+    task = asyncio.create_task(service.run(), name="service-under-test")
+    try:
+        async with asyncio.timeout(30):
+            ready = asyncio.create_task(service.ready.wait())
+            done, _ = await asyncio.wait({task, ready}, return_when=asyncio.FIRST_COMPLETED)
+            if task in done:
+                ready.cancel()
+                task.result()  # raises the startup error
+        yield task
+    finally:
+        service.request_stop()
+        async with asyncio.timeout(30):
+            await task
+    others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task() and not t.done()]
+    assert not [t.get_name() for t in others if t.get_name() != "Task-1"], others
+
+
+@pytest.fixture
+async def observer(
+    endpoint: str, client: Callable[[str], Awaitable[zenoh.Session]]
+) -> AsyncIterator[Callable[[], Awaitable[Observer]]]:
+    made: list[Observer] = []
+
+    async def make() -> Observer:
+        obs = Observer(await client(endpoint), asyncio.get_running_loop())
+        obs.start()
+        made.append(obs)
+        return obs
+
+    yield make
+    for obs in made:
+        for sub in obs.subscribers:
+            sub.undeclare()
+
+
+def _near(a: Any, b: Any, tol: float = 0.02) -> bool:
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) < tol
+
+
+async def test_service_accepts_and_completes_a_job(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            first = await obs.state(lambda s: s.robot == "r1" and s.mode is m.Mode.IDLE)
+            ok, reply = await obs.job({"job_id": "j-1", "pick": "L2", "place": "L1"})
+            assert ok and reply == {
+                "accepted": True,
+                "job_id": "j-1",
+                "queued": 0,
+                "status": "queued",
+            }
+            assert (await obs.event(lambda e: e.event is m.EventKind.ACCEPTED)).job_id == "j-1"
+            started = await obs.event(lambda e: e.event is m.EventKind.STARTED)
+            assert started.job_id == "j-1"
+            moving = await obs.state(lambda s: s.mode is m.Mode.MOVING)
+            assert moving.job == "j-1" and moving.problem is m.Problem.P1
+            assert moving.strategy == "go-up"
+            status = await obs.status()
+            assert status.active is not None and status.active.job_id == "j-1"
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE and done.job_id == "j-1"
+            last = await obs.state(lambda s: s.mode is m.Mode.IDLE)
+            assert last.seq > moving.seq > first.seq
+            assert _near(sim.joint_radians(), cell.spot("r1", "L1"))
+            status = await obs.status()
+            assert status.active is None and status.queue == ()
+            assert status.tick is not None and status.tick.ticks > 0
+            # a retry of the finished job is accepted again and does not run again
+            ok, again = await obs.job({"job_id": "j-1", "pick": "L2", "place": "L1"})
+            assert ok and again["status"] == "done" and again["queued"] == 0
+            assert obs.encodings == {m.ENCODING}
+
+
+async def test_malformed_requests_get_error_replies_and_ticking_goes_on(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            before = await obs.state(lambda s: s.robot == "r1")
+            cases: list[tuple[bytes, str, str]] = [
+                (b"this is not json", "bad_json", "strict JSON"),
+                (b"[1, 2, 3]", "bad_json", "object"),
+                (b"", "bad_json", ""),
+                (b'{"pick": 5, "place": "L1"}', "invalid", "pick"),
+                (b'{"pick": "L2"}', "invalid", "place"),
+                (b'{"pick": "L9", "place": "L1"}', "unknown_table", "L9"),
+                (b'{"pick": "L3", "place": "L1"}', "unknown_table", "serves tables L1, L2"),
+                (b'{"pick": "L2", "place": "L1", "job_id": "a/b"}', "invalid", "job_id"),
+                (b'{"pick": "L2", "place": "L1", "job_id": NaN}', "bad_json", "NaN"),
+                (b'{"pick": "L2", "place": "L1", "x": Infinity}', "bad_json", "Infinity"),
+                (b'{"pick": "' + b"L" * 100_000 + b'", "place": "L1"}', "too_large", "limit"),
+                (b"\xff\xfe\x00", "bad_json", "UTF-8"),
+            ]
+            for payload, code, needle in cases:
+                ok, reply = await obs.job(payload)
+                assert not ok, (payload[:40], reply)
+                assert reply["error"] == code, (payload[:40], reply)
+                assert needle in reply["detail"], (payload[:40], reply)
+            # conflict: same id, other content
+            estop = m.EStop(engage=True, reason="keep the arm still for this test")
+            obs.put(m.estop_key(CELL), estop)
+            await obs.state(lambda s: s.mode is m.Mode.ESTOPPED)
+            ok, _ = await obs.job({"job_id": "same", "pick": "L2", "place": "L1"})
+            assert ok
+            ok, again = await obs.job({"job_id": "same", "pick": "L2", "place": "L1"})
+            assert ok and again["queued"] == 0
+            ok, conflict = await obs.job({"job_id": "same", "pick": "L1", "place": "L2"})
+            assert not ok and conflict["error"] == "conflict"
+            ok, auto = await obs.job({"pick": "L1", "place": "L2"})
+            assert ok and auto["queued"] == 1 and auto["job_id"].startswith("r1-")
+            # a malformed e-stop is ignored (logged), the latch holds
+            obs.session.put(m.estop_key(CELL), b'{"engage": "no"}')
+            after = await obs.state(lambda s: s.seq > before.seq + 3)
+            assert after.mode is m.Mode.ESTOPPED
+            status = await obs.status()
+            assert [e.job_id for e in status.queue] == ["same", auto["job_id"]]
+            assert status.estop
+
+
+async def test_frozen_peer_makes_the_robot_hold(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            # a peer r2 parked at its L3 spot, alive, publishing, then frozen
+            token = obs.session.liveliness().declare_token(m.alive_key(CELL, "r2"))
+            q2 = tuple(float(x) for x in cell.spot("r2", "L3"))
+
+            def peer_state(seq: int) -> m.RobotState:
+                return m.RobotState(
+                    robot="r2",
+                    seq=seq,
+                    stamp=0.0,
+                    q=q2,
+                    q_cmd=q2,
+                    mode=m.Mode.IDLE,  # type: ignore[arg-type]
+                )
+
+            seq = 1
+            obs.put(m.state_key(CELL, "r2"), peer_state(seq))
+            ok, _ = await obs.job({"job_id": "h-1", "pick": "L2", "place": "L1"})
+            assert ok
+            # keep r2 fresh until r1 moves, then freeze it
+            async with asyncio.timeout(30):
+                while True:
+                    seq += 1
+                    obs.put(m.state_key(CELL, "r2"), peer_state(seq))
+                    state = await obs.state(lambda s: s.robot == "r1")
+                    if state.mode is m.Mode.MOVING:
+                        break
+            held = await obs.state(lambda s: s.robot == "r1" and s.mode is m.Mode.HOLDING)
+            assert held.job == "h-1"
+            assert held.q_cmd == (await obs.state(lambda s: s.robot == "r1")).q_cmd
+            # the peer comes back: r1 carries on and finishes
+            async with asyncio.timeout(60):
+                while True:
+                    seq += 1
+                    obs.put(m.state_key(CELL, "r2"), peer_state(seq))
+                    state = await obs.state(lambda s: s.robot == "r1")
+                    if state.mode is m.Mode.IDLE:
+                        break
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE
+            token.undeclare()
+
+
+async def test_estop_engages_within_one_tick_keeps_queue_and_releases(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            assert (await obs.job({"job_id": "e-1", "pick": "L2", "place": "L1"}))[0]
+            assert (await obs.job({"job_id": "e-2", "pick": "L2", "place": "L1"}))[0]
+            await obs.state(lambda s: s.mode is m.Mode.MOVING and s.job == "e-1")
+            obs.put(m.estop_key(CELL), m.EStop(engage=True, reason="operator"))
+            # at most one state of the tick in progress, then estopped
+            late = 0
+            async with asyncio.timeout(10):
+                while (await obs.states.get()).mode is not m.Mode.ESTOPPED:
+                    late += 1
+            assert late <= 1
+            failed = await obs.event(lambda e: e.event is m.EventKind.FAILED)
+            assert failed.job_id == "e-1" and failed.detail == "estop"
+            stopped = await obs.state(lambda s: s.mode is m.Mode.ESTOPPED)
+            # the arm stands still: the emulator's joints match what the robot reports
+            assert sim.wait_for(lambda c: not c.state()["moving"], 5)
+            assert _near(sim.joint_radians(), stopped.q)
+            status = await obs.status()
+            assert status.estop and [e.job_id for e in status.queue] == ["e-2"]
+            obs.put(m.estop_key(CELL), m.EStop(engage=False))
+            await obs.state(lambda s: s.mode is not m.Mode.ESTOPPED)
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE and done.job_id == "e-2"
+
+
+async def test_driver_fault_fails_the_job_with_the_reason_and_recovers(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            assert (await obs.job({"job_id": "f-1", "pick": "L2", "place": "L1"}))[0]
+            await obs.state(lambda s: s.mode is m.Mode.MOVING)
+            sim.unplug()
+            failed = await obs.event(lambda e: e.event is m.EventKind.FAILED)
+            assert failed.job_id == "f-1"
+            assert failed.detail is not None and "driver fault" in failed.detail
+            assert "link" in failed.detail or "port" in failed.detail
+            faulted = await obs.state(lambda s: s.mode is m.Mode.FAULTED)
+            assert faulted.q == faulted.q_cmd
+            sim.replug()
+            await obs.state(lambda s: s.mode is m.Mode.IDLE)
+            assert (await obs.job({"job_id": "f-2", "pick": "L2", "place": "L1"}))[0]
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE and done.job_id == "f-2"
+
+
+async def test_restart_resumes_the_journaled_job(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        config = _config(tmp_path, sim.port, endpoint)
+        service = build_service(config)
+        async with running(service):
+            obs = await observer()
+            assert (await obs.job({"job_id": "r-1", "pick": "L2", "place": "L1"}))[0]
+            await obs.state(lambda s: s.mode is m.Mode.MOVING and s.job == "r-1")
+        # stopped mid-job (as by SIGTERM or a crash): the journal still has it active
+        again = build_service(config)
+        async with running(again):
+            started = await obs.event(
+                lambda e: e.event is m.EventKind.STARTED and e.job_id == "r-1"
+            )
+            assert started.detail is not None
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE and done.job_id == "r-1"
+        assert _near(sim.joint_radians(), cell.spot("r1", "L1"))
+
+
+def _write_toml(config: ServiceConfig, path: Path) -> None:
+    z = config.zenoh
+    path.write_text(
+        "\n".join(
+            [
+                f'robot = "{config.robot}"',
+                f'state_dir = "{config.state_dir}"',
+                "[cell]",
+                f'name = "{config.cell.name}"',
+                f'layout = "{config.cell.layout}"',
+                "[serial]",
+                f'port = "{config.serial.port}"',
+                f"baud = {config.serial.baud}",
+                "[zenoh]",
+                f"listen = {json.dumps(z.listen)}",
+                "multicast_scouting = false",
+                "[tick]",
+                f"period_s = {config.tick.period_s}",
+                "",
+            ]
+        )
+    )
+
+
+async def test_sigterm_of_spp_service_exits_zero(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    spp = Path(sys.executable).with_name("spp")
+    with _sim(cell, tmp_path) as sim, socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as notify:
+        notify_path = tmp_path / "notify.sock"
+        notify.bind(str(notify_path))
+        notify.setblocking(False)
+        config_path = tmp_path / "r1.toml"
+        _write_toml(_config(tmp_path, sim.port, endpoint), config_path)
+        env = {**os.environ, "NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "1000000"}
+        proc = await asyncio.create_subprocess_exec(
+            str(spp),
+            "service",
+            "--config",
+            str(config_path),
+            stdout=subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            env=env,
+        )
+        loop = asyncio.get_running_loop()
+        try:
+            messages: list[bytes] = []
+            async with asyncio.timeout(60):
+                while not any(b"READY=1" in x for x in messages) or not any(
+                    b"WATCHDOG=1" in x for x in messages
+                ):
+                    messages.append(await loop.sock_recv(notify, 4096))
+            obs = await observer()
+            await obs.state(lambda s: s.robot == "r1")
+            proc.send_signal(signal.SIGTERM)
+            async with asyncio.timeout(30):
+                _, stderr = await proc.communicate()
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+        assert proc.returncode == 0, stderr.decode()[-2000:]
+        logs = [json.loads(line) for line in stderr.decode().splitlines() if line.startswith("{")]
+        names = [entry.get("event") for entry in logs]
+        assert "service.ready" in names and "service.stopped" in names
+        assert names.index("zenoh.closed") < names.index("driver.closed")
