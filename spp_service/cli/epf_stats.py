@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import math
 import shlex
-import sys
 from typing import Any
 
 import structlog
@@ -123,9 +122,33 @@ def register(subparsers: Any) -> None:
     opt.set_defaults(func=_optimize)
 
 
-def _command_line() -> str:
-    """The command line as a user would type it again (for ``created_by``)."""
-    return "spp " + shlex.join(sys.argv[1:])
+def _command_line(args: argparse.Namespace) -> str:
+    """The optimize command with every effective option spelled out (for ``created_by``).
+
+    Defaults are written too, so the run can be repeated even if a default
+    changes later. ``--json`` and ``--dask``/``--workers`` are left out: they
+    change neither the strategies nor the numbers.
+    """
+    parts = ["spp", "epf", "optimize", "--problem", str(args.problem)]
+    for flag, value in (
+        ("--tasks", args.tasks),
+        ("--fresh-tasks", args.tasks if args.fresh_tasks is None else args.fresh_tasks),
+        ("--batch-tasks", args.batch_tasks),
+        ("--max-evals", args.max_evals),
+        ("--start", args.start),
+        ("--free", args.free),
+        ("--step", args.step),
+        ("--bound", args.bound),
+        ("--cell", args.cell),
+        ("--delay-max", args.delay_max),
+        ("--out", args.out),
+        ("--seed", args.seed),
+    ):
+        if value is not None:
+            parts += [flag, str(value)]
+    if args.manual:
+        parts.append("--manual")
+    return shlex.join(parts)
 
 
 def _start_strategies(
@@ -189,7 +212,7 @@ def _optimize(args: argparse.Namespace) -> int:
                 search=not args.manual,
             )
         entries = result_entries(result, "manual" if args.manual else "nelder-mead")
-        table = update_table_file(args.out, cell.name, entries, _command_line())
+        table = update_table_file(args.out, cell.name, entries, _command_line(args))
     except SppError as exc:
         return fail(str(exc))
     document = result.to_json()
