@@ -116,9 +116,8 @@ def main() -> None:
     print(f"  Dask 2 workers vs 1: x{document['dask_speedup_2_vs_1']}")
     print(f"  local pool (2) vs in-process: x{document['pool_speedup_2_vs_inline']}")
     print(f"  bit-identical results on every executor: {identical}")
-    print(
-        f"  load average (1 min) at the end: {document['load_average_1min']} on {os.cpu_count()} cores"
-    )
+    load = document["load_average_1min"]
+    print(f"  load average (1 min) at the end: {load} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":
