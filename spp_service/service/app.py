@@ -536,13 +536,19 @@ class Service:
             log.warning("driver.stop_failed", error=str(exc))
 
     async def _tick(self, now: float) -> None:
+        """One tick: decide, publish the state, then use the line (waypoint or a reading).
+
+        The state goes out before the serial exchange so that peers get the new
+        ``q_cmd`` at a steady phase of the period (the exchange takes a varying
+        part of the tick); ``q`` is the latest measurement.
+        """
         assert self._clock is not None
         started = time.perf_counter()
         io_s = 0.0
         view = self._peers.view(now, self.stale_after_s)
-        q_next = self._q_cmd
         self._q_fresh = False
         moving = False
+        q_next = self._q_cmd
         try:
             if self._estopped:
                 self._mode = msg.Mode.ESTOPPED
@@ -551,44 +557,43 @@ class Service:
             else:
                 if self._active is None:
                     self._next_job()
-                if self._active is None:
+                if self._active is not None:
+                    q_next, moving, io_s = await self._job_tick(view)
+                if self._active is None and not self._estopped and self._arm_fault is None:
                     self._mode = msg.Mode.IDLE
                     self._problem = self._strategy = None
-                else:
-                    q_next, moving, io_s = await self._job_tick(view)
-            if not moving:
-                self._clearance = _finite_or_none(self._planner.clearance(q_next, view))
+        except ArmFaultError as exc:  # the gripper or a settling read failed
+            self._driver_fault(exc)
+            self._mode = msg.Mode.FAULTED
+            q_next, moving = self._q.copy(), False
+        if not moving:
+            self._clearance = _finite_or_none(self._planner.clearance(q_next, view))
+        self._q_cmd = np.asarray(q_next, dtype=np.float64)
+        self._publish_state()
+        self._clock.record_compute(max(0.0, time.perf_counter() - started - io_s))
+        try:
+            arm = self._arm
             if moving:
-                t_io = time.perf_counter()
-                arm = self._arm
                 if arm is None:
                     raise ArmFaultError("arm not connected")
                 async with self._arm_lock:
                     # the e-stop may have engaged while this tick planned or waited
-                    if self._estopped or self._active is None:
-                        q_next = self._q_cmd
-                    else:
+                    if not self._estopped and self._active is not None:
                         self._q = await arm.move(q_next, self.period_s)
-                io_s += time.perf_counter() - t_io
             elif (
-                self._arm is not None
+                arm is not None
                 and self._arm_fault is None
                 and not self._estopped
                 and not self._q_fresh
             ):
-                t_io = time.perf_counter()
                 async with self._arm_lock:
-                    self._q = await self._arm.read()
-                io_s += time.perf_counter() - t_io
-            self._q_cmd = np.asarray(q_next, dtype=np.float64)
+                    self._q = await arm.read()
         except ArmFaultError as exc:
             self._driver_fault(exc)
             self._mode = msg.Mode.FAULTED
             self._q_cmd = self._q.copy()
         if self._arm is not None:
             self._serial_last = self._arm.take_usage()
-        self._publish_state()
-        self._clock.record_compute(max(0.0, time.perf_counter() - started - io_s))
         self._tick_index += 1
 
     async def _job_tick(self, view: PeerView) -> tuple[Array, bool, float]:
