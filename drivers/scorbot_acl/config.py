@@ -45,7 +45,10 @@ class DriverConfig(BaseModel):
         default=0.8, gt=0, le=1, description="share of the line's capacity a tick may use"
     )
     point_name: str = Field(
-        default="W", pattern=_NAME, description="ACL vector holding the ring of waypoints"
+        default="W",
+        pattern=_NAME,
+        description="ACL vector holding the ring of waypoints (DIMP name[ring_size]; if the "
+        "controller already has a shorter vector of this name, choose another name)",
     )
     ring_size: int = Field(
         default=4, ge=2, le=9, description="waypoint slots (one digit keeps commands short)"

@@ -299,8 +299,8 @@ def is_warning(line: str) -> bool:
 
 
 def is_done(line: str) -> bool:
-    """True for the ``Done.`` line."""
-    return line.strip().lower() == "done."
+    """True for the ``Done.`` line (the final period optional)."""
+    return line.strip().lower().rstrip(".") == "done"
 
 
 def is_homed(line: str) -> bool:

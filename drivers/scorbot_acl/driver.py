@@ -509,6 +509,7 @@ class ScorbotDriver(ArmDriver):
         )
 
     async def _open_and_prepare(self) -> None:
+        self._needs_sync = True  # a banner seen while syncing is a power-up, not a restart
         await self._open()
         try:
             await self._sync(self.config.connect_timeout_s)

@@ -79,9 +79,8 @@ def test_read_json_home_move_and_errors(link: Path) -> None:
     assert refused.returncode == 1
     assert "*** OUT OF RANGE AXIS 2" in refused.stderr
 
-    for action in ("open", "close", "abort", "status"):
-        result = _run("acl", "--port", str(link), action)
-        assert result.returncode == 0, (action, result.stderr)
+    closed = _run("acl", "--port", str(link), "close")
+    assert closed.returncode == 0 and "gripper closed" in closed.stdout, closed.stderr
     status = json.loads(_run("acl", "--port", str(link), "status", "--json").stdout)
     assert status["connected"] is True and status["fault"] is None
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+import select
+import socket
+import threading
 from pathlib import Path
 
 import pytest
@@ -24,6 +27,17 @@ def _counts_close(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1.0) 
 
 
 async def test_connect_during_the_banner(tmp_path: Path, config: DriverConfig) -> None:
+    banner = (*(f"line {i} of a long power-up banner" for i in range(25)), "SYSTEM READY!")
+    with SimController(SimConfig(banner=banner), link=tmp_path / "r") as sim:
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()  # about a second of banner is still on its way
+            assert arm.banner_seen
+            assert sim.state()["echo"] is False
+            assert arm.fault is None
+            await arm.read_joints()
+
+
+async def test_a_power_cycle_mid_session_is_noticed(tmp_path: Path, config: DriverConfig) -> None:
     with SimController(SimConfig(homing_s=0.2), link=tmp_path / "r") as sim:
         async with ScorbotDriver(sim.port, config=config) as arm:
             await arm.connect()
@@ -224,3 +238,40 @@ async def test_concurrent_calls_are_serialised(arm: ScorbotDriver, sim: SimContr
     results = await asyncio.gather(*(arm.read_joints() for _ in range(4)), arm.gripper(False))
     assert all(r is not None for r in results[:4])
     assert sim.state()["gripper_open"] is False
+
+
+def _tcp_bridge(server: socket.socket, url: str) -> None:
+    """Forward one TCP connection to the emulator's pty (a serial-over-TCP server)."""
+    conn, _ = server.accept()
+    port = serial.serial_for_url(url, timeout=0)
+    try:
+        while True:
+            readable, _, _ = select.select([conn, port.fd], [], [], 1.0)
+            if conn in readable:
+                data = conn.recv(4096)
+                if not data:
+                    return
+                port.write(data)
+            if port.fd in readable:
+                conn.sendall(port.read(4096))
+    finally:
+        conn.close()
+        port.close()
+
+
+async def test_socket_url(sim: SimController, config: DriverConfig) -> None:
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        bridge = threading.Thread(target=_tcp_bridge, args=(server, sim.port), name="tcp-bridge")
+        bridge.start()
+        try:
+            url = f"socket://127.0.0.1:{server.getsockname()[1]}"
+            async with ScorbotDriver(url, config=config) as arm:
+                await arm.connect()
+                await arm.servo(True)
+                await arm.send_waypoint([0.01] * 5, 0.2)
+                assert (await arm.read_joints()).counts[0] > 0
+        finally:
+            await asyncio.to_thread(bridge.join, 10.0)
+    assert not bridge.is_alive()
