@@ -71,6 +71,10 @@ SETTLE_S = 2.0
 SETTLE_ATTEMPTS = 3
 
 
+#: What the line does after a tick's state went out.
+_MOVE, _GRIP, _NONE = "move", "grip", "none"
+
+
 class _ShutdownError(Exception):
     """Raised by the lifecycle task once everything is closed: ends the TaskGroup."""
 
@@ -135,7 +139,6 @@ class Service:
         self._q: Array = np.zeros(5)
         self._q_cmd: Array = np.zeros(5)
         self._mode = msg.Mode.IDLE
-        self._q_fresh = False
         self._problem: msg.Problem | None = None
         self._strategy: str | None = None
         self._clearance: float | None = None
@@ -544,48 +547,38 @@ class Service:
         """
         assert self._clock is not None
         started = time.perf_counter()
-        io_s = 0.0
         view = self._peers.view(now, self.stale_after_s)
-        self._q_fresh = False
-        moving = False
+        action = _NONE
         q_next = self._q_cmd
-        try:
-            if self._estopped:
-                self._mode = msg.Mode.ESTOPPED
-            elif self._arm_fault is not None:
-                self._mode = msg.Mode.FAULTED
-            else:
-                if self._active is None:
-                    self._next_job()
-                if self._active is not None:
-                    q_next, moving, io_s = await self._job_tick(view)
-                if self._active is None and not self._estopped and self._arm_fault is None:
-                    self._mode = msg.Mode.IDLE
-                    self._problem = self._strategy = None
-        except ArmFaultError as exc:  # the gripper or a settling read failed
-            self._driver_fault(exc)
+        if self._estopped:
+            self._mode = msg.Mode.ESTOPPED
+        elif self._arm_fault is not None:
             self._mode = msg.Mode.FAULTED
-            q_next, moving = self._q.copy(), False
-        if not moving:
+        else:
+            if self._active is None:
+                self._next_job()
+            if self._active is not None:
+                q_next, action = self._job_tick(view)
+            if self._active is None:
+                self._mode = msg.Mode.IDLE
+                self._problem = self._strategy = None
+        if action != _MOVE:
             self._clearance = _finite_or_none(self._planner.clearance(q_next, view))
         self._q_cmd = np.asarray(q_next, dtype=np.float64)
         self._publish_state()
-        self._clock.record_compute(max(0.0, time.perf_counter() - started - io_s))
+        self._clock.record_compute(max(0.0, time.perf_counter() - started))
         try:
             arm = self._arm
-            if moving:
+            if action == _GRIP:
+                await self._grip_io()
+            elif action == _MOVE:
                 if arm is None:
                     raise ArmFaultError("arm not connected")
                 async with self._arm_lock:
                     # the e-stop may have engaged while this tick planned or waited
                     if not self._estopped and self._active is not None:
                         self._q = await arm.move(q_next, self.period_s)
-            elif (
-                arm is not None
-                and self._arm_fault is None
-                and not self._estopped
-                and not self._q_fresh
-            ):
+            elif arm is not None and self._arm_fault is None and not self._estopped:
                 async with self._arm_lock:
                     self._q = await arm.read()
         except ArmFaultError as exc:
@@ -596,19 +589,20 @@ class Service:
             self._serial_last = self._arm.take_usage()
         self._tick_index += 1
 
-    async def _job_tick(self, view: PeerView) -> tuple[Array, bool, float]:
-        """Advance the active job one tick: (waypoint, send it?, seconds spent on the line)."""
+    def _job_tick(self, view: PeerView) -> tuple[Array, str]:
+        """Advance the active job one tick: the waypoint and what the line must do
+        after the state went out (_MOVE the waypoint, _GRIP at a spot, _NONE)."""
         active = self._active
         assert active is not None and self._journal is not None
         record = active.record
-        io_s = 0.0
         if active.stage in (Stage.GRASP, Stage.RELEASE):
-            return await self._grip_tick(active)
+            self._mode = msg.Mode.MOVING
+            return self._q_cmd, _GRIP
         if view.stale:
             if self._mode is not msg.Mode.HOLDING:
                 log.warning("tick.hold_stale_peers", peers=list(view.stale))
             self._mode = msg.Mode.HOLDING
-            return self._q_cmd, False, io_s
+            return self._q_cmd, _NONE
         table = record.pick if active.stage is Stage.TO_PICK else record.place
         leg = self._planner.leg
         if leg is None:
@@ -620,7 +614,7 @@ class Service:
             outcome = self._planner.step(self._plan_from(), view, self._tick_index)
         except PlanningError as exc:
             self._fail_active(f"planning error: {exc}")
-            return self._q_cmd, False, io_s
+            return self._q_cmd, _NONE
         self._problem = leg.problem
         self._strategy = leg.strategy.name if leg.strategy is not None else None
         self._clearance = _finite_or_none(outcome.clearance_m)
@@ -637,7 +631,7 @@ class Service:
             self._fail_active(
                 f"gave up {leg.task} after {self._tick_index - leg.started_tick} ticks"
             )
-            return self._q_cmd, False, io_s
+            return self._q_cmd, _NONE
         if outcome.arrived:
             self._planner.cancel_leg()
             if active.stage is Stage.TO_PICK:
@@ -646,44 +640,45 @@ class Service:
             else:
                 active.stage = Stage.RELEASE
             self._journal.advance(record.job_id, active.stage)
-        return outcome.q_next, True, io_s
+        return outcome.q_next, _MOVE
 
-    async def _grip_tick(self, active: _ActiveJob) -> tuple[Array, bool, float]:
-        """At a spot: wait until the arm is really there (it follows the waypoints a
-        tick or two behind), then close/open the gripper. An arm that does not settle
-        within SETTLE_S goes back to moving to the spot (a resumed job after a restart
-        may find it elsewhere); after SETTLE_ATTEMPTS the job fails."""
-        assert self._journal is not None
+    async def _grip_io(self) -> None:
+        """At a spot (after the state went out): wait until the arm is really there (it
+        follows the waypoints a tick or two behind), then close/open the gripper. An arm
+        that does not settle within SETTLE_S goes back to moving to the spot (a job
+        resumed after a restart may find it elsewhere); after SETTLE_ATTEMPTS the job
+        fails."""
+        active = self._active
+        arm = self._arm
+        if active is None or self._journal is None or self._estopped:
+            return
+        if arm is None:
+            raise ArmFaultError("arm not connected")
         record = active.record
         closed = active.stage is Stage.GRASP
         table = record.pick if closed else record.place
-        arm = self._arm
-        if arm is None:
-            raise ArmFaultError("arm not connected")
-        t_io = time.perf_counter()
+        goal = np.asarray(self.cell.spot(self.robot, table), dtype=np.float64)
         async with self._arm_lock:
+            if self._estopped or self._active is not active:
+                return
             self._q = await arm.read()
-            self._q_fresh = True
-            goal = np.asarray(self.cell.spot(self.robot, table), dtype=np.float64)
             off = float(np.max(np.abs(self._q - goal)))
             if off <= SETTLE_RAD:
                 await arm.grip(closed)
-        io_s = time.perf_counter() - t_io
-        self._mode = msg.Mode.MOVING
         if off > SETTLE_RAD:
             active.settle_ticks += 1
             if active.settle_ticks * self.period_s < SETTLE_S:
-                return self._q_cmd, False, io_s
+                return
             active.settle_ticks = 0
             active.settle_attempts += 1
             if active.settle_attempts >= SETTLE_ATTEMPTS:
                 self._fail_active(f"arm does not settle at the {table} spot: {off:.4f} rad off")
-                return self._q_cmd, False, io_s
+                return
             log.warning("jobs.not_settled", job_id=record.job_id, table=table, off_rad=off)
             active.stage = Stage.TO_PICK if closed else Stage.TO_PLACE
             self._journal.advance(record.job_id, active.stage)
             self._q_cmd = self._q.copy()
-            return self._q_cmd, False, io_s
+            return
         active.settle_ticks = active.settle_attempts = 0
         if closed:
             active.stage = Stage.TO_PLACE
@@ -691,11 +686,11 @@ class Service:
         else:
             self._at_table = record.place
             self._finish_active()
-        return self._q_cmd, False, io_s
 
     def _plan_from(self) -> Array:
         """Plan from the last command unless the arm is far from it (then from where it is)."""
-        if float(np.max(np.abs(self._q - self._q_cmd))) > self._planner.params.delta_rad:
+        # the driver reads back every few ticks, so q lags q_cmd by up to a few steps
+        if float(np.max(np.abs(self._q - self._q_cmd))) > 4 * self._planner.params.delta_rad:
             return self._q.copy()
         return self._q_cmd.copy()
 
