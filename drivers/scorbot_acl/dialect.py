@@ -369,6 +369,7 @@ class _Pending:
     command: Command
     lines: list[str] = field(default_factory=list)
     echo_seen: bool = False
+    abandoned: bool = False
 
 
 class AclSession:
@@ -423,7 +424,8 @@ class AclSession:
                 self.prompts += 1
                 if self._pending and self._pending[0].lines:
                     head = self._pending.popleft()
-                    self._done.append(Reply(head.command, tuple(head.lines)))
+                    if not head.abandoned:
+                        self._done.append(Reply(head.command, tuple(head.lines)))
             else:
                 self.page_breaks += 1
                 self.history.append("< Type <cr>")
@@ -448,6 +450,16 @@ class AclSession:
         replies = list(self._done)
         self._done.clear()
         return replies
+
+    def abandon(self) -> None:
+        """Nobody waits for the pending replies any more (the caller was cancelled).
+
+        Their replies are still matched when they arrive, so the link stays in
+        step, but they are dropped instead of being returned by :meth:`pop_replies`.
+        """
+        for pending in self._pending:
+            pending.abandoned = True
+        self._done.clear()
 
     def reset(self) -> None:
         """Forget pending commands and partial input (after a timeout or a reconnect)."""

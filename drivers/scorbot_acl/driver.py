@@ -407,9 +407,18 @@ class ScorbotDriver(ArmDriver):
 
     async def _send_and_wait(self, commands: Sequence[Command], extra_s: float) -> list[Reply]:
         data = self._session.send(commands)
-        await self._write(data)
+        try:
+            await self._write(data)
+            return await self._wait_replies(commands, len(data), extra_s)
+        except asyncio.CancelledError:
+            self._session.abandon()  # late replies are matched and dropped, not misread
+            raise
+
+    async def _wait_replies(
+        self, commands: Sequence[Command], sent_bytes: int, extra_s: float
+    ) -> list[Reply]:
         loop = asyncio.get_running_loop()
-        line_s = (len(data) + _REPLY_BYTES_PER_COMMAND * len(commands)) * self.config.byte_s
+        line_s = (sent_bytes + _REPLY_BYTES_PER_COMMAND * len(commands)) * self.config.byte_s
         timeout = self.config.timeout_s + extra_s + line_s
         deadline = loop.time() + timeout
         replies: list[Reply] = []

@@ -72,8 +72,9 @@ def test_read_json_home_move_and_errors(link: Path) -> None:
 
     radians = _run("acl", "--port", str(link), "move", "0", "0", "0", "0", "0.5", "--radians")
     assert radians.returncode == 0, radians.stderr
-    document = json.loads(_run("acl", "--port", str(link), "read", "--json").stdout)
-    assert document["q"][4] == pytest.approx(0.5, abs=1e-4)
+    status = json.loads(_run("acl", "--port", str(link), "status", "--json").stdout)
+    assert status["q"][4] == pytest.approx(0.5, abs=1e-4)
+    assert status["connected"] is True and status["fault"] is None
 
     refused = _run("acl", "--port", str(link), "move", "0", "200", "0", "0", "0")
     assert refused.returncode == 1
@@ -81,8 +82,6 @@ def test_read_json_home_move_and_errors(link: Path) -> None:
 
     closed = _run("acl", "--port", str(link), "close")
     assert closed.returncode == 0 and "gripper closed" in closed.stdout, closed.stderr
-    status = json.loads(_run("acl", "--port", str(link), "status", "--json").stdout)
-    assert status["connected"] is True and status["fault"] is None
 
 
 def test_missing_port_is_a_clear_error(tmp_path: Path) -> None:

@@ -255,3 +255,13 @@ def test_check_reply_flags_garbled_replies() -> None:
     with pytest.raises(AclIOError):
         check_reply(dialect.Reply(dialect.listpv_position(), ("1:1 2:2 3:3 4:4",)))
     check_reply(dialect.Reply(dialect.home(), ("Homing complete(robot).",)))
+
+
+def test_abandoned_replies_are_matched_and_dropped() -> None:
+    session = AclSession()
+    session.send([dialect.listpv_position()])
+    session.receive(b" 1:1 2:2")
+    session.abandon()  # the caller gave up waiting
+    session.send([dialect.con()])
+    session.receive(b" 3:3 4:4 5:5\r\n X:1 Y:2 Z:3 P:4 R:5\r\n>Done.\r\n>")
+    assert [r.lines for r in session.pop_replies()] == [("Done.",)]

@@ -275,3 +275,21 @@ async def test_socket_url(sim: SimController, config: DriverConfig) -> None:
         finally:
             await asyncio.to_thread(bridge.join, 10.0)
     assert not bridge.is_alive()
+
+
+async def test_a_cancelled_call_leaves_the_link_in_step(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    await arm.servo(True)
+    sent = arm.stats.total_bytes_out
+    call = asyncio.create_task(arm.read_joints(), name="cancelled-read")
+    while arm.stats.total_bytes_out == sent:  # noqa: ASYNC110 (poll: LISTPV written)
+        await asyncio.sleep(0.002)
+    call.cancel()  # its ~100-byte reply is still on the line
+    with pytest.raises(asyncio.CancelledError):
+        await call
+    await arm.gripper(open=False)  # the late LISTPV reply must not be taken for this one
+    assert sim.state()["gripper_open"] is False
+    reading = await arm.read_joints()
+    assert reading.counts == (0, 0, 0, 0, 0)
+    assert arm.stats.retries == 0
