@@ -154,14 +154,17 @@ def field_step(
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     p = scene.robot
     to_goal = goal - q
-    if float(np.linalg.norm(to_goal)) <= delta_rad and bool(scene.valid(goal[None])[0]):
-        return FieldStep(goal.copy(), float(scene.clearance(goal[None])[0]), True, False)
+    if float(np.linalg.norm(to_goal)) <= delta_rad:
+        clearance, valid = scene.evaluate(goal[None])
+        if bool(valid[0]):
+            return FieldStep(goal.copy(), float(clearance[0]), True, False)
     rep, _ = repulsive_step(scene, q, params)
     step = params.k_att * to_goal + rep
     norm = float(np.linalg.norm(step))
     if norm > delta_rad:
         step *= delta_rad / norm
     q_next = np.clip(q + step, np.asarray(p.lower_rad), np.asarray(p.upper_rad))
-    if not bool(scene.valid(q_next[None])[0]):
-        return FieldStep(q.copy(), float(scene.clearance(q[None])[0]), False, True)
-    return FieldStep(q_next, float(scene.clearance(q_next[None])[0]), False, False)
+    clearance, valid = scene.evaluate(np.stack([q_next, q]))
+    if not bool(valid[0]):
+        return FieldStep(q.copy(), float(clearance[1]), False, True)
+    return FieldStep(q_next, float(clearance[0]), False, False)

@@ -1,0 +1,250 @@
+"""``spp reproduce table2|table3``: the paper's on-line results (Section 3.2, Tables II and III).
+
+Prints each table laid out like the paper's (method or robots' strategies,
+no. tests, no. success) plus, per row, the safety audit's overlaps, the fault
+causes, how often the robots met, the smallest robot-to-robot clearance
+along the continuous motion, the mean time over the direct time, and the
+wall time. ``--json`` prints one document instead (DESIGN.md §10)::
+
+    {"seed", "wall_s", "rows": [{"name", "method", "tests", "success",
+     "overlaps", "met_fraction", "min_clearance_m", ...}]}
+
+Exit status: 0, or 1 when a strategy row shows an overlap (a safety defect;
+the potential-field baseline's overlaps are a result, not a defect), 2 on
+bad input. Rows run in a process pool (``--workers``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from spp_service.cli.common import add_report_flags, fail, print_json
+from spp_service.errors import SppError
+from spp_service.model.cell import load_cell
+from spp_service.sim.potential_fields import DEFAULT_PF
+from spp_service.sim.simulation import BatchResult, PlannerKind, trace_header
+from spp_service.sim.tables import (
+    Row,
+    RowSummary,
+    SweepPoint,
+    pf_sweep,
+    run_rows,
+    table2_rows,
+    table3_rows,
+)
+from spp_service.sim.trace import write_trace
+
+log = structlog.get_logger(__name__)
+
+DEFAULT_TASKS = 300
+DEFAULT_SWEEP_TASKS = 30
+
+
+def register(subparsers: Any) -> None:
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "reproduce", help="reproduce the paper's Tables II and III (simulated cell)"
+    )
+    parser.add_argument("table", choices=("table2", "table3"), help="which table")
+    parser.add_argument(
+        "--tasks", type=int, default=DEFAULT_TASKS, help="tasks per robot per row (default 300)"
+    )
+    parser.add_argument(
+        "--cell", default="paper-1.1", help="cell file (TOML) or shipped name (default paper-1.1)"
+    )
+    parser.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="write the first row's trace here (JSON Lines, DESIGN.md §10); "
+        "other rows go to <stem>-<n><suffix> next to it",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes running rows in parallel (1: no pool)",
+    )
+    parser.add_argument(
+        "--pf-sweep",
+        action="store_true",
+        help="table3: first sweep the potential field's gains, then run the best setting",
+    )
+    parser.add_argument(
+        "--sweep-tasks",
+        type=int,
+        default=DEFAULT_SWEEP_TASKS,
+        help=f"tasks per robot for each sweep setting (default {DEFAULT_SWEEP_TASKS})",
+    )
+    add_report_flags(parser)
+    parser.set_defaults(func=run)
+
+
+def _trace_paths(first: Path, n: int) -> list[Path]:
+    return [first] + [first.with_name(f"{first.stem}-{i + 1}{first.suffix}") for i in range(1, n)]
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.tasks < 1:
+        return fail(f"--tasks must be >= 1, got {args.tasks}")
+    if args.workers < 1:
+        return fail(f"--workers must be >= 1, got {args.workers}")
+    if args.sweep_tasks < 1:
+        return fail(f"--sweep-tasks must be >= 1, got {args.sweep_tasks}")
+    if args.seed < 0:
+        return fail(f"--seed must be >= 0, got {args.seed}")
+    if args.pf_sweep and args.table != "table3":
+        return fail("--pf-sweep applies to table3 only")
+    t0 = time.perf_counter()
+    try:
+        cell = load_cell(args.cell)
+        sweep: tuple[SweepPoint, list[SweepPoint]] | None = None
+        if args.table == "table2":
+            rows = table2_rows(cell, args.tasks)
+        else:
+            pf = DEFAULT_PF
+            if args.pf_sweep:
+                sweep = pf_sweep(cell, args.sweep_tasks, args.seed, args.workers)
+                pf = sweep[0].params
+                log.info("pf_sweep_best", eta=pf.eta, rho0_m=pf.rho0_m, k_att=pf.k_att)
+            rows = table3_rows(cell, args.tasks, pf)
+        results = run_rows(rows, args.seed, args.workers, keep_trajectory=args.trace is not None)
+        traces: list[str | None] = [None] * len(rows)
+        if args.trace is not None:
+            for i, (path, (_s, result)) in enumerate(
+                zip(_trace_paths(args.trace, len(rows)), results, strict=True)
+            ):
+                _write(path, cell, result)
+                traces[i] = str(path)
+    except SppError as exc:
+        return fail(str(exc))
+    wall = time.perf_counter() - t0
+    summaries = [s for s, _ in results]
+    if args.json:
+        doc: dict[str, Any] = {
+            "table": args.table,
+            "seed": args.seed,
+            "cell": cell.name,
+            "tasks_per_robot": args.tasks,
+            "wall_s": round(wall, 3),
+            "rows": [
+                {**s.to_json(), **({"trace": t} if t is not None else {})}
+                for s, t in zip(summaries, traces, strict=True)
+            ],
+        }
+        if sweep is not None:
+            doc["pf_sweep"] = {
+                "tasks_per_robot": args.sweep_tasks,
+                "best": sweep[0].to_json(),
+                "points": [p.to_json() for p in sweep[1]],
+            }
+        print_json(doc)
+    else:
+        if sweep is not None:
+            _print_sweep(sweep, args.sweep_tasks)
+        _print_table(args.table, rows, summaries, args.seed, cell.name)
+        print(f"wall time {wall:.1f} s")
+    unsafe = [s.name for s in summaries if s.method == PlannerKind.STRATEGY.value and s.overlaps]
+    if unsafe:
+        log.error("overlaps_in_strategy_rows", rows=unsafe)
+        return 1
+    return 0
+
+
+def _write(path: Path, cell: Any, result: BatchResult) -> None:
+    assert result.trajectory is not None
+    write_trace(path, trace_header(cell, result.robot_ids), result.trajectory)
+
+
+def _fmt_clearance(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _stats(s: RowSummary) -> list[str]:
+    f = s.faults
+    return [
+        str(s.tests),
+        str(s.success),
+        f"{s.robot_task_success}/{s.robot_tasks}",
+        str(s.overlaps),
+        f"{f['direction-changed']}/{f['slow']}/{f['deadline']}",
+        f"{s.met_fraction:.1%}",
+        _fmt_clearance(s.min_clearance_m),
+        f"{s.mean_time_over_direct:.2f}",
+        f"{s.wall_s:.1f}",
+    ]
+
+
+_STAT_HEAD = [
+    "no. tests",
+    "no. success",
+    "robot tasks ok",
+    "overlaps",
+    "faults dir/slow/dl",
+    "met",
+    "min clear m",
+    "time/direct",
+    "wall s",
+]
+
+
+def _print_table(
+    table: str, rows: list[Row], summaries: list[RowSummary], seed: int, cell: str
+) -> None:
+    if table == "table2":
+        print(
+            f"Table II. Results of several strategies on problem 2 (two robots cross); cell {cell}"
+        )
+        head = ["ROBOT 1", "ROBOT 2", *_STAT_HEAD]
+        body = []
+        for row, s in zip(rows, summaries, strict=True):
+            names = [_robot_label(r) for r in s.robots]
+            body.append([names[0], names[1], *_stats(s)])
+            del row
+    else:
+        print(
+            "Table III. Comparison of potential fields and strategy-based path planning, "
+            f"problem 3 (three robots cross); cell {cell}"
+        )
+        head = ["PATH PLANNING METHOD", *_STAT_HEAD]
+        body = []
+        for s in summaries:
+            body.append([s.name, *_stats(s)])
+            if s.method == PlannerKind.STRATEGY.value:
+                for i, r in enumerate(s.robots):
+                    body.append([f"  robot {i + 1} {_robot_label(r)}"] + [""] * len(_STAT_HEAD))
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body, strict=True)]
+    print("  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)))
+    for line in body:
+        print("  ".join(c.ljust(w) for c, w in zip(line, widths, strict=True)))
+    print(
+        f"seed {seed}; a test = the i-th task of every robot, a success = none of them faulted; "
+        "faults: direction changed / over twice the direct time / abandoned at the deadline"
+    )
+
+
+def _robot_label(r: dict[str, Any]) -> str:
+    if "strategy" not in r:
+        return str(r["id"])
+    v2 = ", ".join(f"{x:g}" for x in r["v2"])
+    return f"{r['strategy']} v2 = ({v2}) s={r['local_direction']:+d}"
+
+
+def _print_sweep(sweep: tuple[SweepPoint, list[SweepPoint]], tasks: int) -> None:
+    best, points = sweep
+    print(f"Potential-field sweep ({tasks} tasks per robot per setting)")
+    print("eta      rho0_m  k_att  robot tasks ok  overlaps  faults slow/dl  time/direct")
+    for p in points:
+        s = p.summary
+        mark = "  <- best" if p is best else ""
+        print(
+            f"{p.params.eta:<8g} {p.params.rho0_m:<7g} {p.params.k_att:<6g} "
+            f"{s.robot_task_success:>4}/{s.robot_tasks:<9} {s.overlaps:<9} "
+            f"{s.faults['slow']}/{s.faults['deadline']:<11} {s.mean_time_over_direct:.2f}{mark}"
+        )
+    print()

@@ -1,0 +1,590 @@
+"""Discrete-time simulation of Problems 2 and 3 (paper Sections 2.2.3 and 3.2; DESIGN.md §4, §5).
+
+The clock is simulated: one step of the loop is one 0.2 s tick, run as fast
+as the CPU allows. Every robot follows its workload (:mod:`.workload`): wait
+a random delay, then plan tick by tick to the task end, then the next task.
+
+Who decides first matters (DESIGN.md §4). Each tick the robots decide in a
+random order; a robot sees every peer at its current configuration ``q`` and,
+when that peer has already decided this tick, also at its commanded next
+configuration ``q_cmd``; a peer that has not decided yet is seen at ``q``
+only (its previous command, which it has just reached). That is what a
+robot sees in the live cell, where every robot ticks at its own phase and
+publishes ``q`` and ``q_cmd``. Between ticks every robot moves linearly in
+joint space from ``q`` to ``q_cmd``; the trajectory (one row per tick) is
+exactly a trace of DESIGN.md §10 and is audited continuously by
+:mod:`.audit`.
+
+Faults of a task (Sections 2.2 and 3.2; DESIGN.md §4), recorded as causes:
+
+* ``"direction-changed"``: the planner had to change its local direction
+  (the paper counts that as a strategy fault); the robot carries on;
+* ``"slow"``: the task took more than ``slow_factor`` (2) times the direct
+  time, the obstacle-free M-line time ``ceil(|q_f − q_i| / Δ)`` ticks;
+* ``"deadline"``: the task was still unfinished after ``deadline_factor``
+  times the direct time and was abandoned; the next task starts where the
+  robot stands (always together with ``"slow"``).
+
+An overlap is never a fault: it is a safety defect, counted apart by the audit.
+
+The batch function :func:`run_batch` is pure: a frozen :class:`SimSpec` and
+an integer seed in, a frozen :class:`BatchResult` out, bit-identical for the
+same inputs on any machine with the same numpy, and picklable both ways so
+that a process pool or a Dask cluster can run it (the EPF optimiser does).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from spp_service.errors import ConfigError
+from spp_service.model.cell import Cell
+from spp_service.model.geometry import Box, Capsules, segment_box_distance, segment_distance
+from spp_service.model.robot import capsules, max_point_speed_m_per_rad
+from spp_service.model.scene import Scene
+from spp_service.planner.params import default_step_params
+from spp_service.planner.step import Behaviour, StepParams, plan_step
+from spp_service.planner.subspace import Strategy, Subspace, make_subspace
+from spp_service.sim.audit import AuditReport, audit_trace
+from spp_service.sim.potential_fields import DEFAULT_PF, PotentialFieldParams, field_step
+from spp_service.sim.trace import Trace, TraceBox, TraceHeader, TraceRobot
+from spp_service.sim.workload import (
+    BALL_RADIUS_RAD,
+    DELAY_MAX_S,
+    RobotWorkload,
+    Workload,
+    make_robot_workload,
+)
+
+Array = NDArray[np.float64]
+
+TICK_S = 0.2
+"""The paper's planning period (Section 2.3)."""
+
+CAUSE_DIRECTION = "direction-changed"
+CAUSE_SLOW = "slow"
+CAUSE_DEADLINE = "deadline"
+
+
+class PlannerKind(StrEnum):
+    """Which on-line planner the robots run."""
+
+    STRATEGY = "strategy"
+    POTENTIAL_FIELDS = "potential_fields"
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A moving robot of the run: its id in the cell and, for the strategy planner, its strategy."""
+
+    robot_id: str
+    strategy: Strategy | None = None
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """Everything a simulation run depends on, apart from the seed.
+
+    Attributes:
+        cell: the work cell (robot geometry, placements, tables, spots).
+        robots: the moving robots; each goes back and forth between the two
+            side tables of its placement. Robots of the cell not listed are
+            absent (Problem 2 runs r1 and r2 alone).
+        planner: strategy planner (eq. 12) or the potential-field baseline.
+        tasks_per_robot: tasks each robot performs, >= 1.
+        step: Δ (rad) and h (m) of the on-line step (both planners keep |Δq| <= Δ).
+        pf: gains of the potential field (used when ``planner`` is potential fields).
+        delay_max_s: longest random wait before a task, s, >= 0.
+        ball_radius_rad: radius of the ball of task ends around a spot, rad.
+        tick_s: planning period, s.
+        slow_factor: a task slower than this times its direct time is a fault.
+        deadline_factor: a task is abandoned after this times its direct time.
+        keep_trajectory: keep the (ticks, robots, 5) trajectory in the result.
+        audit: run the continuous safety audit on the trajectory.
+    """
+
+    cell: Cell
+    robots: tuple[RobotSpec, ...]
+    planner: PlannerKind = PlannerKind.STRATEGY
+    tasks_per_robot: int = 300
+    step: StepParams = field(default_factory=default_step_params)
+    pf: PotentialFieldParams = DEFAULT_PF
+    delay_max_s: float = DELAY_MAX_S
+    ball_radius_rad: float = BALL_RADIUS_RAD
+    tick_s: float = TICK_S
+    slow_factor: float = 2.0
+    deadline_factor: float = 5.0
+    keep_trajectory: bool = False
+    audit: bool = True
+
+    def __post_init__(self) -> None:
+        ids = [r.robot_id for r in self.robots]
+        if not ids:
+            raise ConfigError("SimSpec.robots must not be empty")
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"SimSpec.robots: robot ids must be unique, got {ids}")
+        known = {p.id for p in self.cell.robots}
+        for rid in ids:
+            if rid not in known:
+                raise ConfigError(
+                    f"SimSpec.robots: robot {rid!r} is not in cell {self.cell.name!r} "
+                    f"({sorted(known)})"
+                )
+        if self.planner is PlannerKind.STRATEGY:
+            missing = [r.robot_id for r in self.robots if r.strategy is None]
+            if missing:
+                raise ConfigError(
+                    f"SimSpec.robots: strategy planner needs a strategy for {missing}"
+                )
+        if self.tasks_per_robot < 1:
+            raise ConfigError(f"SimSpec.tasks_per_robot must be >= 1, got {self.tasks_per_robot}")
+        if not self.tick_s > 0:
+            raise ConfigError(f"SimSpec.tick_s must be > 0, got {self.tick_s}")
+        if not self.slow_factor >= 1:
+            raise ConfigError(f"SimSpec.slow_factor must be >= 1, got {self.slow_factor}")
+        if not self.deadline_factor >= self.slow_factor:
+            raise ConfigError(
+                f"SimSpec.deadline_factor must be >= slow_factor ({self.slow_factor}), "
+                f"got {self.deadline_factor}"
+            )
+
+
+@dataclass(frozen=True)
+class TaskRecord:
+    """The outcome of one task of one robot.
+
+    ``ticks``: from the first planning tick to arrival (or abandonment);
+    ``direct_ticks``: the obstacle-free M-line time; ``time_ratio`` their
+    quotient. ``went_around``: some tick took a go-around, a direction change
+    or a hold (potential field: a hold); ``met``: went around, or came within
+    h of a peer. ``min_clearance_m``: the smallest surface distance to any
+    peer over the task's ticks (commanded configurations; inf without peers).
+    """
+
+    robot_id: str
+    index: int
+    start_table: str
+    end_table: str
+    start_tick: int
+    ticks: int
+    direct_ticks: int
+    success: bool
+    causes: tuple[str, ...]
+    went_around: bool
+    met: bool
+    min_clearance_m: float
+
+    @property
+    def time_ratio(self) -> float:
+        return self.ticks / self.direct_ticks
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """The outcome of :func:`run_batch`: every task, the audit, optionally the trajectory."""
+
+    seed: int
+    robot_ids: tuple[str, ...]
+    ticks: int
+    tasks: tuple[TaskRecord, ...]
+    audit: AuditReport | None
+    trajectory: Array | None = field(default=None, compare=False, repr=False)
+
+    def tasks_of(self, robot_id: str) -> tuple[TaskRecord, ...]:
+        return tuple(t for t in self.tasks if t.robot_id == robot_id)
+
+
+def trace_header(cell: Cell, robot_ids: tuple[str, ...], tick_s: float = TICK_S) -> TraceHeader:
+    """The trace header (DESIGN.md §10) for the listed robots of a cell."""
+    p = cell.robot
+    robots = []
+    for rid in robot_ids:
+        pl = cell.placement(rid)
+        b = tuple(float(v) for v in pl.base_m)
+        robots.append(
+            TraceRobot(
+                id=rid,
+                base_m=(b[0], b[1], b[2]),
+                yaw_rad=float(pl.yaw_rad),
+                d1_m=p.d1_m,
+                a1_m=p.a1_m,
+                a2_m=p.a2_m,
+                a3_m=p.a3_m,
+                lt_m=p.lt_m,
+                radii_m=p.radii_m,
+            )
+        )
+    boxes = []
+    for box in cell.boxes():
+        c = [float(v) for v in box.center]
+        s = [float(v) for v in box.size]
+        boxes.append(
+            TraceBox(
+                center_m=(c[0], c[1], c[2]), size_m=(s[0], s[1], s[2]), yaw_rad=float(box.yaw_rad)
+            )
+        )
+    return TraceHeader(tick_s=tick_s, robots=tuple(robots), boxes=tuple(boxes))
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """One robot's fixed part of every scene: geometry, base, yaw and the boxes that matter.
+
+    ``valid_boxes`` can change ``Scene.valid`` (a table top above the working
+    surface within the tool's reach) and are always in the scene;
+    ``arm_boxes`` can change only ``Scene.clearance`` (through the upper arm
+    and forearm) and are left out of a tick's scene when the arm is higher
+    above them than ``h`` plus one step's motion (:meth:`scene`). Boxes
+    beyond ``a1 + a2 + a3`` plus radius plus h of the base top never matter
+    and are dropped. Every pruning is exact: it never changes a decision.
+    """
+
+    cell: Cell
+    robot_id: str
+    base_m: Array
+    yaw_rad: float
+    valid_boxes: tuple[Box, ...]
+    arm_boxes: tuple[Box, ...]
+    arm_box_tops_m: Array
+    table_top_z_m: float
+    margin_m: float
+
+    @staticmethod
+    def of(cell: Cell, robot_id: str, h_m: float, delta_rad: float) -> _Placed:
+        pl = cell.placement(robot_id)
+        p = cell.robot
+        base = np.asarray(pl.base_m, dtype=np.float64)
+        top_z = cell.table_top_z_m(robot_id)
+        arm_radius = max(p.radii_m[1], p.radii_m[2])
+        arm_reach = p.a1_m + p.a2_m + p.a3_m + arm_radius + h_m
+        b_top = base + np.array([0.0, 0.0, p.d1_m])
+        valid_boxes, arm_boxes = [], []
+        for box in cell.boxes():
+            level = np.array([base[0], base[1], float(box.center[2])])
+            if (
+                float(box.center[2] + box.size[2] / 2) > top_z
+                and float(segment_box_distance(level, level, box)) <= p.reach_m + 1e-9
+            ):
+                valid_boxes.append(box)
+            elif float(segment_box_distance(b_top, b_top, box)) <= arm_reach + 1e-9:
+                arm_boxes.append(box)
+        return _Placed(
+            cell=cell,
+            robot_id=robot_id,
+            base_m=base,
+            yaw_rad=float(pl.yaw_rad),
+            valid_boxes=tuple(valid_boxes),
+            arm_boxes=tuple(arm_boxes),
+            arm_box_tops_m=np.array([float(b.center[2] + b.size[2] / 2) for b in arm_boxes]),
+            table_top_z_m=top_z,
+            # a candidate moves any point by at most L·Δ; below h plus that a box may matter
+            margin_m=h_m + max_point_speed_m_per_rad(p) * delta_rad + arm_radius,
+        )
+
+    def scene(self, obstacles: Capsules, caps: tuple[Array, Array] | None = None) -> Scene:
+        """The scene with ``obstacles``; ``caps`` (the robot's capsules now) prunes far boxes."""
+        boxes = self.valid_boxes + self.arm_boxes
+        if caps is not None and self.arm_boxes:
+            # lowest point of the upper arm and forearm axes (capsules 1 and 2)
+            low = min(float(caps[0][1:3, 2].min()), float(caps[1][1:3, 2].min()))
+            near = low - self.arm_box_tops_m <= self.margin_m
+            boxes = self.valid_boxes + tuple(
+                b for b, m in zip(self.arm_boxes, near, strict=True) if m
+            )
+        return Scene(
+            robot=self.cell.robot,
+            base_m=self.base_m,
+            yaw_rad=self.yaw_rad,
+            obstacles=obstacles,
+            boxes=boxes,
+            table_top_z_m=self.table_top_z_m,
+        )
+
+    def capsules(self, q: Array) -> tuple[Array, Array]:
+        """The robot's four capsule axes at q (5,): starts (4, 3), ends (4, 3)."""
+        return capsules(self.cell.robot, self.base_m, self.yaw_rad, q)
+
+
+def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
+    """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order)."""
+    cell = spec.cell
+    robots = []
+    for r in spec.robots:
+        pl = cell.placement(r.robot_id)
+        tables = tuple(pl.tables[:2])
+        spots = [cell.spot(r.robot_id, t) for t in tables]
+        scene = _Placed.of(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
+            Capsules.empty()
+        )
+        robots.append(
+            make_robot_workload(
+                rng,
+                r.robot_id,
+                tables,
+                spots,
+                scene.valid,
+                spec.tasks_per_robot,
+                spec.tick_s,
+                radius_rad=spec.ball_radius_rad,
+                delay_max_s=spec.delay_max_s,
+            )
+        )
+    return Workload(robots=tuple(robots))
+
+
+@dataclass
+class _Robot:
+    """Mutable state of one robot inside :func:`run_batch` (never leaves it)."""
+
+    spec: RobotSpec
+    work: RobotWorkload
+    q: Array
+    task: int = 0
+    waiting: int = 0
+    moving: bool = False
+    done: bool = False
+    start_tick: int = 0
+    start_q: Array = field(default_factory=lambda: np.zeros(5))
+    direct_ticks: int = 1
+    subspace: Subspace | None = None
+    local_direction: int = 1
+    direction_changed: bool = False
+    went_around: bool = False
+    min_clearance: float = math.inf
+    arrived: bool = False  # reached the goal this tick; recorded once the tick's gaps are known
+
+
+def _direct_ticks(qi: Array, qf: Array, delta: float) -> int:
+    return max(1, math.ceil(float(np.linalg.norm(qf - qi)) / delta - 1e-9))
+
+
+def run_batch(spec: SimSpec, seed: int) -> BatchResult:
+    """Run one continuous simulation: every robot does ``spec.tasks_per_robot`` tasks.
+
+    Pure and deterministic: the workload and the per-tick decision order come
+    from two streams spawned from ``numpy.random.SeedSequence(seed)``, so the
+    same (spec, seed) always gives the same result, and two specs that differ
+    only in planner or strategy face the same tasks and delays.
+
+    Raises:
+        ConfigError: for an invalid spec or a cell whose spots admit no valid task end.
+        PlanningError: from the planner, e.g. a strategy degenerate for a task.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    work_ss, order_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    workload = make_workload(spec, np.random.default_rng(work_ss))
+    order_rng = np.random.default_rng(order_ss)
+    cell = spec.cell
+    ids = tuple(r.robot_id for r in spec.robots)
+    radii = np.asarray(cell.robot.radii_m, dtype=np.float64)
+    robots = [
+        _Robot(spec=r, work=w, q=w.ends[0].copy(), waiting=int(w.delay_ticks[0]))
+        for r, w in zip(spec.robots, workload.robots, strict=True)
+    ]
+    records: list[TaskRecord] = []
+    trajectory: list[Array] = [np.stack([r.q for r in robots])]
+    n = len(robots)
+    placed = [_Placed.of(cell, rid, spec.step.h_m, spec.step.delta_rad) for rid in ids]
+    # A peer farther than this from a robot at the start of a tick cannot change its
+    # decision: candidates move at most L·Δ, the peer's command at most L·Δ too, and the
+    # planner compares with h (the potential field with its influence distance ρ0).
+    influence = spec.step.h_m
+    if spec.planner is PlannerKind.POTENTIAL_FIELDS:
+        influence = max(influence, spec.pf.rho0_m)
+    reach = influence + 2.0 * max_point_speed_m_per_rad(cell.robot) * spec.step.delta_rad
+    caps_now = [placed[i].capsules(robots[i].q) for i in range(n)]
+    gaps = _pairwise_clearance(caps_now, radii)
+    k = 0
+    while not all(r.done for r in robots):
+        q_now = [r.q for r in robots]
+        caps_next: list[tuple[Array, Array] | None] = [None] * n
+        q_next: list[Array] = [q.copy() for q in q_now]
+        for i in order_rng.permutation(n):
+            rob = robots[i]
+            near = [j for j in range(n) if j != i and gaps[i, j] <= reach]
+            decided = _decide(spec, rob, k, placed[i], i, near, caps_now, caps_next, radii, records)
+            q_next[i] = decided
+            moved = not np.array_equal(decided, q_now[i])
+            caps_next[i] = placed[i].capsules(decided) if moved else None
+        for i, rob in enumerate(robots):
+            rob.q = q_next[i]
+        caps_now = [c if c is not None else caps_now[i] for i, c in enumerate(caps_next)]
+        gaps = _pairwise_clearance(caps_now, radii)
+        for i, rob in enumerate(robots):
+            if rob.moving or rob.arrived:
+                row = np.delete(gaps[i], i)
+                if row.size:
+                    rob.min_clearance = min(rob.min_clearance, float(row.min()))
+            if rob.arrived:
+                _finish_task(spec, rob, k + 1, arrived=True, records=records)
+        trajectory.append(np.stack(q_next))
+        k += 1
+    traj = np.stack(trajectory)
+    audit = None
+    if spec.audit:
+        audit = audit_trace(Trace(header=trace_header(cell, ids, spec.tick_s), q=traj))
+    return BatchResult(
+        seed=int(seed),
+        robot_ids=ids,
+        ticks=k,
+        tasks=tuple(records),
+        audit=audit,
+        trajectory=traj if spec.keep_trajectory else None,
+    )
+
+
+def _pairwise_clearance(caps: list[tuple[Array, Array]], radii: Array) -> Array:
+    """Surface distance (n, n) between every two robots' capsules (inf on the diagonal), m."""
+    n = len(caps)
+    starts = np.stack([c[0] for c in caps])  # (n, 4, 3)
+    ends = np.stack([c[1] for c in caps])
+    d = segment_distance(
+        starts[:, None, :, None, :],
+        ends[:, None, :, None, :],
+        starts[None, :, None, :, :],
+        ends[None, :, None, :, :],
+    )  # (n, n, 4, 4)
+    surface = d - radii[:, None] - radii[None, :]
+    out: Array = surface.reshape(n, n, -1).min(axis=-1)
+    out[np.diag_indices(n)] = np.inf
+    return out
+
+
+def _obstacles(
+    near: list[int],
+    caps_now: list[tuple[Array, Array]],
+    caps_next: list[tuple[Array, Array] | None],
+    radii: Array,
+) -> Capsules:
+    """The peers ``near`` at q and, where already decided and moving, at q_cmd."""
+    starts, ends = [], []
+    for j in near:
+        starts.append(caps_now[j][0])
+        ends.append(caps_now[j][1])
+        nxt = caps_next[j]
+        if nxt is not None:
+            starts.append(nxt[0])
+            ends.append(nxt[1])
+    if not starts:
+        return Capsules.empty()
+    s = np.concatenate(starts)
+    return Capsules(
+        starts=s, ends=np.concatenate(ends), radii=np.tile(radii, s.shape[0] // radii.shape[0])
+    )
+
+
+def _start_task(spec: SimSpec, rob: _Robot, k: int) -> None:
+    goal = rob.work.ends[rob.task + 1]
+    rob.moving = True
+    rob.start_tick = k
+    rob.start_q = rob.q.copy()
+    rob.direct_ticks = _direct_ticks(rob.q, goal, spec.step.delta_rad)
+    rob.direction_changed = False
+    rob.went_around = False
+    rob.min_clearance = math.inf
+    if spec.planner is PlannerKind.STRATEGY:
+        assert rob.spec.strategy is not None
+        rob.subspace = make_subspace(
+            rob.q, goal, np.asarray(rob.spec.strategy.v2, dtype=np.float64)
+        )
+        rob.local_direction = rob.spec.strategy.local_direction
+
+
+def _finish_task(
+    spec: SimSpec, rob: _Robot, end_tick: int, arrived: bool, records: list[TaskRecord]
+) -> None:
+    ticks = end_tick - rob.start_tick
+    causes = []
+    if rob.direction_changed:
+        causes.append(CAUSE_DIRECTION)
+    if ticks > spec.slow_factor * rob.direct_ticks:
+        causes.append(CAUSE_SLOW)
+    if not arrived:
+        causes.append(CAUSE_DEADLINE)
+    met = rob.went_around or rob.min_clearance <= spec.step.h_m
+    w = rob.work
+    records.append(
+        TaskRecord(
+            robot_id=rob.spec.robot_id,
+            index=rob.task,
+            start_table=w.tables[rob.task],
+            end_table=w.tables[rob.task + 1],
+            start_tick=rob.start_tick,
+            ticks=ticks,
+            direct_ticks=rob.direct_ticks,
+            success=not causes,
+            causes=tuple(causes),
+            went_around=rob.went_around,
+            met=met,
+            min_clearance_m=rob.min_clearance,
+        )
+    )
+    rob.moving = False
+    rob.arrived = False
+    rob.subspace = None
+    rob.task += 1
+    if rob.task >= w.tasks:
+        rob.done = True
+    else:
+        rob.waiting = int(w.delay_ticks[rob.task])
+
+
+def _decide(
+    spec: SimSpec,
+    rob: _Robot,
+    k: int,
+    place: _Placed,
+    i: int,
+    near: list[int],
+    caps_now: list[tuple[Array, Array]],
+    caps_next: list[tuple[Array, Array] | None],
+    radii: Array,
+    records: list[TaskRecord],
+) -> Array:
+    """The robot's command for tick k+1 with the peers ``near`` as obstacles.
+
+    Mutates the robot's state; a task abandoned at its deadline is recorded
+    here, an arrival is flagged (``rob.arrived``) and recorded by the caller.
+    """
+    if rob.done:
+        return rob.q
+    if not rob.moving:
+        if rob.waiting > 0:
+            rob.waiting -= 1
+            return rob.q
+        _start_task(spec, rob, k)
+    # A task abandoned at its deadline: the next one starts from here.
+    if k - rob.start_tick >= spec.deadline_factor * rob.direct_ticks:
+        _finish_task(spec, rob, k, arrived=False, records=records)
+        if rob.done:
+            return rob.q
+        if rob.waiting > 0:
+            rob.waiting -= 1
+            return rob.q
+        _start_task(spec, rob, k)
+    scene = place.scene(_obstacles(near, caps_now, caps_next, radii), caps_now[i])
+    goal = rob.work.ends[rob.task + 1]
+    if spec.planner is PlannerKind.STRATEGY:
+        assert rob.subspace is not None
+        res = plan_step(rob.q, rob.subspace, rob.local_direction, scene, spec.step)
+        if res.behaviour is not Behaviour.GOAL:
+            rob.went_around = True
+        if (
+            res.behaviour is Behaviour.DIRECTION_CHANGED
+            or res.local_direction != rob.local_direction
+        ):
+            rob.direction_changed = True
+        rob.local_direction = res.local_direction
+        rob.arrived = res.arrived
+        return np.asarray(res.q_next, dtype=np.float64)
+    fs = field_step(scene, rob.q, goal, spec.pf, spec.step.delta_rad)
+    if fs.held:
+        rob.went_around = True
+    rob.arrived = fs.arrived
+    return fs.q_next

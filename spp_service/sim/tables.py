@@ -1,0 +1,304 @@
+"""The rows of the paper's Tables II and III, their summaries, and the potential-field sweep.
+
+Table II (Problem 2, Section 3.2): robots r1 and r2 alone, four strategy
+pairs. Table III (Problem 3): all three robots with fold / fold-r2 / fold-r2
+against the potential-field baseline. A row is one continuous simulation
+(:func:`spp_service.sim.simulation.run_batch`) in which every robot performs
+``tasks`` tasks.
+
+Counting. Test i of a row is the i-th task of every moving robot; it
+succeeds when all of them succeeded, since the paper calls a motion of the
+system unsuccessful "if any of the robots cannot accomplish its task"
+(Section 2.2). ``tests`` is therefore the tasks per robot and ``success`` the
+number of tests without any fault; the per-robot task counts are reported
+too. ``met_fraction`` is the share of robot tasks that needed a go-around
+(or a hold, or a direction change) or came within h of a peer (DESIGN.md
+§10). ``min_clearance_m`` is the audit's smallest surface distance between
+two robots along the continuous motion (not only what the planner saw).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from multiprocessing import get_context
+from typing import Any
+
+from spp_service.errors import ConfigError
+from spp_service.model.cell import Cell
+from spp_service.planner.subspace import STRATEGIES, Strategy
+from spp_service.sim.potential_fields import DEFAULT_PF, PotentialFieldParams
+from spp_service.sim.simulation import (
+    CAUSE_DEADLINE,
+    CAUSE_DIRECTION,
+    CAUSE_SLOW,
+    BatchResult,
+    PlannerKind,
+    RobotSpec,
+    SimSpec,
+    run_batch,
+)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of a table: a name and the simulation it stands for."""
+
+    name: str
+    spec: SimSpec
+
+    @property
+    def method(self) -> str:
+        return self.spec.planner.value
+
+
+def table2_rows(cell: Cell, tasks: int) -> list[Row]:
+    """The four strategy pairs of Table II (r1 and r2 only, Problem 2)."""
+    names = [
+        ("go-up", "go-up"),
+        ("fold", "fold-r2"),
+        ("fold-r2", "go-up-hand-down"),
+        ("go-up-0.67", "go-up-hand-down"),
+    ]
+    pairs = [(STRATEGIES[a], STRATEGIES[b]) for a, b in names]
+    rows = []
+    for s1, s2 in pairs:
+        spec = SimSpec(
+            cell=cell,
+            robots=(RobotSpec("r1", s1), RobotSpec("r2", s2)),
+            tasks_per_robot=tasks,
+        )
+        rows.append(Row(name=f"{_label(s1)} vs {_label(s2)}", spec=spec))
+    return rows
+
+
+def table3_rows(cell: Cell, tasks: int, pf: PotentialFieldParams = DEFAULT_PF) -> list[Row]:
+    """Table III: fold vs fold vs fold (paper strategies) and the potential-field baseline."""
+    fold, fold_r2 = STRATEGIES["fold"], STRATEGIES["fold-r2"]
+    strategy = SimSpec(
+        cell=cell,
+        robots=(RobotSpec("r1", fold), RobotSpec("r2", fold_r2), RobotSpec("r3", fold_r2)),
+        tasks_per_robot=tasks,
+    )
+    fields = SimSpec(
+        cell=cell,
+        robots=(RobotSpec("r1"), RobotSpec("r2"), RobotSpec("r3")),
+        planner=PlannerKind.POTENTIAL_FIELDS,
+        pf=pf,
+        tasks_per_robot=tasks,
+    )
+    return [
+        Row(name="strategy-based (fold vs fold vs fold)", spec=strategy),
+        Row(
+            name=f"potential fields (eta={pf.eta:g}, rho0={pf.rho0_m:g} m, k_att={pf.k_att:g})",
+            spec=fields,
+        ),
+    ]
+
+
+def _label(s: Strategy) -> str:
+    return f"{s.name} ({', '.join(f'{x:g}' for x in s.v2)})"
+
+
+@dataclass(frozen=True)
+class RowSummary:
+    """What a table prints for one row (see the module docstring for the counting)."""
+
+    name: str
+    method: str
+    tests: int
+    success: int
+    robots: tuple[dict[str, Any], ...]
+    robot_tasks: int
+    robot_task_success: int
+    faults: dict[str, int]
+    overlaps: int
+    uncertified: int
+    met_fraction: float
+    min_clearance_m: float | None
+    min_lower_bound_m: float | None
+    mean_time_over_direct: float
+    ticks: int
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        """The row object of DESIGN.md §10 (plus the extra keys)."""
+        return {
+            "name": self.name,
+            "method": self.method,
+            "tests": self.tests,
+            "success": self.success,
+            "overlaps": self.overlaps,
+            "met_fraction": self.met_fraction,
+            "min_clearance_m": self.min_clearance_m,
+            "uncertified": self.uncertified,
+            "audit_min_lower_bound_m": self.min_lower_bound_m,
+            "faults": dict(self.faults),
+            "robot_tasks": self.robot_tasks,
+            "robot_task_success": self.robot_task_success,
+            "robots": [dict(r) for r in self.robots],
+            "mean_time_over_direct": self.mean_time_over_direct,
+            "ticks": self.ticks,
+            "simulated_s": round(self.ticks * 0.2, 1),
+            "wall_s": self.wall_s,
+        }
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def summarize(row: Row, result: BatchResult, wall_s: float) -> RowSummary:
+    """Counts of one row from its batch result (see the module docstring)."""
+    spec = row.spec
+    tests = spec.tasks_per_robot
+    ok_by_index = [True] * tests
+    robots = []
+    for r in spec.robots:
+        mine = result.tasks_of(r.robot_id)
+        for t in mine:
+            if not t.success:
+                ok_by_index[t.index] = False
+        entry: dict[str, Any] = {
+            "id": r.robot_id,
+            "tasks": len(mine),
+            "success": sum(t.success for t in mine),
+        }
+        if r.strategy is not None:
+            entry.update(
+                strategy=r.strategy.name,
+                v2=list(r.strategy.v2),
+                local_direction=r.strategy.local_direction,
+            )
+        robots.append(entry)
+    tasks = result.tasks
+    faults = {
+        c: sum(c in t.causes for t in tasks) for c in (CAUSE_DIRECTION, CAUSE_SLOW, CAUSE_DEADLINE)
+    }
+    audit = result.audit
+    robot_pair_min = None
+    lower = None
+    if audit is not None:
+        robot_pair_min = _finite_or_none(audit.min_robot_distance_m)
+        lower = _finite_or_none(audit.min_lower_bound_m)
+    return RowSummary(
+        name=row.name,
+        method=row.method,
+        tests=tests,
+        success=sum(ok_by_index),
+        robots=tuple(robots),
+        robot_tasks=len(tasks),
+        robot_task_success=sum(t.success for t in tasks),
+        faults=faults,
+        overlaps=audit.overlaps if audit is not None else 0,
+        uncertified=audit.uncertified if audit is not None else 0,
+        met_fraction=sum(t.met for t in tasks) / len(tasks),
+        min_clearance_m=robot_pair_min,
+        min_lower_bound_m=lower,
+        mean_time_over_direct=sum(t.time_ratio for t in tasks) / len(tasks),
+        ticks=result.ticks,
+        wall_s=wall_s,
+    )
+
+
+def _timed_run(spec: SimSpec, seed: int) -> tuple[BatchResult, float]:
+    t0 = time.perf_counter()
+    result = run_batch(spec, seed)
+    return result, time.perf_counter() - t0
+
+
+def run_specs(specs: Sequence[SimSpec], seed: int, workers: int) -> list[tuple[BatchResult, float]]:
+    """Run every spec with one seed, in a process pool of ``workers`` (1: in this process).
+
+    Each result comes with its own wall time in seconds. Raises ConfigError
+    for ``workers < 1``.
+    """
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    if workers == 1 or len(specs) == 1:
+        return [_timed_run(s, seed) for s in specs]
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(specs)), mp_context=get_context("spawn")
+    ) as pool:
+        futures = [pool.submit(_timed_run, s, seed) for s in specs]
+        return [f.result() for f in futures]
+
+
+def run_rows(
+    rows: Sequence[Row], seed: int, workers: int, keep_trajectory: bool = False
+) -> list[tuple[RowSummary, BatchResult]]:
+    """Run the rows (one simulation each, common random numbers: the same seed for all)."""
+    specs = [replace(r.spec, keep_trajectory=keep_trajectory) for r in rows]
+    out = []
+    for row, (result, wall) in zip(rows, run_specs(specs, seed, workers), strict=True):
+        out.append((summarize(row, result, wall), result))
+    return out
+
+
+PF_SWEEP_GRID: dict[str, tuple[float, ...]] = {
+    "eta": (1e-4, 3e-4, 1e-3, 3e-3, 1e-2),
+    "rho0_m": (0.08, 0.15, 0.25),
+    "k_att": (0.1, 0.3, 1.0),
+}
+"""The gains the sweep tries (every combination)."""
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    """One setting of the potential-field sweep and how it did."""
+
+    params: PotentialFieldParams
+    summary: RowSummary
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.summary
+        return {
+            "eta": self.params.eta,
+            "rho0_m": self.params.rho0_m,
+            "k_att": self.params.k_att,
+            "tests": s.tests,
+            "success": s.success,
+            "robot_task_success": s.robot_task_success,
+            "robot_tasks": s.robot_tasks,
+            "overlaps": s.overlaps,
+            "faults": dict(s.faults),
+            "min_clearance_m": s.min_clearance_m,
+            "mean_time_over_direct": s.mean_time_over_direct,
+        }
+
+
+def pf_sweep(
+    cell: Cell,
+    tasks: int,
+    seed: int,
+    workers: int,
+    grid: dict[str, Iterable[float]] | None = None,
+) -> tuple[SweepPoint, list[SweepPoint]]:
+    """Sweep the potential field's gains on the Table III workload; return (best, all points).
+
+    Every setting runs the same tasks (same seed). Best: most successful
+    robot tasks, then fewest overlaps, then the shortest mean time; an
+    overlap is not a success criterion of the paper, so it only breaks ties
+    — the table reports it next to the success count.
+    """
+    g = grid if grid is not None else PF_SWEEP_GRID
+    settings = [
+        PotentialFieldParams(eta=eta, rho0_m=rho0, k_att=k)
+        for eta, rho0, k in itertools.product(g["eta"], g["rho0_m"], g["k_att"])
+    ]
+    rows = [table3_rows(cell, tasks, pf)[1] for pf in settings]
+    results = run_rows(rows, seed, workers)
+    points = [SweepPoint(params=p, summary=s) for p, (s, _r) in zip(settings, results, strict=True)]
+    best = max(
+        points,
+        key=lambda p: (
+            p.summary.robot_task_success,
+            -p.summary.overlaps,
+            -p.summary.mean_time_over_direct,
+        ),
+    )
+    return best, points

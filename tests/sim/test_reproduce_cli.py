@@ -1,0 +1,65 @@
+"""``spp reproduce``: small runs through the real CLI; JSON contract keys; clean traces."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from spp_service.cli.main import main
+from spp_service.sim.audit import audit_trace
+from spp_service.sim.trace import read_trace
+
+ROW_KEYS = {"name", "method", "tests", "success", "overlaps", "met_fraction", "min_clearance_m"}
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, dict[str, object]]:
+    status = main(["reproduce", *argv])
+    out = capsys.readouterr().out
+    return status, json.loads(out)
+
+
+def test_table2_json_contract(capsys: pytest.CaptureFixture[str]) -> None:
+    status, doc = _run(capsys, "table2", "--tasks", "3", "--json", "--seed", "4", "--workers", "1")
+    assert status == 0
+    assert {"seed", "wall_s", "rows"} <= set(doc)
+    assert doc["seed"] == 4
+    rows = doc["rows"]
+    assert isinstance(rows, list) and len(rows) == 4
+    for row in rows:
+        assert set(row) >= ROW_KEYS
+        assert row["method"] == "strategy"
+        assert row["tests"] == 3
+        assert 0 <= row["success"] <= 3
+        assert row["overlaps"] == 0
+        assert 0.0 <= row["met_fraction"] <= 1.0
+        assert [r["id"] for r in row["robots"]] == ["r1", "r2"]
+
+
+def test_table3_json_and_traces_audit_clean(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    trace = tmp_path / "t3.jsonl"
+    status, doc = _run(
+        capsys, "table3", "--tasks", "3", "--json", "--trace", str(trace), "--workers", "2"
+    )
+    assert status == 0
+    rows = doc["rows"]
+    assert isinstance(rows, list)
+    assert [r["method"] for r in rows] == ["strategy", "potential_fields"]
+    strategy = rows[0]
+    assert set(strategy) >= ROW_KEYS
+    assert strategy["overlaps"] == 0
+    assert strategy["trace"] == str(trace)
+    # the trace on disk, audited on its own, agrees with the row
+    report = audit_trace(read_trace(trace))
+    assert report.overlaps == 0 and report.uncertified == 0
+    assert report.min_robot_distance_m == pytest.approx(strategy["min_clearance_m"])
+    assert Path(rows[1]["trace"]).exists()
+
+
+def test_bad_flags_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reproduce", "table2", "--tasks", "0"]) == 2
+    assert "--tasks" in capsys.readouterr().err
+    assert main(["reproduce", "table2", "--pf-sweep"]) == 2
