@@ -258,10 +258,10 @@ class CellRun:
 
     def _take_event(self, event: msg.JobEvent) -> None:
         _log.info(
-            "event",
+            "job event",
             robot=event.robot,
             job=event.job_id,
-            event=event.event.value,
+            kind=event.event.value,
             detail=event.detail,
         )
         if self._dispatcher is not None:

@@ -1,0 +1,138 @@
+"""``spp cell`` end to end: real processes, ptys and Zenoh on loopback (the slowest tests).
+
+Each test runs the whole three-robot cell as an operator would: separate
+``spp sim-controller`` and ``spp service`` processes under ``spp cell``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from spp_service.cellrun.process import CellProcess, alive, run_folder
+from spp_service.ops.client import ConnectOptions, OperatorClient
+from spp_service.service import messages as msg
+from spp_service.sim.trace import read_trace
+
+pytestmark = pytest.mark.timeout(240)
+
+CONTRACT_KEYS = ("seed", "wall_s", "jobs", "overlaps", "min_clearance_m", "tick_compute_us")
+
+
+def _assert_no_leftovers(family: dict[int, str], folder: Path | None) -> None:
+    left = {pid: cmd for pid, cmd in family.items() if alive(pid)}
+    assert not left, f"processes left behind: {left}"
+    assert folder is not None and not folder.exists(), f"run folder {folder} left behind"
+
+
+def test_small_run_completes_with_contract_keys(
+    start_cell: Callable[..., CellProcess], free_endpoint: str, tmp_path: Path
+) -> None:
+    trace, png = tmp_path / "run.jsonl", tmp_path / "closest.png"
+    cell = start_cell(
+        "--jobs", "2", "--json", "--seed", "3", "--name", "e2e1", "--listen", free_endpoint,
+        "--trace", str(trace), "--snapshot", str(png),
+    )  # fmt: skip
+    cell.wait_ready()
+    family = cell.children()
+    assert sum("sim-controller" in c for c in family.values()) == 3
+    assert sum(" service --config " in c for c in family.values()) == 3
+    folder = run_folder(family)
+    status, out = cell.finish(200)
+    doc = json.loads(out)
+    assert status == 0, (doc, cell.stderr_lines[-20:])
+    for key in CONTRACT_KEYS:
+        assert key in doc
+    assert doc["seed"] == 3 and doc["jobs"]["done"] == 6 and doc["jobs"]["failed"] == 0
+    assert doc["overlaps"] == 0
+    assert doc["min_clearance_m"] is not None and doc["min_clearance_m"] > 0
+    assert (
+        doc["tick_compute_us"]["p50"] > 0
+        and doc["tick_compute_us"]["p99"] >= doc["tick_compute_us"]["p50"]
+    )
+    assert doc["wall_s"] > 0
+    # The trace is the §10 format with every robot on every line.
+    t = read_trace(trace)
+    assert [r.id for r in t.header.robots] == ["r1", "r2", "r3"]
+    assert t.q.shape[0] > 10 and t.q.shape[1:] == (3, 5)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    _assert_no_leftovers(family, folder)
+
+
+def test_sigkill_of_a_service_is_survived_and_its_job_completes(
+    start_cell: Callable[..., CellProcess], free_endpoint: str
+) -> None:
+    cell = start_cell(
+        "--jobs", "2", "--json", "--seed", "5", "--name", "e2e2", "--listen", free_endpoint,
+        "--max-delay", "0.5",
+    )  # fmt: skip
+    cell.wait_ready()
+    events: queue.SimpleQueue[tuple[float, msg.JobEvent]] = queue.SimpleQueue()
+    states: queue.SimpleQueue[tuple[float, msg.RobotState]] = queue.SimpleQueue()
+    client = OperatorClient("e2e2", ConnectOptions(endpoints=(free_endpoint,)))
+    with (
+        client,
+        client.subscribe_events(lambda e, t: events.put((t, e))),
+        client.subscribe_states(lambda s, t: states.put((t, s))),
+    ):
+        # Wait until r2 has started its first job, then kill its service.
+        deadline = time.monotonic() + 60
+        while True:
+            _, event = events.get(timeout=max(deadline - time.monotonic(), 0.1))
+            if event.robot == "r2" and event.event == msg.EventKind.STARTED:
+                victim_job = event.job_id
+                break
+        pids = [p for p, c in cell.children().items() if "/r2/service.toml" in c]
+        assert len(pids) == 1
+        killed_at = time.time()
+        os.kill(pids[0], signal.SIGKILL)
+        cell.wait_line(r"service-r2 .* exited with status -9; restarting", 30)
+        status, out = cell.finish(200)
+    doc = json.loads(out)
+    assert status == 0, (doc, cell.stderr_lines[-20:])
+    assert doc["restarts"]["r2"] == 1 and doc["jobs"]["done"] == 6 and doc["overlaps"] == 0
+    seen_events = []
+    while not events.empty():
+        seen_events.append(events.get())
+    done_after = [
+        e for t, e in seen_events
+        if e.job_id == victim_job and e.event == msg.EventKind.DONE and t > killed_at
+    ]  # fmt: skip
+    assert done_after, "the killed service's accepted job never completed after restart"
+    # The others kept ticking while r2 was down (the first r2 state after the kill
+    # marks it back up).
+    seen_states = []
+    while not states.empty():
+        seen_states.append(states.get())
+    back = min(t for t, s in seen_states if s.robot == "r2" and t > killed_at + 0.5)
+    during = [s for t, s in seen_states if killed_at < t < back]
+    for robot in ("r1", "r3"):
+        seqs = [s.seq for s in during if s.robot == robot]
+        assert len(seqs) >= 3 and seqs == sorted(seqs), robot
+
+
+def test_ctrl_c_stops_every_child(
+    start_cell: Callable[..., CellProcess], free_endpoint: str
+) -> None:
+    """SIGINT, as a terminal's Ctrl-C sends it (SIGTERM: tests/ops/conftest.py)."""
+    signum = signal.SIGINT
+    cell = start_cell(
+        "--jobs", "0", "--duration", "120", "--name", f"e2e{signum}", "--listen", free_endpoint,
+        "--robots", "2",
+    )  # fmt: skip
+    cell.wait_ready()
+    family = cell.children()
+    assert len([c for c in family.values() if "sim-controller" in c]) == 2
+    folder = run_folder(family)
+    assert folder is not None and (folder / "r1" / "tty").is_symlink()
+    cell.signal(signum)
+    status, _ = cell.finish(60)
+    assert status == 128 + signum
+    _assert_no_leftovers(family, folder)

@@ -1,0 +1,83 @@
+"""The operator commands against a real idle cell, from outside through ``--listen``.
+
+Each command runs as its own ``spp`` process, as from a second terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from typing import Any
+
+import pytest
+
+pytestmark = pytest.mark.timeout(200)
+
+
+def spp(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "spp_service.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def test_status_lists_every_robot(idle_cell: Any) -> None:
+    done = spp("status", "--json", *idle_cell.flags())
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    robots = doc["robots"]
+    assert sorted(robots) == ["r1", "r2", "r3"]
+    for rid, status in robots.items():
+        assert status["state"]["robot"] == rid
+        assert status["state"]["mode"] == "idle"
+        assert status["queue"] == [] and status["active"] is None
+    one = spp("status", "--json", "--robot", "r2", *idle_cell.flags())
+    assert sorted(json.loads(one.stdout)["robots"]) == ["r2"]
+    text = spp("watch", "--once", *idle_cell.flags())
+    assert text.returncode == 0
+    assert [line.split()[0] for line in text.stdout.splitlines()[2:5]] == ["r1", "r2", "r3"]
+
+
+def test_dispatch_wait_and_errors_as_sent(idle_cell: Any) -> None:
+    done = spp(
+        "dispatch", "--robot", "r1", "--pick", "L1", "--place", "L2", "--job-id", "op-1",
+        "--wait", "--json", *idle_cell.flags(),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["robot"] == "r1" and doc["job_id"] == "op-1"
+    assert doc["result"]["event"] == "done"
+    # r1 does not serve L3: the service's error reply is shown as it was sent.
+    bad = spp("dispatch", "--robot", "r1", "--pick", "L3", "--place", "L1", *idle_cell.flags())
+    assert bad.returncode == 1
+    shown = bad.stderr.split("r1 replied ", 1)[1].strip()
+    reply = json.loads(shown)
+    assert reply["error"] == "unknown_table" and "L3" in reply["detail"]
+    nobody = spp("dispatch", "--pick", "L1", "--place", "C9", *idle_cell.flags())
+    assert nobody.returncode == 2 and "no robot" in nobody.stderr
+
+
+def test_estop_engages_all_fails_the_active_job_and_releases(idle_cell: Any) -> None:
+    # Without --robot: the only robot serving L2 and L3 is r2; its job is
+    # still running when the e-stop comes.
+    anyone = spp(
+        "dispatch", "--pick", "L3", "--place", "L2", "--job-id", "op-2", "--json",
+        *idle_cell.flags(),
+    )  # fmt: skip
+    assert anyone.returncode == 0, anyone.stderr
+    assert json.loads(anyone.stdout)["robot"] == "r2"
+    before = json.loads(spp("status", "--json", "--robot", "r2", *idle_cell.flags()).stdout)
+    assert before["robots"]["r2"]["active"]["job_id"] == "op-2"
+    on = spp("estop", "on", "--reason", "test", "--json", *idle_cell.flags())
+    assert on.returncode == 0, on.stderr
+    assert json.loads(on.stdout)["modes"] == {"r1": "estopped", "r2": "estopped", "r3": "estopped"}
+    status = json.loads(spp("status", "--json", *idle_cell.flags()).stdout)
+    assert all(s["state"]["mode"] == "estopped" for s in status["robots"].values())
+    assert status["robots"]["r2"]["active"] is None  # failed with reason estop
+    off = spp("estop", "off", "--json", *idle_cell.flags())
+    assert off.returncode == 0, off.stderr
+    assert set(json.loads(off.stdout)["modes"].values()) == {"idle"}
