@@ -168,6 +168,8 @@ class ScorbotDriver(ArmDriver):
         if self._closed:
             return
         self._closed = True
+        self._link_error = DriverUnavailable("the driver was closed")
+        self._event.set()  # a call waiting for a reply ends now
         for task in list(self._background):
             task.cancel()
         if self._background:
@@ -426,6 +428,8 @@ class ScorbotDriver(ArmDriver):
             replies += self._session.pop_replies()
             if len(replies) >= len(commands):
                 return replies
+            if self._closed:
+                raise DriverUnavailable("the driver was closed", self._session.history)
             if self._link_error is not None:
                 raise AclIOError(
                     f"serial link {self.url!r} lost: {self._link_error}", self._session.history
@@ -516,6 +520,9 @@ class ScorbotDriver(ArmDriver):
             on_data=self._on_data,
             on_error=self._on_error,
         )
+        if self._closed:  # closed while the port was opening (e.g. during a reconnect)
+            await self._close_transport()
+            raise DriverUnavailable("the driver was closed", self.history)
 
     async def _open_and_prepare(self) -> None:
         self._needs_sync = True  # a banner seen while syncing is a power-up, not a restart
@@ -557,6 +564,8 @@ class ScorbotDriver(ArmDriver):
             if attempt:
                 await asyncio.sleep(delay)
                 delay = min(2.0 * delay, cfg.backoff_max_s)
+            if self._closed:
+                raise DriverUnavailable("the driver was closed", self.history)
             await self._close_transport()
             try:
                 await self._open_and_prepare()

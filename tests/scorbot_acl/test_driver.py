@@ -293,3 +293,29 @@ async def test_a_cancelled_call_leaves_the_link_in_step(
     reading = await arm.read_joints()
     assert reading.counts == (0, 0, 0, 0, 0)
     assert arm.stats.retries == 0
+
+
+async def test_close_ends_a_waiting_call(arm: ScorbotDriver, sim: SimController) -> None:
+    sim.set_faults(mute=True)
+    sent = arm.stats.total_bytes_out
+    call = asyncio.create_task(arm.read_joints(), name="read-then-close")
+    while arm.stats.total_bytes_out == sent:  # noqa: ASYNC110 (poll: LISTPV written)
+        await asyncio.sleep(0.002)
+    await arm.close()
+    with pytest.raises(DriverUnavailable, match="closed"):
+        await call
+
+
+async def test_close_during_reconnect_backoff(sim: SimController, config: DriverConfig) -> None:
+    cfg = config.model_copy(update={"reconnect_attempts": 50, "backoff_initial_s": 0.05})
+    arm = ScorbotDriver(sim.port, config=cfg)
+    await arm.connect()
+    sim.unplug()
+    call = asyncio.create_task(arm.read_joints(), name="read-while-unplugged")
+    while arm.connected:  # noqa: ASYNC110 (poll: the driver noticed the loss)
+        await asyncio.sleep(0.005)
+    await arm.close()
+    sim.replug()  # too late: a closed driver must not open the port again
+    with pytest.raises(DriverUnavailable):
+        await call
+    assert not arm.connected
