@@ -52,7 +52,8 @@ from spp_service.ops.client import (
     RobotStatus,
 )
 from spp_service.service import messages as msg
-from spp_service.sim.trace import TraceBox, TraceHeader, TraceRobot, TraceWriter
+from spp_service.sim.simulation import trace_header
+from spp_service.sim.trace import TraceWriter
 
 _log = structlog.get_logger(__name__)
 
@@ -174,33 +175,6 @@ def _placements(cell: Cell, robots: list[str]) -> list[Placement]:
             Placement(robot=rid, base_m=(base[0], base[1], base[2]), yaw_rad=float(p.yaw_rad))
         )
     return out
-
-
-def _trace_header(cell: Cell, placements: list[Placement], tick_s: float) -> TraceHeader:
-    rp = cell.robot
-    robots = tuple(
-        TraceRobot(
-            id=p.robot,
-            base_m=p.base_m,
-            yaw_rad=p.yaw_rad,
-            d1_m=rp.d1_m,
-            a1_m=rp.a1_m,
-            a2_m=rp.a2_m,
-            a3_m=rp.a3_m,
-            lt_m=rp.lt_m,
-            radii_m=rp.radii_m,
-        )
-        for p in placements
-    )
-    boxes = tuple(
-        TraceBox(
-            center_m=(float(b.center[0]), float(b.center[1]), float(b.center[2])),
-            size_m=(float(b.size[0]), float(b.size[1]), float(b.size[2])),
-            yaw_rad=float(b.yaw_rad),
-        )
-        for b in cell.boxes()
-    )
-    return TraceHeader(tick_s=tick_s, robots=robots, boxes=boxes)
 
 
 class CellRun:
@@ -452,7 +426,7 @@ class CellRun:
             stack.enter_context(client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)))
             writer = None
             if self.options.trace is not None:
-                header = _trace_header(self.cell, self.placements, self.options.tick_period_s)
+                header = trace_header(self.cell, tuple(self.robot_ids), self.options.tick_period_s)
                 try:
                     writer = stack.enter_context(TraceWriter(self.options.trace, header))
                 except OSError as exc:
