@@ -60,6 +60,8 @@ _REPLY_BYTES_PER_COMMAND = 110
 #: Shortest and longest waypoint duration (s): MOVE takes hundredths of a second.
 _MIN_DURATION_S = 0.01
 _MAX_DURATION_S = 1000.0
+#: Faults that a successful ``CON`` ends (the controller accepted servo control again).
+_CLEARED_BY_SERVO_ON: tuple[FaultKind, ...] = ("impact", "control_disabled", "controller_restarted")
 
 
 class ScorbotDriver(ArmDriver):
@@ -179,16 +181,7 @@ class ScorbotDriver(ArmDriver):
     async def servo(self, on: bool) -> None:
         """``CON`` / ``COFF``. Servo on clears an impact / servo-off / restart fault."""
         await self._simple(dialect.con() if on else dialect.coff(), retry=True)
-        if (
-            on
-            and self._fault is not None
-            and self._fault.kind
-            in (
-                "impact",
-                "control_disabled",
-                "controller_restarted",
-            )
-        ):
+        if on and self._fault is not None and self._fault.kind in _CLEARED_BY_SERVO_ON:
             self._fault = None
 
     async def home(self) -> None:

@@ -27,7 +27,12 @@ class TickStats:
 
 @dataclass(frozen=True)
 class LinkStats:
-    """A snapshot of the driver's line statistics (``as_dict`` for publishing)."""
+    """A snapshot of the driver's line statistics (``as_dict`` for publishing).
+
+    ``over_budget_ticks``: ticks that used more than the budget (80 % of the
+    line's capacity) in either direction; ``slow_ticks``: ticks whose exchange
+    took longer than the tick period; means are over the last 250 ticks.
+    """
 
     baud: int
     tick_period_s: float
@@ -42,6 +47,7 @@ class LinkStats:
     mean_seconds: float
     max_seconds: float
     over_budget_ticks: int
+    slow_ticks: int
     total_bytes_out: int
     total_bytes_in: int
     timeouts: int
@@ -70,6 +76,7 @@ class StatsRecorder:
         self.max_in = 0
         self.max_seconds = 0.0
         self.over_budget = 0
+        self.slow = 0
         self.total_out = 0
         self.total_in = 0
         self.timeouts = 0
@@ -86,6 +93,8 @@ class StatsRecorder:
         self.max_seconds = max(self.max_seconds, tick.seconds)
         if max(tick.bytes_out, tick.bytes_in) > self.budget:
             self.over_budget += 1
+        if tick.seconds > self.tick_period_s:
+            self.slow += 1
 
     def count_bytes(self, out: int = 0, into: int = 0) -> None:
         """Add to the link totals (every exchange, streamed or not)."""
@@ -110,6 +119,7 @@ class StatsRecorder:
             mean_seconds=sum(t.seconds for t in recent) / n if n else 0.0,
             max_seconds=self.max_seconds,
             over_budget_ticks=self.over_budget,
+            slow_ticks=self.slow,
             total_bytes_out=self.total_out,
             total_bytes_in=self.total_in,
             timeouts=self.timeouts,
