@@ -138,9 +138,13 @@ Joints = Annotated[
 
 
 class _Message(BaseModel):
-    """Base of all payloads: frozen, strict types, unknown fields ignored."""
+    """Base of all payloads: frozen, unknown fields ignored, no NaN/infinity.
 
-    model_config = ConfigDict(frozen=True, extra="ignore", strict=True, allow_inf_nan=False)
+    Reading a payload (:func:`decode`) is strict (no type coercion); building
+    one in Python accepts the usual conveniences (lists for tuples, enum values).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="ignore", allow_inf_nan=False)
 
 
 class RobotState(_Message):
@@ -414,9 +418,9 @@ def decode(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
     """
     obj = parse_json(payload)
     try:
-        # JSON mode validation: enums from their values, tuples from arrays,
-        # still strict about types (model_config strict=True).
-        return model.model_validate_json(json.dumps(obj, allow_nan=False))
+        # strict JSON-mode validation: enums from their values, tuples from
+        # arrays, but no "5" for an int nor 5 for a string.
+        return model.model_validate_json(json.dumps(obj, allow_nan=False), strict=True)
     except ValidationError as exc:
         raise MessageError(ErrorCode.INVALID, _describe(exc)) from exc
 

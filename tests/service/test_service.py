@@ -312,6 +312,42 @@ async def test_frozen_peer_makes_the_robot_hold(
             token.undeclare()
 
 
+async def test_gone_peer_is_a_stopped_obstacle(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        async with running(service):
+            obs = await observer()
+            # r2 parked at its spot on the shared table L2, then its token goes away
+            token = obs.session.liveliness().declare_token(m.alive_key(CELL, "r2"))
+            q2 = tuple(float(x) for x in cell.spot("r2", "L2"))
+            parked = m.RobotState.model_validate(
+                {"robot": "r2", "seq": 1, "stamp": 0.0, "q": q2, "q_cmd": q2, "mode": "idle"}
+            )
+            obs.put(m.state_key(CELL, "r2"), parked)
+            await obs.state(lambda s: s.robot == "r1" and s.clearance is not None)
+            token.undeclare()
+            # r2's state grows old, but a gone peer does not make r1 hold: it is an obstacle
+            ok, _ = await obs.job({"job_id": "g-1", "pick": "L2", "place": "L1"})
+            assert ok
+            seen: list[m.RobotState] = []
+
+            def record(state: m.RobotState) -> bool:
+                if state.robot == "r1" and state.job == "g-1":
+                    seen.append(state)
+                return state.robot == "r1" and state.job is None and bool(seen)
+
+            await obs.state(record, wait_s=60)
+            done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
+            assert done.event is m.EventKind.DONE
+            assert all(s.mode is m.Mode.MOVING for s in seen)
+            assert all(s.problem is m.Problem.P1 for s in seen if s.problem is not None)
+            clearances = [s.clearance for s in seen if s.clearance is not None]
+            assert clearances and min(clearances) > 0.0
+            assert min(clearances) < 0.5  # r2's parked arm was near r1's path at L2
+
+
 async def test_estop_engages_within_one_tick_keeps_queue_and_releases(
     tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
 ) -> None:
@@ -412,45 +448,107 @@ def _write_toml(config: ServiceConfig, path: Path) -> None:
     )
 
 
-async def test_sigterm_of_spp_service_exits_zero(
-    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
-) -> None:
-    spp = Path(sys.executable).with_name("spp")
-    with _sim(cell, tmp_path) as sim, socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as notify:
-        notify_path = tmp_path / "notify.sock"
-        notify.bind(str(notify_path))
-        notify.setblocking(False)
-        config_path = tmp_path / "r1.toml"
-        _write_toml(_config(tmp_path, sim.port, endpoint), config_path)
-        env = {**os.environ, "NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "1000000"}
-        proc = await asyncio.create_subprocess_exec(
+class Spawned:
+    """``spp service`` as a subprocess, with systemd's notify socket played by the test."""
+
+    def __init__(self, config_path: Path, notify_path: Path) -> None:
+        self.config_path = config_path
+        self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.notify.bind(str(notify_path))
+        self.notify.setblocking(False)
+        self.env = {**os.environ, "NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "1000000"}
+        self.proc: asyncio.subprocess.Process | None = None
+        self.messages: list[bytes] = []
+
+    async def start(self) -> None:
+        spp = Path(sys.executable).with_name("spp")
+        self.messages = []
+        self.proc = await asyncio.create_subprocess_exec(
             str(spp),
             "service",
             "--config",
-            str(config_path),
+            str(self.config_path),
             stdout=subprocess.DEVNULL,
             stderr=asyncio.subprocess.PIPE,
-            env=env,
+            env=self.env,
         )
+
+    async def notified(self, *needles: bytes) -> None:
+        """Wait until systemd would have seen every one of ``needles``."""
         loop = asyncio.get_running_loop()
+        async with asyncio.timeout(60):
+            while not all(any(n in x for x in self.messages) for n in needles):
+                self.messages.append(await loop.sock_recv(self.notify, 4096))
+
+    async def finish(self, sig: int) -> tuple[int, str]:
+        assert self.proc is not None
+        self.proc.send_signal(sig)
+        async with asyncio.timeout(30):
+            _, stderr = await self.proc.communicate()
+        assert self.proc.returncode is not None
+        while True:  # what it sent on the way out
+            try:
+                self.messages.append(self.notify.recv(4096))
+            except BlockingIOError:
+                break
+        return self.proc.returncode, stderr.decode()
+
+    async def close(self) -> None:
+        if self.proc is not None and self.proc.returncode is None:
+            self.proc.kill()
+            await self.proc.wait()
+        self.notify.close()
+
+
+async def test_sigterm_of_spp_service_exits_zero(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        config_path = tmp_path / "r1.toml"
+        _write_toml(_config(tmp_path, sim.port, endpoint), config_path)
+        service = Spawned(config_path, tmp_path / "notify.sock")
         try:
-            messages: list[bytes] = []
-            async with asyncio.timeout(60):
-                while not any(b"READY=1" in x for x in messages) or not any(
-                    b"WATCHDOG=1" in x for x in messages
-                ):
-                    messages.append(await loop.sock_recv(notify, 4096))
+            await service.start()
+            await service.notified(b"READY=1", b"WATCHDOG=1", b"STATUS=")
             obs = await observer()
             await obs.state(lambda s: s.robot == "r1")
-            proc.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(30):
-                _, stderr = await proc.communicate()
+            status, stderr = await service.finish(signal.SIGTERM)
         finally:
-            if proc.returncode is None:
-                proc.kill()
-                await proc.wait()
-        assert proc.returncode == 0, stderr.decode()[-2000:]
-        logs = [json.loads(line) for line in stderr.decode().splitlines() if line.startswith("{")]
+            await service.close()
+        assert status == 0, stderr[-2000:]
+        assert any(b"STOPPING=1" in x for x in service.messages)
+        logs = [json.loads(line) for line in stderr.splitlines() if line.startswith("{")]
         names = [entry.get("event") for entry in logs]
         assert "service.ready" in names and "service.stopped" in names
         assert names.index("zenoh.closed") < names.index("driver.closed")
+        assert all(entry.get("robot") == "r1" for entry in logs if "event" in entry)
+
+
+async def test_sigkill_then_restart_completes_the_accepted_job(
+    tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        config_path = tmp_path / "r1.toml"
+        _write_toml(_config(tmp_path, sim.port, endpoint), config_path)
+        service = Spawned(config_path, tmp_path / "notify.sock")
+        try:
+            await service.start()
+            await service.notified(b"READY=1")
+            obs = await observer()
+            ok, reply = await obs.job({"job_id": "k-1", "pick": "L2", "place": "L1"})
+            assert ok and reply["job_id"] == "k-1"
+            await obs.state(lambda s: s.mode is m.Mode.MOVING and s.job == "k-1")
+            status, _ = await service.finish(signal.SIGKILL)
+            assert status == -signal.SIGKILL
+            await service.start()
+            await service.notified(b"READY=1")
+            again = await observer()
+            done = await again.event(
+                lambda e: e.job_id == "k-1" and e.event in (m.EventKind.DONE, m.EventKind.FAILED)
+            )
+            assert done.event is m.EventKind.DONE
+            status, stderr = await service.finish(signal.SIGTERM)
+            assert status == 0, stderr[-2000:]
+        finally:
+            await service.close()
+        assert _near(sim.joint_radians(), cell.spot("r1", "L1"))
