@@ -120,6 +120,7 @@ class Cell(BaseModel):
     )
 
     _spots: dict[tuple[str, str], NDArray[np.float64]] = PrivateAttr(default_factory=dict)
+    _boxes: tuple[Box, ...] = PrivateAttr(default=())
 
     @model_validator(mode="after")
     def _consistent(self) -> Cell:
@@ -154,6 +155,7 @@ class Cell(BaseModel):
                         f"{list(placement[s.robot].tables)}"
                     )
                 self._spots[(s.robot, t.name)] = self._solve_spot(placement[s.robot], t, s, where)
+        self._boxes = tuple(t.box() for t in self.tables)
         self._check_bases(table_by_name)
         self._check_parked()
         return self
@@ -178,7 +180,7 @@ class Cell(BaseModel):
             raise ValueError(f"{where}: unreachable spot: {exc}") from exc
 
     def _check_bases(self, table_by_name: dict[str, Table]) -> None:
-        boxes = [t.box() for t in self.tables]
+        boxes = self._boxes
         radii = np.asarray(self.robot.radii_m)
         for r in self.robots:
             s, e = capsules(self.robot, np.array(r.base_m), r.yaw_rad, np.zeros(5))
@@ -244,8 +246,8 @@ class Cell(BaseModel):
         return q.copy()
 
     def boxes(self) -> list[Box]:
-        """The tables as static box obstacles, in file order."""
-        return [t.box() for t in self.tables]
+        """The tables as static box obstacles, in file order (built once; boxes are immutable)."""
+        return list(self._boxes)
 
     def table_top_z_m(self, robot_id: str) -> float:
         """The working-surface height for ``robot_id``'s scene, m: the lowest table top.

@@ -19,6 +19,7 @@ Two independent implementations answer the same question:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -33,6 +34,7 @@ __all__ = [
     "BoxSet",
     "Capsules",
     "FclScene",
+    "box_set",
     "capsule_box_clearance",
     "capsule_clearance",
     "capsule_clearances",
@@ -149,6 +151,10 @@ class Capsules:
     radii: FloatArray
     _dirs: FloatArray = field(init=False, repr=False, compare=False)
     _len2: FloatArray = field(init=False, repr=False, compare=False)
+    _ref: FloatArray = field(init=False, repr=False, compare=False)
+    _right: FloatArray = field(init=False, repr=False, compare=False)
+    _d2o: FloatArray = field(init=False, repr=False, compare=False)
+    _oo: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         starts = np.ascontiguousarray(self.starts, dtype=np.float64).reshape(-1, 3)
@@ -159,15 +165,28 @@ class Capsules:
                 f"Capsules: starts {starts.shape}, ends {ends.shape} and radii {radii.shape} "
                 "must be (m, 3), (m, 3), (m,)"
             )
-        if np.any(radii < 0) or not np.all(np.isfinite(radii)):
-            raise ConfigError(f"Capsules: radii must be finite and >= 0, got {radii.tolist()}")
-        if not (np.all(np.isfinite(starts)) and np.all(np.isfinite(ends))):
-            raise ConfigError("Capsules: starts and ends must be finite")
+        # One finiteness test for everything (a NaN or inf anywhere shows in the sum).
+        if not np.isfinite(starts.sum() + ends.sum() + radii.sum()) or (radii < 0).any():
+            raise ConfigError(
+                "Capsules: starts, ends and radii must be finite and radii >= 0, got radii "
+                f"{radii.tolist()}"
+            )
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "ends", ends)
         object.__setattr__(self, "radii", radii)
-        object.__setattr__(self, "_dirs", ends - starts)
-        object.__setattr__(self, "_len2", _dot(ends - starts, ends - starts))
+        dirs = ends - starts
+        # For the batched distance: coordinates relative to a reference point
+        # (keeps |s - o|^2 = |s|^2 - 2 s.o + |o|^2 free of cancellation far from
+        # the origin) and the obstacle side of the dot products as one matrix.
+        ref = starts[0].copy() if len(starts) else np.zeros(3)
+        rel = starts - ref
+        right = np.concatenate([rel, dirs]).T  # (3, 2m)
+        object.__setattr__(self, "_dirs", dirs)
+        object.__setattr__(self, "_len2", (dirs * dirs).sum(axis=1))
+        object.__setattr__(self, "_ref", ref)
+        object.__setattr__(self, "_right", right)
+        object.__setattr__(self, "_d2o", (dirs * rel).sum(axis=1))
+        object.__setattr__(self, "_oo", (rel * rel).sum(axis=1))
 
     @classmethod
     def empty(cls) -> Capsules:
@@ -203,28 +222,25 @@ def capsule_clearances(
     no decision depends on.
     """
     s = np.asarray(starts, dtype=np.float64)
-    e = np.asarray(ends, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)
     batch = s.shape[:-1]
-    if len(obstacles) == 0:
+    m = len(obstacles)
+    if m == 0:
         return np.full(batch, np.inf)
-    # Component-wise (x, y, z separately): cheaper than einsum on these small arrays.
-    d1 = e - s
-    d1x, d1y, d1z = d1[..., 0, None], d1[..., 1, None], d1[..., 2, None]  # (..., 1)
-    d2x, d2y, d2z = obstacles._dirs.T  # (m,)
-    rx = s[..., 0, None] - obstacles.starts[:, 0]  # (..., m)
-    ry = s[..., 1, None] - obstacles.starts[:, 1]
-    rz = s[..., 2, None] - obstacles.starts[:, 2]
+    flat = s.reshape(-1, 3) - obstacles._ref
+    d1 = np.asarray(ends, dtype=np.float64).reshape(-1, 3) - obstacles._ref - flat
+    n = flat.shape[0]
+    # All dot products between (s, d1) and (o, d2) in one matrix product.
+    g = np.concatenate([flat, d1]) @ obstacles._right  # (2n, 2m)
+    s_o, s_d2, d1_o, b = g[:n, :m], g[:n, m:], g[n:, :m], g[n:, m:]
+    a = np.einsum("ij,ij->i", d1, d1)[:, None]
+    d1_s = np.einsum("ij,ij->i", d1, flat)[:, None]
+    s_s = np.einsum("ij,ij->i", flat, flat)[:, None]
     sq = _min_sq_distance(
-        d1x * d1x + d1y * d1y + d1z * d1z,
-        d1x * d2x + d1y * d2y + d1z * d2z,
-        d1x * rx + d1y * ry + d1z * rz,
-        obstacles._len2,
-        rx * d2x + ry * d2y + rz * d2z,
-        rx * rx + ry * ry + rz * rz,
+        a, b, d1_s - d1_o, obstacles._len2, s_d2 - obstacles._d2o, s_s - 2.0 * s_o + obstacles._oo
     )
     surface = np.sqrt(sq) - obstacles.radii
-    result: FloatArray = surface.min(axis=-1) - rad
+    result: FloatArray = surface.min(axis=-1).reshape(batch) - rad
     return result
 
 
@@ -242,51 +258,121 @@ def capsule_clearance(
     return result
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Box:
     """A static box obstacle: ``center`` (3,) and full ``size`` (3,) in metres, turned by
-    ``yaw_rad`` about the vertical axis through its centre."""
+    ``yaw_rad`` about the vertical axis through its centre.
+
+    Immutable (read-only arrays); compared and hashed by identity, so that a
+    scene can reuse the stacked arrays of the same boxes (:func:`box_set`)."""
 
     center: FloatArray
     size: FloatArray
     yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        center = np.asarray(self.center, dtype=np.float64)
-        size = np.asarray(self.size, dtype=np.float64)
+        center = np.array(self.center, dtype=np.float64)
+        size = np.array(self.size, dtype=np.float64)
         if center.shape != (3,) or not np.all(np.isfinite(center)):
             raise ConfigError(f"Box: center must be 3 finite numbers, got {center.tolist()}")
         if size.shape != (3,) or not np.all(size > 0) or not np.all(np.isfinite(size)):
             raise ConfigError(f"Box: size must be 3 positive numbers, got {size.tolist()}")
         if not np.isfinite(self.yaw_rad):
             raise ConfigError(f"Box: yaw_rad must be finite, got {self.yaw_rad}")
+        center.setflags(write=False)
+        size.setflags(write=False)
         object.__setattr__(self, "center", center)
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "yaw_rad", float(self.yaw_rad))
 
 
 class BoxSet:
-    """Boxes stacked into arrays for batched queries (built once per scene)."""
+    """Boxes stacked into arrays for batched queries.
+
+    Segments are taken into every box's frame with one matrix product:
+    ``local = p @ R - c @ R`` with ``R``'s columns the box axes.
+    """
 
     def __init__(self, boxes: Sequence[Box]) -> None:
         self.boxes = tuple(boxes)
+        nb = len(self.boxes)
         self.centers = np.array([b.center for b in self.boxes]).reshape(-1, 3)
         self.halves = np.array([b.size / 2.0 for b in self.boxes]).reshape(-1, 3)
         yaw = np.array([b.yaw_rad for b in self.boxes], dtype=np.float64)
         self.cos_yaw = np.cos(yaw)
         self.sin_yaw = np.sin(yaw)
         self.tops = self.centers[:, 2] + self.halves[:, 2]
+        rot = np.zeros((nb, 3, 3))
+        rot[:, 0, 0] = self.cos_yaw
+        rot[:, 0, 1] = -self.sin_yaw
+        rot[:, 1, 0] = self.sin_yaw
+        rot[:, 1, 1] = self.cos_yaw
+        rot[:, 2, 2] = 1.0
+        self._rot = np.ascontiguousarray(rot.transpose(1, 0, 2).reshape(3, 3 * nb))  # (3, 3nb)
+        self._c_rot = np.einsum("ji,jik->jk", self.centers, rot)  # (nb, 3): c_j @ R_j
 
     def __len__(self) -> int:
         return len(self.boxes)
 
+    def _local(self, p0: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Segment starts and directions (N, 3) in every box frame -> (N, nb, 3) each."""
+        n, nb = p0.shape[0], len(self.boxes)
+        a = (p0 @ self._rot).reshape(n, nb, 3) - self._c_rot
+        b = (d @ self._rot).reshape(n, nb, 3)
+        return a, b
+
     def segment_distances(self, p0: ArrayLike, p1: ArrayLike) -> FloatArray:
         """Exact distances from segments ``p0-p1`` (..., 3) to every box -> (..., nb), metres."""
-        p0a = np.asarray(p0, dtype=np.float64)[..., None, :]
-        p1a = np.asarray(p1, dtype=np.float64)[..., None, :]
-        return _segment_box_distance_stacked(
-            p0a, p1a, self.centers, self.halves, self.cos_yaw, self.sin_yaw
+        s0 = np.asarray(p0, dtype=np.float64)
+        s1 = np.broadcast_to(np.asarray(p1, dtype=np.float64), s0.shape)
+        batch = s0.shape[:-1]
+        flat0 = s0.reshape(-1, 3)
+        a, b = self._local(flat0, s1.reshape(-1, 3) - flat0)
+        h = np.broadcast_to(self.halves, a.shape)
+        dist = _segment_box_distance_local(a.reshape(-1, 3), b.reshape(-1, 3), h.reshape(-1, 3))
+        return dist.reshape(*batch, len(self.boxes))
+
+    def clearance_below(
+        self, starts: ArrayLike, ends: ArrayLike, radii: ArrayLike, ceiling: ArrayLike
+    ) -> FloatArray:
+        """``min(ceiling, clearance of capsule sets to the boxes)`` per set, exactly.
+
+        ``starts``, ``ends`` (k, n, 3), ``radii`` (n,), ``ceiling`` (k,), metres.
+        Cheap bounds decide most (capsule, box) pairs: the distance between
+        the segment's bounding box and the box is a lower bound, the nearer
+        endpoint's distance an upper bound. Only pairs whose lower bound is
+        below both the ceiling and every upper bound of their set are solved
+        exactly (:func:`_segment_box_distance_local`), so the result equals
+        the exact minimum.
+        """
+        s = np.asarray(starts, dtype=np.float64)
+        cap = np.array(ceiling, dtype=np.float64)
+        k, n = s.shape[0], s.shape[1]
+        nb = len(self.boxes)
+        if nb == 0:
+            return cap
+        rad = np.repeat(np.asarray(radii, dtype=np.float64), nb)  # (n * nb,) per pair of a set
+        flat0 = s.reshape(-1, 3)
+        a, b = self._local(flat0, np.asarray(ends, dtype=np.float64).reshape(-1, 3) - flat0)
+        a1 = a + b
+        h = self.halves
+        gap = np.maximum(np.maximum(np.minimum(a, a1) - h, -h - np.maximum(a, a1)), 0.0)
+        lower = np.sqrt(np.einsum("...i,...i->...", gap, gap)).reshape(k, n * nb) - rad
+        g0 = a - np.minimum(np.maximum(a, -h), h)
+        g1 = a1 - np.minimum(np.maximum(a1, -h), h)
+        end_sq = np.minimum(
+            np.einsum("...i,...i->...", g0, g0), np.einsum("...i,...i->...", g1, g1)
         )
+        upper = np.sqrt(end_sq).reshape(k, n * nb) - rad
+        best: FloatArray = np.minimum(cap, upper.min(axis=1))
+        need = lower < best[:, None]
+        if need.any():
+            rows, cols = np.nonzero(need)
+            seg = rows * n + cols // nb
+            box = cols % nb
+            exact = _segment_box_distance_local(a[seg, box], b[seg, box], h[box]) - rad[cols]
+            np.minimum.at(best, rows, exact)
+        return best
 
     def top_below(self, points: ArrayLike) -> FloatArray:
         """The highest top (...) of the boxes whose footprint holds each point (..., 3);
@@ -301,62 +387,57 @@ class BoxSet:
         return result
 
 
-def _segment_box_distance_stacked(
-    p0: FloatArray,
-    p1: FloatArray,
-    centers: FloatArray,
-    halves: FloatArray,
-    cos_yaw: FloatArray,
-    sin_yaw: FloatArray,
-) -> FloatArray:
-    """Distance from segments (..., 1, 3) to boxes (nb, ...) -> (..., nb); exact.
+@functools.lru_cache(maxsize=64)
+def box_set(boxes: tuple[Box, ...]) -> BoxSet:
+    """The :class:`BoxSet` of ``boxes``, built once per tuple of (immutable) boxes.
 
-    In the box frame the squared distance of p(t) = A + t B to the box is
+    A cell's boxes are the same objects every tick (:meth:`Cell.boxes`), so
+    the live tick and the simulation stack them once.
+    """
+    return BoxSet(boxes)
+
+
+def _segment_box_distance_local(a: FloatArray, b: FloatArray, h: FloatArray) -> FloatArray:
+    """Exact distance from segments ``a + t b``, t in [0, 1], to boxes ``|x_i| <= h_i``.
+
+    All arrays (M, 3) in the box frames -> (M,). The squared distance is
     convex and piecewise quadratic in t, with pieces that change where a
     coordinate crosses a face plane (at most six knots, plus the ends). Its
-    derivative ``g(t) = 2 sum_i B_i (p_i - clamp(p_i))`` is therefore
-    non-decreasing and linear between knots: the minimiser is the end where g
+    derivative ``g(t) = 2 sum_i b_i (p_i - clamp(p_i))`` is therefore
+    non-decreasing and linear between knots: the minimiser is an end where g
     does not change sign, or the root of g between the last knot with g <= 0
-    and the first with g > 0 (consecutive knots), found by linear interpolation.
+    and the first with g > 0 (consecutive knots, no sorting needed), found by
+    linear interpolation.
     """
-    rel0 = p0 - centers
-    rel1 = p1 - centers
-    x0 = cos_yaw * rel0[..., 0] + sin_yaw * rel0[..., 1]
-    y0 = cos_yaw * rel0[..., 1] - sin_yaw * rel0[..., 0]
-    x1 = cos_yaw * rel1[..., 0] + sin_yaw * rel1[..., 1]
-    y1 = cos_yaw * rel1[..., 1] - sin_yaw * rel1[..., 0]
-    a = np.stack([x0, y0, rel0[..., 2] + 0.0 * x0], axis=-1)
-    b = np.stack([x1 - x0, y1 - y0, rel1[..., 2] - rel0[..., 2] + 0.0 * x0], axis=-1)
-    moving = np.abs(b) > _TINY
-    inv_b = 1.0 / np.where(moving, b, np.inf)
-    knots = np.concatenate(
-        [
-            np.zeros((*a.shape[:-1], 1)),
-            np.ones((*a.shape[:-1], 1)),
-            (-halves - a) * inv_b,
-            (halves - a) * inv_b,
-        ],
-        axis=-1,
-    )
-    knots = _unit(knots)  # (..., 8); unsorted is fine, g is monotone
-    h = halves[..., None, :]
-    pts = a[..., None, :] + knots[..., None] * b[..., None, :]  # (..., 8, 3)
-    gap = pts - np.minimum(np.maximum(pts, -h), h)
-    g = _dot(gap, b[..., None, :])  # (..., 8), half the derivative
+    m = a.shape[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / b
+        knots = np.concatenate(
+            [(-h - a) * inv, (h - a) * inv, np.zeros((m, 1)), np.ones((m, 1))], axis=1
+        )
+    # Axes the segment does not cross give +-inf (or nan for 0/0): clamp them away.
+    np.nan_to_num(knots, copy=False, nan=0.0, posinf=1.0, neginf=0.0)
+    np.clip(knots, 0.0, 1.0, out=knots)
+    hk = h[:, None, :]
+    pts = a[:, None, :] + knots[..., None] * b[:, None, :]  # (M, 8, 3)
+    gap = pts - np.minimum(np.maximum(pts, -hk), hk)
+    g = np.einsum("mkj,mj->mk", gap, b)
     below = g <= 0.0
-    t_lo = np.where(below, knots, -1.0).max(axis=-1)
-    t_hi = np.where(below, 2.0, knots).min(axis=-1)
-    g_lo = np.where(below & (knots == t_lo[..., None]), g, -np.inf).max(axis=-1)
-    g_hi = np.where(~below & (knots == t_hi[..., None]), g, np.inf).min(axis=-1)
-    # All g > 0: minimum at t = 0; all g <= 0: at t = 1; else the root.
-    bracketed = (t_lo >= 0.0) & (t_hi <= 1.0)
-    span = np.where(bracketed, g_hi - g_lo, 1.0)
-    frac = np.where(bracketed & (span > 0.0), np.where(bracketed, -g_lo, 0.0) / span, 0.0)
-    root = np.where(bracketed, t_lo + frac * (t_hi - t_lo), 0.0)
-    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0, root))
-    p = a + t[..., None] * b
-    gap_t = p - np.minimum(np.maximum(p, -halves), halves)
-    result: FloatArray = np.sqrt(_dot(gap_t, gap_t))
+    lo_t = np.where(below, knots, -1.0)
+    i_lo = lo_t.argmax(axis=1)[:, None]
+    hi_t = np.where(below, 2.0, knots)
+    i_hi = hi_t.argmin(axis=1)[:, None]
+    t_lo = np.take_along_axis(lo_t, i_lo, 1)[:, 0]
+    t_hi = np.take_along_axis(hi_t, i_hi, 1)[:, 0]
+    g_lo = np.take_along_axis(g, i_lo, 1)[:, 0]
+    g_hi = np.take_along_axis(g, i_hi, 1)[:, 0]
+    span = g_hi - g_lo
+    bracketed = (t_lo >= 0.0) & (t_hi <= 1.0) & (span > 0.0)
+    root = t_lo - g_lo * (t_hi - t_lo) / np.where(bracketed, span, 1.0)
+    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0, np.where(bracketed, root, t_lo)))
+    p = a + t[:, None] * b
+    gp = p - np.minimum(np.maximum(p, -h), h)
+    result: FloatArray = np.sqrt(np.einsum("mj,mj->m", gp, gp))
     return result
 
 

@@ -193,7 +193,7 @@ def within_limits(p: RobotParams, q: ArrayLike) -> NDArray[np.bool_]:
     qa = _as_q(q)
     lo = np.asarray(p.lower_rad)
     hi = np.asarray(p.upper_rad)
-    result: NDArray[np.bool_] = np.all((qa >= lo) & (qa <= hi), axis=-1)
+    result: NDArray[np.bool_] = np.asarray(((qa >= lo) & (qa <= hi)).all(axis=-1))
     return result
 
 

@@ -31,8 +31,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from spp_service.errors import ConfigError
-from spp_service.model.geometry import Box, BoxSet, Capsules, FclScene, capsule_clearances
-from spp_service.model.robot import RobotParams, capsules, expand, joint_points, within_limits
+from spp_service.model.geometry import (
+    Box,
+    BoxSet,
+    Capsules,
+    FclScene,
+    box_set,
+    capsule_clearances,
+)
+from spp_service.model.robot import RobotParams, expand, joint_points, within_limits
 
 __all__ = ["Backend", "Scene"]
 
@@ -61,31 +68,27 @@ class Scene:
     table_top_z_m: float = -math.inf
     backend: Backend = "numpy"
     _radii: FloatArray = field(init=False, repr=False, compare=False)
-    _base_clearance: float = field(init=False, repr=False, compare=False)
+    _base_seg: FloatArray = field(init=False, repr=False, compare=False)
     _box_set: BoxSet = field(init=False, repr=False, compare=False)
     _fcl: FclScene | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         base = np.asarray(self.base_m, dtype=np.float64)
-        if base.shape != (3,) or not np.all(np.isfinite(base)):
+        if base.shape != (3,) or not np.isfinite(base).all():
             raise ConfigError(f"Scene.base_m must be 3 finite numbers, got {base.tolist()}")
         if self.backend not in ("numpy", "fcl"):
             raise ConfigError(f"Scene.backend must be 'numpy' or 'fcl', got {self.backend!r}")
         object.__setattr__(self, "base_m", base)
         object.__setattr__(self, "boxes", tuple(self.boxes))
-        object.__setattr__(self, "_radii", np.asarray(self.robot.radii_m, dtype=np.float64))
-        object.__setattr__(self, "_box_set", BoxSet(self.boxes))
+        radii = np.asarray(self.robot.radii_m, dtype=np.float64)
+        object.__setattr__(self, "_radii", radii)
+        # The base capsule b -> B never moves.
+        base_seg = np.array([base, base])
+        base_seg[1, 2] += self.robot.d1_m
+        object.__setattr__(self, "_base_seg", base_seg)
+        object.__setattr__(self, "_box_set", box_set(self.boxes))
         fcl_scene = FclScene(self.obstacles, self.boxes) if self.backend == "fcl" else None
         object.__setattr__(self, "_fcl", fcl_scene)
-        # The base capsule never moves: its clearance to the obstacles is one number.
-        s, e = capsules(self.robot, base, self.yaw_rad, np.zeros(5))
-        if fcl_scene is not None:
-            base_gap = float(
-                fcl_scene.capsule_clearance(s[None, :1], e[None, :1], self._radii[:1])[0]
-            )
-        else:
-            base_gap = float(capsule_clearances(s[0], e[0], self._radii[0], self.obstacles))
-        object.__setattr__(self, "_base_clearance", base_gap)
 
     def _full(self, q: ArrayLike) -> FloatArray:
         arr = np.asarray(q, dtype=np.float64)
@@ -93,29 +96,32 @@ class Scene:
             raise ConfigError(f"Scene: q must have shape (k, 5) or (k, 3), got shape {arr.shape}")
         return expand(arr) if arr.shape[1] == 3 else arr
 
-    def _moving_clearance(self, starts: FloatArray, ends: FloatArray) -> FloatArray:
-        """Clearance (k,) of the moving capsules (k, 4, 3) to obstacles and boxes."""
-        k = starts.shape[0]
+    def _clearance_of_points(self, pts: FloatArray) -> FloatArray:
+        """Clearance (k,) of the arm given its joint points (k, 6, 3)."""
+        k = pts.shape[0]
+        starts = pts[:, 2:5]  # S, E, W: upper arm, forearm, tool
+        ends = pts[:, 3:6]  # E, W, T
         if self._fcl is not None:
-            fcl_obs = self._fcl.capsule_clearance(
-                starts[:, _MOVING], ends[:, _MOVING], self._radii[_MOVING]
+            base = float(
+                self._fcl.capsule_clearance(
+                    self._base_seg[None, :1], self._base_seg[None, 1:], self._radii[:1]
+                )[0]
             )
-            fcl_box = self._fcl.box_clearance(
-                starts[:, _BOX_CHECKED], ends[:, _BOX_CHECKED], self._radii[_BOX_CHECKED]
-            )
-            fcl_result: FloatArray = np.minimum(fcl_obs, fcl_box)
+            fcl_obs = self._fcl.capsule_clearance(starts, ends, self._radii[_MOVING])
+            box = self._fcl.box_clearance(starts[:, :2], ends[:, :2], self._radii[_BOX_CHECKED])
+            fcl_result: FloatArray = np.minimum(np.minimum(fcl_obs, box), base)
             return fcl_result
-        obs: FloatArray = capsule_clearances(
-            starts[:, _MOVING], ends[:, _MOVING], self._radii[_MOVING], self.obstacles
-        ).min(axis=1)
+        # One batched call for the moving capsules of every candidate and the base.
+        seg_s = np.concatenate([starts.reshape(-1, 3), self._base_seg[:1]])
+        seg_e = np.concatenate([ends.reshape(-1, 3), self._base_seg[1:]])
+        per = capsule_clearances(seg_s, seg_e, 0.0, self.obstacles)  # radii subtracted below
+        moving = (per[:-1].reshape(k, 3) - self._radii[_MOVING]).min(axis=1)
+        obs: FloatArray = np.minimum(moving, per[-1] - self._radii[0])
         if not self.boxes:
             return obs
-        dist = self._box_set.segment_distances(
-            starts[:, _BOX_CHECKED], ends[:, _BOX_CHECKED]
-        )  # (k, 2, nb)
-        box: FloatArray = (dist - self._radii[_BOX_CHECKED, None]).reshape(k, -1).min(axis=1)
-        result: FloatArray = np.minimum(obs, box)
-        return result
+        return self._box_set.clearance_below(
+            starts[:, :2], ends[:, :2], self._radii[_BOX_CHECKED], obs
+        )
 
     def _valid_points(self, q5: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
         ok = within_limits(self.robot, q5)
@@ -123,7 +129,7 @@ class Scene:
         floor = np.full(tip_wrist.shape[:2], self.table_top_z_m)
         if self.boxes:
             floor = np.maximum(floor, self._box_set.top_below(tip_wrist))
-        result: NDArray[np.bool_] = ok & np.all(tip_wrist[..., 2] >= floor, axis=-1)
+        result: NDArray[np.bool_] = ok & (tip_wrist[..., 2] >= floor).all(axis=-1)
         return result
 
     def evaluate(self, q: ArrayLike) -> tuple[FloatArray, NDArray[np.bool_]]:
@@ -133,10 +139,7 @@ class Scene:
         """
         q5 = self._full(q)
         pts = joint_points(self.robot, self.base_m, self.yaw_rad, q5)
-        starts = pts[:, [0, 2, 3, 4], :]
-        ends = pts[:, [1, 3, 4, 5], :]
-        clearance = np.minimum(self._moving_clearance(starts, ends), self._base_clearance)
-        return clearance, self._valid_points(q5, pts)
+        return self._clearance_of_points(pts), self._valid_points(q5, pts)
 
     def clearance(self, q: ArrayLike) -> FloatArray:
         """Smallest distance (k,) from the robot at each q (k, 5|3) to the obstacles, metres.
@@ -144,8 +147,7 @@ class Scene:
         ``inf`` when there is nothing at all; negative means overlap.
         """
         q5 = self._full(q)
-        s, e = capsules(self.robot, self.base_m, self.yaw_rad, q5)
-        return np.minimum(self._moving_clearance(s, e), self._base_clearance)
+        return self._clearance_of_points(joint_points(self.robot, self.base_m, self.yaw_rad, q5))
 
     def valid(self, q: ArrayLike) -> NDArray[np.bool_]:
         """Whether each q (k, 5|3) is within the joint limits with tool tip and wrist above

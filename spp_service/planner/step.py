@@ -136,9 +136,9 @@ def plan_step(
     dist_x = math.hypot(float(to_goal[0]), float(to_goal[1]))
     # At the goal itself any heading will do (the goal candidate is q itself).
     uf = to_goal / dist_x if dist_x > 1e-12 else np.array([1.0, 0.0])
-    ut = np.array([-uf[1], uf[0]])
     # Plane-frame offsets -> joint space: rows (uF, uT) mapped through (u1, u2).
-    plane = np.stack([uf, ut]) @ subspace.basis  # (2, n): uF and uT in joint space
+    frame = np.array([[uf[0], uf[1]], [-uf[1], uf[0]]])
+    plane = frame @ subspace.basis  # (2, n): uF and uT in joint space
     cands = np.empty((_CURRENT + 1, qa.shape[0]))
     cands[:_CURRENT] = qa + delta * (_OFFSETS @ plane)
     cands[_CURRENT] = qa
