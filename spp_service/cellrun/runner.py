@@ -563,4 +563,35 @@ class CellRun:
         self._finish_summary(start)
         with contextlib.suppress(ConfigError):
             self._snapshot()
+        if self.options.trace is not None and self.options.trace.exists():
+            self._audit(self.options.trace)
         return self.summary
+
+    def _audit(self, path: Path) -> None:
+        """The sim's continuous audit of the written trace (an extra of the summary).
+
+        The trace holds every robot's latest ``q_cmd`` sampled at the runner's
+        own 0.2 s phase, so this audits that resampled motion, not each
+        service's exact command timing; it does not decide the exit status.
+        """
+        from spp_service.sim.audit import audit_trace
+        from spp_service.sim.trace import read_trace
+
+        try:
+            report = audit_trace(read_trace(path))
+        except ConfigError as exc:
+            self.summary.trace_audit = {"error": str(exc)}
+            return
+
+        def finite(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        self.summary.trace_audit = {
+            "intervals": report.intervals,
+            "overlaps": report.overlaps,
+            "uncertified": report.uncertified,
+            "min_robot_distance_m": finite(report.min_robot_distance_m),
+            "min_lower_bound_m": finite(report.min_lower_bound_m),
+            "tool_contacts": report.tool_contacts,
+            "clean": report.clean,
+        }

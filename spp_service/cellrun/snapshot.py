@@ -89,10 +89,12 @@ def draw_cell(
         xs = [p.base_m[0] for p in placements]
         ys = [p.base_m[1] for p in placements]
         mid_x, mid_y = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
-        span = max(max(xs) - min(xs), max(ys) - min(ys), 0.5) / 2 + 0.9
+        span = max(max(xs) - min(xs), max(ys) - min(ys), 0.5) / 2 + 0.5
+        top = 1.2
         ax.set_xlim(mid_x - span, mid_x + span)
         ax.set_ylim(mid_y - span, mid_y + span)
-        ax.set_zlim(0.0, 1.3)
+        ax.set_zlim(0.0, top)
+        ax.set_box_aspect((2 * span, 2 * span, top))  # metres look like metres
         if title:
             ax.set_title(title, fontsize=9)
         try:

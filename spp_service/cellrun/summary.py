@@ -20,6 +20,8 @@ say how the numbers were made:
 - ``serial_per_tick``: bytes and seconds of serial line per tick, sampled
   from the services' status at every poll (mean, max, the largest share of
   the tick period; ``per_robot``); null when no service reported it;
+- ``trace_audit``: with ``--trace``, the sim's continuous capsule audit of
+  the written trace (:func:`spp_service.sim.audit.audit_trace`), informative;
 - ``strategy_faults``, ``restarts``, ``interrupted``, ``error``.
 """
 
@@ -59,6 +61,7 @@ class CellSummary:
     states: dict[str, dict[str, object]] = field(default_factory=dict)
     listen: str = ""
     trace: str | None = None
+    trace_audit: dict[str, Any] | None = None
     snapshot: str | None = None
     interrupted: bool = False
     error: str | None = None
@@ -100,6 +103,7 @@ class CellSummary:
             "states": self.states,
             "listen": self.listen,
             "trace": self.trace,
+            "trace_audit": self.trace_audit,
             "snapshot": self.snapshot,
             "interrupted": self.interrupted,
             "error": self.error,
@@ -137,6 +141,13 @@ class CellSummary:
             lines.append(f"  restarts        {self.restarts}")
         if self.trace:
             lines.append(f"  trace           {self.trace}")
+        audit = self.trace_audit
+        if audit is not None and "overlaps" in audit:
+            lines.append(
+                f"  trace audit     {audit['overlaps']} overlaps, "
+                f"{audit['uncertified']} uncertified, min robot distance "
+                f"{num(audit['min_robot_distance_m'])} m (continuous)"
+            )
         if self.snapshot:
             lines.append(f"  snapshot        {self.snapshot}")
         if self.interrupted:
