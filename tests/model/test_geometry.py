@@ -13,8 +13,10 @@ from hypothesis.extra.numpy import arrays
 from spp_service.errors import ConfigError
 from spp_service.model.geometry import (
     Box,
+    BoxSet,
     Capsules,
     FclScene,
+    box_set,
     capsule_box_clearance,
     capsule_clearance,
     segment_box_distance,
@@ -275,3 +277,31 @@ def test_empty_obstacles_give_inf_and_bad_input_is_named() -> None:
         Capsules(np.zeros((2, 3)), np.zeros((2, 3)), np.array([0.1, -0.1]))
     with pytest.raises(ConfigError, match="size"):
         Box(np.zeros(3), np.array([1.0, 0.0, 1.0]))
+
+
+def test_pruned_box_clearance_is_exact() -> None:
+    # BoxSet.clearance_below skips pairs by bounds; it must equal the plain minimum.
+    rng = np.random.default_rng(31)
+    boxes = [
+        Box(rng.uniform(-1, 1, 3), rng.uniform(0.1, 0.8, 3), float(rng.uniform(-3, 3)))
+        for _ in range(4)
+    ]
+    bs = BoxSet(boxes)
+    for _ in range(20):
+        starts = rng.uniform(-1.2, 1.2, (12, 2, 3))
+        ends = starts + rng.normal(scale=0.4, size=(12, 2, 3))
+        radii = np.array([0.06, 0.05])
+        ceiling = rng.uniform(-0.1, 1.0, 12)
+        plain = (bs.segment_distances(starts, ends) - radii[:, None]).min(axis=(1, 2))
+        np.testing.assert_allclose(
+            bs.clearance_below(starts, ends, radii, ceiling), np.minimum(plain, ceiling), atol=1e-12
+        )
+
+
+def test_boxes_are_immutable_and_stacked_once() -> None:
+    box = Box(np.zeros(3), np.ones(3))
+    with pytest.raises(ValueError, match="read-only"):
+        box.center[0] = 1.0
+    assert box_set((box,)) is box_set((box,))
+    top = BoxSet([box]).top_below(np.array([[0.2, 0.2, 3.0], [2.0, 0.0, 3.0]]))
+    assert top.tolist() == [0.5, -np.inf]
