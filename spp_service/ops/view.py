@@ -15,7 +15,7 @@ from spp_service.service import messages as msg
 
 _HEADER = (
     f"{'robot':<8} {'alive':<5} {'mode':<9} {'job':<20} {'prob':<4} {'strategy':<16} "
-    f"{'clear mm':>8} {'seq':>7} {'age ms':>7} {'tick us':>8} {'p99 us':>8} {'overrun':>7} "
+    f"{'clear mm':>8} {'seq':>10} {'age ms':>7} {'tick us':>8} {'p99 us':>8} {'overrun':>7} "
     f"{'queue':>5}"
 )
 
@@ -49,7 +49,7 @@ def robot_line(view: RobotView, now_s: float) -> str:
     return (
         f"{state.robot:<8} {alive:<5} {state.mode.value:<9} {(state.job or '-')[:20]:<20} "
         f"{(state.problem.value if state.problem else '-'):<4} {(state.strategy or '-')[:16]:<16} "
-        f"{_fmt(state.clearance, 1000.0):>8} {state.seq:>7} {_fmt(age, 1000.0):>7} "
+        f"{_fmt(state.clearance, 1000.0):>8} {state.seq:>10} {_fmt(age, 1000.0):>7} "
         f"{_fmt(tick.compute_us_last if tick else None):>8} "
         f"{_fmt(tick.compute_us_p99 if tick else None):>8} "
         f"{(tick.overruns if tick else '-'):>7} {('-' if queue is None else queue):>5}"
