@@ -125,6 +125,7 @@ class Service:
         self._arm_fault: str | None = None
         self._fault_changed = asyncio.Event()
         self._zenoh_up = asyncio.Event()
+        self._up = asyncio.Event()  # driver and Zenoh both came up once
         self._release_zenoh = asyncio.Event()
         self._zenoh_closed = asyncio.Event()
         self._release_arm = asyncio.Event()
@@ -260,12 +261,16 @@ class Service:
             jobs=self._requests.put_nowait,
             status=self._on_status,
         )
-        await self._arm_ok.wait()  # driver first, then announce ourselves on Zenoh
         bridge = ZenohBridge(self.config.zenoh, self.cell_name, self.robot, handlers)
         try:
+            # driver first, then announce ourselves on Zenoh (unless stopped before)
+            await _wait_any(self._arm_ok, self._release_zenoh)
+            if self._release_zenoh.is_set():
+                return
             await bridge.open()
             self._bridge = bridge
             self._zenoh_up.set()
+            self._up.set()
             await self._release_zenoh.wait()
         finally:
             self._bridge = None
@@ -307,8 +312,7 @@ class Service:
         raise _ShutdownError
 
     async def _notify_task(self) -> None:
-        await self._zenoh_up.wait()
-        await self._arm_ok.wait()
+        await self._up.wait()
         self.ready.set()
         self._notifier.ready(self._status_line())
         log.info(
@@ -509,13 +513,12 @@ class Service:
     # --- the tick -------------------------------------------------------------------
 
     async def _tick_task(self) -> None:
-        await self._zenoh_up.wait()
-        await self._arm_ok.wait()
-        clock = self._clock = TickClock(self.period_s)
-        watchdog = watchdog_interval_s()
-        self._seq = int(time.time() / self.period_s)
-        loop = asyncio.get_running_loop()
         try:
+            await _wait_any(self._stop, self._up)
+            clock = self._clock = TickClock(self.period_s)
+            watchdog = watchdog_interval_s()
+            self._seq = int(time.time() / self.period_s)
+            loop = asyncio.get_running_loop()
             while not self._stop.is_set():
                 await clock.wait()
                 if self._stop.is_set():
@@ -614,6 +617,10 @@ class Service:
             outcome = self._planner.step(self._plan_from(), view, self._tick_index)
         except PlanningError as exc:
             self._fail_active(f"planning error: {exc}")
+            return self._q_cmd, _NONE
+        except Exception as exc:  # a planner bug: hold, fail the job, keep the service up
+            log.exception("tick.planner_error", task=leg.task)
+            self._fail_active(f"internal planner error: {type(exc).__name__}: {exc}")
             return self._q_cmd, _NONE
         self._problem = leg.problem
         self._strategy = leg.strategy.name if leg.strategy is not None else None

@@ -27,6 +27,7 @@ import zenoh
 
 from sim_backend.config import SimConfig
 from sim_backend.pty_controller import SimController
+from spp_service.errors import ServiceError
 from spp_service.model.cell import Cell, load_cell
 from spp_service.service import messages as m
 from spp_service.service.app import Service
@@ -213,6 +214,25 @@ async def test_service_accepts_and_completes_a_job(
             ok, again = await obs.job({"job_id": "j-1", "pick": "L2", "place": "L1"})
             assert ok and again["status"] == "done" and again["queued"] == 0
             assert obs.encodings == {m.ENCODING}
+
+
+async def test_stop_requested_during_startup_ends_cleanly(
+    tmp_path: Path, endpoint: str, cell: Cell
+) -> None:
+    with _sim(cell, tmp_path) as sim:
+        service = build_service(_config(tmp_path, sim.port, endpoint))
+        task = asyncio.create_task(service.run())
+        service.request_stop()
+        async with asyncio.timeout(30):
+            await task
+        assert not service.ready.is_set()
+
+
+async def test_startup_fails_clearly_without_a_controller(tmp_path: Path, endpoint: str) -> None:
+    service = build_service(_config(tmp_path, str(tmp_path / "no-such-port"), endpoint))
+    with pytest.raises(ServiceError, match="no-such-port"):
+        async with asyncio.timeout(30):
+            await service.run()
 
 
 async def test_malformed_requests_get_error_replies_and_ticking_goes_on(
