@@ -21,6 +21,8 @@ configuration space ``(q1, q2, q3)`` inside the joint limits:
   i.e. samples 0.05 rad apart, about the planner's Δ).
 - **Start and goal** connect to the corners of their grid cell by straight
   segments checked at the same sub-step spacing.
+- **Straight first**: when the segment ``qi -> qf`` itself keeps clearance >
+  margin at the sub-step spacing it is the path, and no grid is searched.
 - **Search**: connected components of the free graph (scipy.sparse.csgraph,
   a breadth-first labelling); a path exists when the start and the goal
   reach one component; the path is read back by BFS predecessors.
@@ -206,37 +208,74 @@ def static_field(problem: Problem1, spec: GridSpec | None = None) -> StaticField
     )
 
 
+def _point_segment(px: Array, py: Array, pz: Array, o0: Array, od: Array, len2: Array) -> Array:
+    """Distance from points (components broadcast against the segments' axis) to segments."""
+    rx, ry, rz = px - o0[..., 0], py - o0[..., 1], pz - o0[..., 2]
+    t = np.clip((rx * od[..., 0] + ry * od[..., 1] + rz * od[..., 2]) / len2, 0.0, 1.0)
+    gx, gy, gz = rx - t * od[..., 0], ry - t * od[..., 1], rz - t * od[..., 2]
+    result: Array = np.sqrt(gx * gx + gy * gy + gz * gz)
+    return result
+
+
 def clearance_field(field: StaticField, obstacles: Capsules, exact_below_m: float) -> Array:
     """Clearance of every grid node to ``obstacles`` and the tables, (n1, n2, n3) m.
 
     Exact wherever it is below ``exact_below_m``; elsewhere a lower bound that
-    is at least ``exact_below_m``. A's forearm and tool are tested against
-    each obstacle capsule through their bounding spheres first (centre
-    distance minus both half-lengths and radii, a lower bound of the capsule
-    distance); only the pairs whose bound is below ``exact_below_m`` get the
-    exact segment distance. In this cell that is a fraction of the pairs.
+    is at least ``exact_below_m``. Forearm and tool are culled in two stages
+    before the exact segment distances:
+
+    1. per (q1, q2) and obstacle capsule: forearm and tool stay within
+       ``a3 + lt`` of the elbow E, so an obstacle farther than that (plus
+       radii and ``exact_below_m``) from E is far for every q3;
+    2. per node, capsule and obstacle: the distance from the capsule's
+       midpoint to the obstacle segment minus its half-length and both radii.
+
+    Only the pairs whose bound is below ``exact_below_m`` get the exact
+    distance (a few per cent of all pairs in the paper's cell).
     """
     r = field.radii
     base = float(capsule_clearance(field.base_starts, field.base_ends, r[0:1], obstacles))
     upper = capsule_clearance(field.upper_starts, field.upper_ends, r[1:2], obstacles)
-    fore = np.full(field.shape, np.inf)
+    n1, n2, n3 = field.shape
+    fore = np.full((n1 * n2, n3), exact_below_m)
     if len(obstacles):
-        fs = field.fore_starts.reshape(-1, 2, 3)
-        fe = field.fore_ends.reshape(-1, 2, 3)
-        mid_a = 0.5 * (fs + fe)  # (N, 2, 3)
-        half_a = 0.5 * np.linalg.norm(fe[0] - fs[0], axis=-1) + r[2:4]  # (2,)
-        mid_o = 0.5 * (obstacles.starts + obstacles.ends)  # (m, 3)
-        half_o = 0.5 * np.linalg.norm(obstacles.ends - obstacles.starts, axis=-1) + obstacles.radii
-        diff = mid_a[:, :, None, :] - mid_o[None, None, :, :]  # (N, 2, m, 3)
-        bound = np.sqrt(np.einsum("...i,...i->...", diff, diff)) - half_a[:, None] - half_o
-        n_idx, a_idx, o_idx = np.nonzero(bound < exact_below_m)
-        if n_idx.size:
-            exact = segment_distance(
-                fs[n_idx, a_idx], fe[n_idx, a_idx], obstacles.starts[o_idx], obstacles.ends[o_idx]
-            )
-            bound[n_idx, a_idx, o_idx] = exact - r[2 + a_idx] - obstacles.radii[o_idx]
-        fore = bound.reshape(*field.shape, -1).min(axis=-1)
-    out = np.minimum(fore, upper[:, :, None])
+        o0 = obstacles.starts
+        od = obstacles.ends - o0
+        len2 = np.maximum((od * od).sum(axis=1), 1e-300)
+        fs = field.fore_starts.reshape(n1 * n2, n3, 2, 3)
+        fe = field.fore_ends.reshape(n1 * n2, n3, 2, 3)
+        elbow = fs[:, 0, 0, :]  # (n1 n2, 3): E does not depend on q3
+        reach = float(np.linalg.norm(fe[0, 0, 1] - fs[0, 0, 0])) + float(r[2:4].max())
+        d_e = _point_segment(
+            elbow[:, 0:1], elbow[:, 1:2], elbow[:, 2:3], o0, od, len2
+        )  # (n1 n2, m)
+        cell_idx, obs_idx = np.nonzero(d_e - reach - obstacles.radii < exact_below_m)
+        if cell_idx.size:
+            a_s = fs[cell_idx]  # (K, n3, 2, 3)
+            a_e = fe[cell_idx]
+            mid = 0.5 * (a_s + a_e)
+            half = 0.5 * np.linalg.norm(fe[0, 0] - fs[0, 0], axis=-1) + r[2:4]  # (2,)
+            o0k = o0[obs_idx][:, None, None, :]
+            odk = od[obs_idx][:, None, None, :]
+            bound = (
+                _point_segment(
+                    mid[..., 0], mid[..., 1], mid[..., 2], o0k, odk, len2[obs_idx][:, None, None]
+                )
+                - half
+                - obstacles.radii[obs_idx][:, None, None]
+            )  # (K, n3, 2)
+            k_idx, q_idx, a_idx = np.nonzero(bound < exact_below_m)
+            if k_idx.size:
+                o_sel = obs_idx[k_idx]
+                exact = segment_distance(
+                    a_s[k_idx, q_idx, a_idx],
+                    a_e[k_idx, q_idx, a_idx],
+                    o0[o_sel],
+                    obstacles.ends[o_sel],
+                )
+                exact -= r[2 + a_idx] + obstacles.radii[o_sel]
+                np.minimum.at(fore, (cell_idx[k_idx], q_idx), exact)
+    out = np.minimum(fore.reshape(field.shape), upper[:, :, None])
     out = np.minimum(out, base)
     result: Array = np.minimum(out, field.static_clear)
     return result
@@ -247,7 +286,8 @@ class CompleteResult:
     """Whether a path exists; the path itself (m, 3) rad when one does.
 
     ``reason`` is ``"found"``, ``"start-blocked"``, ``"goal-blocked"`` or
-    ``"disconnected"``; ``free_nodes`` counts free grid nodes; ``compute_s``
+    ``"disconnected"``; ``free_nodes`` counts free grid nodes (0 when the
+    straight segment was the path or an end is blocked); ``compute_s``
     is the wall time (the only non-deterministic field).
     """
 
@@ -308,10 +348,15 @@ def solve(
         return CompleteResult(False, "start-blocked", None, 0, time.perf_counter() - t0)
     if not ends_ok[1]:
         return CompleteResult(False, "goal-blocked", None, 0, time.perf_counter() - t0)
+    if _segment_ok(scene, qi[None, :], qf[None, :], sub, margin)[0]:
+        # The straight segment is a path: no search needed.
+        path = np.stack([qi, qf])
+        return CompleteResult(True, "found", path, 0, time.perf_counter() - t0)
     lever = lever_arms(scene.robot)
     steps = np.array([float(ax[1] - ax[0]) for ax in field.axes])
-    # Above margin + the largest Lipschitz slack of an edge, the exact value decides nothing.
-    d = clearance_field(field, obstacles, margin + float((lever * steps).max()) + 1e-6)
+    # Two ends at margin + half the largest Lipschitz slack certify their edge:
+    # above that the exact value decides nothing.
+    d = clearance_field(field, obstacles, margin + 0.5 * float((lever * steps).max()) + 1e-6)
     free = field.valid & (d > margin)
     shape = field.shape
     n_nodes = free.size

@@ -81,6 +81,7 @@ __all__ = [
     "empty_scene",
     "evaluate",
     "evaluate_batch",
+    "m_line",
     "make_problem1",
     "nominal_subspace",
     "obstacle_capsules",
@@ -197,11 +198,15 @@ class Outcome:
 
 @dataclass(frozen=True)
 class StrategyBatch:
-    """A batch of work: one strategy (alpha) on a list of situations."""
+    """A batch of work: one strategy (alpha) on a list of situations.
+
+    ``shortcut`` as in :func:`evaluate` (off to time the planner itself).
+    """
 
     problem: Problem1
     alpha: float
     situations: tuple[Situation, ...]
+    shortcut: bool = True
 
 
 def _ik_3dof(p: RobotParams, base: Array, yaw: float, target: Array) -> Array:
@@ -420,7 +425,26 @@ def situation_scene(problem: Problem1, situation: Situation) -> Scene:
     return scene_with(problem, obstacle_capsules(problem, q_b, q_c))
 
 
-def evaluate(problem: Problem1, situation: Situation, alpha: float) -> Outcome:
+def m_line(problem: Problem1, scene: Scene, qi: Array, qf: Array) -> tuple[bool, int, float]:
+    """Whether every tick of the straight M-line ``qi -> qf`` qualifies (clearance > h, valid).
+
+    Returns ``(clear, steps, min_clearance_m)``: the ticks plan_step would
+    take going straight to the goal (steps of Δ along u1 until within Δ, then
+    onto ``qf``) and their smallest clearance. One batched scene call.
+    """
+    delta = problem.params.delta_rad
+    length = float(np.linalg.norm(qf - qi))
+    inner = max(0, math.ceil(length / delta - 1.0))
+    u1 = (qf - qi) / length
+    pts = np.vstack([qi + np.outer(np.arange(1, inner + 1) * delta, u1), qf[None, :]])
+    clearance, valid = scene.evaluate(pts)
+    clear = bool(np.all(valid & (clearance > problem.params.h_m)))
+    return clear, inner + 1, float(clearance.min())
+
+
+def evaluate(
+    problem: Problem1, situation: Situation, alpha: float, shortcut: bool = True
+) -> Outcome:
     """Run the strategy ``alpha`` (eq. 8) on ``situation`` until arrival or a fault.
 
     Default local direction +1 (DESIGN.md §4: alpha and alpha + π are the
@@ -431,6 +455,13 @@ def evaluate(problem: Problem1, situation: Situation, alpha: float) -> Outcome:
     static scene repeats for ever — is stopped at once and reported as
     ``cycle``, a time-over known in advance (most time-overs are two-step
     oscillations against an obstacle). Pure apart from ``compute_s``.
+
+    ``shortcut``: when every tick of the M-line qualifies (:func:`m_line`),
+    plan_step's first candidate (go to goal, along u1) is taken at every tick
+    whatever alpha is, so the outcome — success in the direct number of
+    ticks — is computed with one batched call instead of a tick loop (the
+    same result; tests compare both ways). ``compute_s`` then measures the
+    shortcut, so timing comparisons use ``shortcut=False``.
     """
     t0 = time.perf_counter()
     qi = np.asarray(situation.qi)
@@ -442,6 +473,17 @@ def evaluate(problem: Problem1, situation: Situation, alpha: float) -> Outcome:
         sub = alpha_subspace(qi, qf, alpha)
     except PlanningError:
         return Outcome(False, FaultReason.DEGENERATE, 0, budget, math.inf, 0.0)
+    if shortcut:
+        clear, steps_direct, clearance_direct = m_line(problem, scene, qi, qf)
+        if clear and steps_direct <= budget:
+            return Outcome(
+                True,
+                FaultReason.NONE,
+                steps_direct,
+                budget,
+                clearance_direct,
+                time.perf_counter() - t0,
+            )
     q = qi
     direction = 1
     min_clear = math.inf
@@ -477,7 +519,7 @@ def evaluate(problem: Problem1, situation: Situation, alpha: float) -> Outcome:
 
 def evaluate_batch(batch: StrategyBatch) -> list[Outcome]:
     """Evaluate one strategy on a batch of situations (the executor's unit of work)."""
-    return [evaluate(batch.problem, s, batch.alpha) for s in batch.situations]
+    return [evaluate(batch.problem, s, batch.alpha, batch.shortcut) for s in batch.situations]
 
 
 def alpha_grid(k: int) -> list[float]:

@@ -207,8 +207,14 @@ def run_sweep(problem: Problem1, config: SweepConfig, executor: BatchExecutor) -
     }
 
     # Phase 2: the best strategy on the band's situations, and OMPL on a sample of them.
+    # The OMPL sample is timed against the planner's own tick loop (no M-line shortcut).
     phase2: list[Item] = [
-        StrategyBatch(problem, best_alpha, chunk) for chunk in _slices(band, config.strategy_batch)
+        StrategyBatch(problem, best_alpha, chunk, shortcut=False)
+        for chunk in _slices(band[: config.ompl], config.strategy_batch)
+    ]
+    phase2 += [
+        StrategyBatch(problem, best_alpha, chunk)
+        for chunk in _slices(band[config.ompl :], config.strategy_batch)
     ]
     n_best = len(phase2)
     sample = band[: config.ompl]

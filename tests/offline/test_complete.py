@@ -7,7 +7,7 @@ import pytest
 
 from spp_service.errors import ConfigError
 from spp_service.model.geometry import Capsules
-from spp_service.model.robot import expand
+from spp_service.model.robot import expand, joint_points
 from spp_service.offline.complete import (
     GridSpec,
     StaticField,
@@ -100,12 +100,32 @@ def test_a_path_is_found_in_an_empty_scene(problem: Problem1, field: StaticField
     assert result.path is not None
     np.testing.assert_allclose(result.path[0], problem.a_start)
     np.testing.assert_allclose(result.path[-1], problem.a_goal)
+
+
+def test_the_grid_goes_round_an_obstacle_on_the_m_line(
+    problem: Problem1, field: StaticField
+) -> None:
+    # A ball where A's tool passes halfway along the straight line (waist at 0).
+    mid = 0.5 * (problem.a_start + problem.a_goal)
+    place = problem.cell.placement(problem.a_id)
+    tip = joint_points(problem.robot, np.asarray(place.base_m), place.yaw_rad, expand(mid))[5]
+    block = Capsules(tip[None, :], tip[None, :], np.array([0.06]))
+    scene = scene_with(problem, block)
+    assert float(scene.clearance(expand(mid)[None])[0]) < 0  # the straight line is blocked
+    result = solve(field, scene, block, problem.a_start, problem.a_goal)
+    assert result.found and result.free_nodes > 0 and result.path is not None
     q = expand(result.path)
     assert scene.valid(q).all()
+    assert (scene.clearance(q) > field.margin_m).all()
     # Inner vertices are grid neighbours: one axis step at a time.
     steps = np.abs(np.diff(result.path[1:-1], axis=0))
     assert np.all((steps > 1e-9).sum(axis=1) == 1)
     assert np.all(steps.max(axis=1) <= RES + 1e-9)
+    # Every edge keeps the margin at a fine sampling as well.
+    fine = np.concatenate(
+        [np.linspace(a, b, 9) for a, b in zip(result.path[:-1], result.path[1:], strict=True)]
+    )
+    assert (scene.clearance(expand(fine)) > 0.0).all()
 
 
 def test_no_path_through_a_wall(problem: Problem1, field: StaticField) -> None:
@@ -120,8 +140,6 @@ def test_no_path_through_a_wall(problem: Problem1, field: StaticField) -> None:
 
 def test_blocked_start_is_reported(problem: Problem1, field: StaticField) -> None:
     place = problem.cell.placement(problem.a_id)
-    from spp_service.model.robot import joint_points
-
     tip = joint_points(
         problem.robot, np.asarray(place.base_m), place.yaw_rad, expand(problem.a_start)
     )[5]

@@ -18,6 +18,7 @@ from spp_service.offline.problem1 import (
     draw_situations,
     empty_scene,
     evaluate,
+    m_line,
     make_problem1,
     obstacle_configs,
     situation_scene,
@@ -144,3 +145,25 @@ def test_without_obstacles_the_planner_goes_straight_to_the_goal(problem: Proble
             np.linalg.norm(np.subtract(situation.qf, situation.qi)) / free.params.delta_rad
         )
         assert out.steps <= direct + 1
+
+
+def test_m_line_shortcut_gives_the_tick_loop_result(problem: Problem1) -> None:
+    shortcuts = 0
+    for situation in draw_situations(problem, 30, seed=8):
+        clear, _, _ = m_line(
+            problem,
+            situation_scene(problem, situation),
+            np.asarray(situation.qi),
+            np.asarray(situation.qf),
+        )
+        shortcuts += clear
+        for alpha in (0.9, 3.6):
+            fast = evaluate(problem, situation, alpha, shortcut=True)
+            slow = evaluate(problem, situation, alpha, shortcut=False)
+            assert (fast.success, fast.reason, fast.steps) == (
+                slow.success,
+                slow.reason,
+                slow.steps,
+            )
+            assert fast.min_clearance_m == pytest.approx(slow.min_clearance_m, abs=1e-9)
+    assert 0 < shortcuts < 30  # both branches are exercised
