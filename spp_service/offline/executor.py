@@ -35,6 +35,7 @@ import asyncio
 import importlib
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -178,11 +179,18 @@ class InlineExecutor(_ExecutorBase):
         return "InlineExecutor()"
 
 
+def _ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C is the parent's to handle (it stops the workers)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class ProcessPoolBatchExecutor(_ExecutorBase):
     """A local process pool of ``workers`` processes (``spawn`` start method).
 
     The pool starts lazily on the first :meth:`map`, with no more processes
     than there are items, so a small run does not pay for idle workers.
+    Workers ignore SIGINT: on Ctrl-C the parent gets the KeyboardInterrupt,
+    terminates the workers at once (a batch can take seconds) and re-raises.
     """
 
     def __init__(self, workers: int, start_method: str = "spawn") -> None:
@@ -203,7 +211,9 @@ class ProcessPoolBatchExecutor(_ExecutorBase):
             return self._pool
         if self._pool is not None:
             self._pool.shutdown(wait=True)
-        self._pool = ProcessPoolExecutor(max_workers=size, mp_context=self._context)
+        self._pool = ProcessPoolExecutor(
+            max_workers=size, mp_context=self._context, initializer=_ignore_sigint
+        )
         self._pool_size = size
         return self._pool
 
@@ -215,10 +225,24 @@ class ProcessPoolBatchExecutor(_ExecutorBase):
         futures = [pool.submit(fn, item) for item in items]
         try:
             return [future.result() for future in futures]
-        except BaseException:
+        except Exception:
             for future in futures:
                 future.cancel()
             raise
+        except BaseException:  # KeyboardInterrupt, SystemExit: stop now, not after the batch
+            self._terminate()
+            raise
+
+    def _terminate(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        # concurrent.futures has no public way to stop running work before 3.14
+        # (terminate_workers); its process table is the only handle on the workers.
+        processes: dict[int, Any] = getattr(pool, "_processes", None) or {}
+        for process in list(processes.values()):
+            process.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
+import threading
 from collections.abc import Iterator
 
 import pytest
@@ -156,3 +159,23 @@ def test_open_executor_rejects_bad_parameters(kwargs: dict[str, object], match: 
 def test_unreachable_scheduler_is_a_config_error_naming_the_address() -> None:
     with pytest.raises(ConfigError, match=r"tcp://127\.0\.0\.1:9"):
         DaskBatchExecutor("tcp://127.0.0.1:9", timeout_s=1.0)
+
+
+def test_ctrl_c_during_a_map_stops_the_workers() -> None:
+    long = [CoverageSpec(p=0.1, n=157, trials=10_000_000)] * 2  # minutes of work per batch
+    executor = open_executor(workers=2)
+    # a real SIGINT to this process, as if the user pressed Ctrl-C
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            timer.start()
+            map_seeded(executor, coverage_batch, long, run_seed=1)
+        assert multiprocessing.active_children() == []
+    finally:
+        timer.cancel()
+        timer.join()
+        executor.close()
+    # the executor's state stays consistent: a new map starts a new pool
+    fresh = ProcessPoolBatchExecutor(2)
+    with fresh:
+        assert len(map_seeded(fresh, coverage_batch, _specs(2), run_seed=1)) == 2
