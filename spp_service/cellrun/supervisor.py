@@ -32,8 +32,12 @@ _log = structlog.get_logger(__name__)
 
 
 def spp_command(*args: str) -> list[str]:
-    """The argv that runs ``spp ARGS`` with this interpreter (no PATH lookup)."""
-    return [sys.executable, "-m", "spp_service.cli.main", *args]
+    """The argv that runs ``spp ARGS`` with this interpreter (no PATH lookup).
+
+    Through :mod:`spp_service.cellrun.child`, so the child gets SIGTERM if
+    this process dies without cleaning up (even by SIGKILL).
+    """
+    return [sys.executable, "-m", "spp_service.cellrun.child", "--parent", str(os.getpid()), *args]
 
 
 def log_tail(path: Path, lines: int = 15) -> str:

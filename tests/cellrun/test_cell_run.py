@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -136,3 +137,26 @@ def test_ctrl_c_stops_every_child(
     status, _ = cell.finish(60)
     assert status == 128 + signum
     _assert_no_leftovers(family, folder)
+
+
+def test_children_follow_a_killed_runner(
+    start_cell: Callable[..., CellProcess], free_endpoint: str
+) -> None:
+    """Even SIGKILL of ``spp cell`` (no clean-up possible) leaves no process and no link."""
+    cell = start_cell(
+        "--jobs", "0", "--duration", "120", "--name", "e2ek", "--listen", free_endpoint,
+        "--robots", "2",
+    )  # fmt: skip
+    cell.wait_ready()
+    family = cell.children()
+    folder = run_folder(family)
+    assert folder is not None
+    cell.signal(signal.SIGKILL)
+    cell.proc.wait()
+    # The children get SIGTERM from the kernel (PR_SET_PDEATHSIG) and stop in order.
+    deadline = time.monotonic() + 30
+    while any(alive(pid) for pid in family) and time.monotonic() < deadline:
+        time.sleep(0.1)  # nothing to wait on: the children are no longer ours
+    assert not [pid for pid in family if alive(pid)]
+    assert not list(folder.glob("*/tty"))
+    shutil.rmtree(folder)  # the logs a killed runner could not remove
