@@ -45,10 +45,12 @@ def cell() -> Cell:
     return load_cell("paper-1.1")
 
 
-def _config(tmp_path: Path, port: str, listen: str, **over: Any) -> ServiceConfig:
+def _config(
+    tmp_path: Path, port: str, listen: str, robot: str = "r1", **over: Any
+) -> ServiceConfig:
     data: dict[str, Any] = {
-        "robot": "r1",
-        "state_dir": str(tmp_path / "state"),
+        "robot": robot,
+        "state_dir": str(tmp_path / f"state-{robot}"),
         "cell": {"name": CELL, "layout": "paper-1.1"},
         "serial": {"port": port, "baud": BAUD, "timeout_s": 2.0},
         "zenoh": {"mode": "peer", "listen": [listen], "multicast_scouting": False},
@@ -59,8 +61,10 @@ def _config(tmp_path: Path, port: str, listen: str, **over: Any) -> ServiceConfi
     return parse_config(data)
 
 
-def _sim(cell: Cell, tmp_path: Path, name: str = "scorbot") -> SimController:
-    start = np.degrees(cell.spot("r1", "L1"))
+def _sim(
+    cell: Cell, tmp_path: Path, name: str = "scorbot", robot: str = "r1", table: str = "L1"
+) -> SimController:
+    start = np.degrees(cell.spot(robot, table))
     return SimController(
         SimConfig(baud=BAUD, homing_s=0.2, initial_deg=tuple(float(x) for x in start)),
         link=tmp_path / name,
@@ -138,8 +142,9 @@ class Observer:
 
 
 @contextlib.asynccontextmanager
-async def running(service: Service) -> AsyncIterator[asyncio.Task[None]]:
-    """Run ``service`` until the block ends, then stop it and check it ended cleanly."""
+async def running(service: Service, check_tasks: bool = True) -> AsyncIterator[asyncio.Task[None]]:
+    """Run ``service`` until the block ends, then stop it and check it ended cleanly
+    (with ``check_tasks``: no task of it, or of anything else, is left behind)."""
     task = asyncio.create_task(service.run(), name="service-under-test")
     try:
         async with asyncio.timeout(30):
@@ -153,8 +158,9 @@ async def running(service: Service) -> AsyncIterator[asyncio.Task[None]]:
         service.request_stop()
         async with asyncio.timeout(30):
             await task
-    others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task() and not t.done()]
-    assert not [t.get_name() for t in others if t.get_name() != "Task-1"], others
+    if check_tasks:
+        others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        assert not [t.get_name() for t in others if not t.done()], others
 
 
 @pytest.fixture
@@ -366,6 +372,73 @@ async def test_gone_peer_is_a_stopped_obstacle(
             clearances = [s.clearance for s in seen if s.clearance is not None]
             assert clearances and min(clearances) > 0.0
             assert min(clearances) < 0.5  # r2's parked arm was near r1's path at L2
+
+
+async def test_two_services_cross_at_a_shared_table_without_overlap(
+    tmp_path: Path,
+    endpoint: str,
+    new_endpoint: Callable[[], str],
+    cell: Cell,
+    observer: Callable[[], Awaitable[Observer]],
+) -> None:
+    from spp_service.model.geometry import Capsules, capsule_clearance
+    from spp_service.model.robot import capsules
+
+    with (
+        _sim(cell, tmp_path, "scorbot-r1", "r1", "L1") as sim1,
+        _sim(cell, tmp_path, "scorbot-r2", "r2", "L3") as sim2,
+    ):
+        c1 = _config(tmp_path, sim1.port, endpoint, "r1")
+        c2 = _config(tmp_path, sim2.port, new_endpoint(), "r2")
+        c2 = c2.model_copy(update={"zenoh": c2.zenoh.model_copy(update={"connect": [endpoint]})})
+        s1, s2 = build_service(c1), build_service(c2)
+        async with running(s1), running(s2, check_tasks=False):
+            obs = await observer()
+            latest: dict[str, m.RobotState] = {}
+            problems: set[m.Problem] = set()
+            radii = np.asarray(cell.robot.radii_m)
+
+            def geometry(state: m.RobotState) -> tuple[Any, Any]:
+                place = cell.placement(state.robot)
+                return capsules(cell.robot, np.asarray(place.base_m), place.yaw_rad, state.q)
+
+            clearances: list[float] = []
+            done: set[str] = set()
+            assert (await obs.job({"job_id": "x-1", "pick": "L2", "place": "L1"}))[0]
+            reply = await obs.query(
+                m.jobs_key(CELL, "r2"),
+                json.dumps({"job_id": "x-2", "pick": "L2", "place": "L3"}).encode(),
+            )
+            assert reply.ok is not None
+
+            def watch(state: m.RobotState) -> bool:
+                latest[state.robot] = state
+                if state.problem is not None:
+                    problems.add(state.problem)
+                if {"r1", "r2"} <= set(latest):
+                    a, b = geometry(latest["r1"]), geometry(latest["r2"])
+                    other = Capsules(b[0], b[1], radii)
+                    clearances.append(float(capsule_clearance(a[0], a[1], radii, other)))
+                return False
+
+            async def until_done() -> None:
+                while len(done) < 2:
+                    event = await obs.events.get()
+                    if event.event in (m.EventKind.DONE, m.EventKind.FAILED):
+                        assert event.event is m.EventKind.DONE, event
+                        done.add(event.robot)
+
+            watcher = asyncio.create_task(obs.state(watch, wait_s=90))
+            try:
+                async with asyncio.timeout(90):
+                    await until_done()
+            finally:
+                watcher.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await watcher
+            assert done == {"r1", "r2"}
+            assert clearances and min(clearances) > 0.0
+            assert m.Problem.P2 in problems  # each saw the other moving
 
 
 async def test_estop_engages_within_one_tick_keeps_queue_and_releases(
