@@ -32,11 +32,13 @@ thread of the executor is left running.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import importlib
 import multiprocessing
 import os
 import signal
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from types import TracebackType
@@ -254,6 +256,25 @@ class ProcessPoolBatchExecutor(_ExecutorBase):
         return f"ProcessPoolBatchExecutor(workers={self._workers})"
 
 
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT while child processes are started (they keep ignoring it).
+
+    A terminal's Ctrl-C reaches the whole process group; only the parent
+    should react (it closes the cluster, which stops the workers). A Python
+    child started with SIGINT ignored does not install its KeyboardInterrupt
+    handler. Outside the main thread signals cannot be changed: no-op.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _probe_scheduler(address: str, timeout_s: float) -> None:
     """Connect to a Dask scheduler once and hang up; raise OSError if it is not there.
 
@@ -298,14 +319,15 @@ class DaskBatchExecutor(_ExecutorBase):
         self._cluster: Any = None
         try:
             if address == LOCAL_CLUSTER:
-                self._cluster = distributed.LocalCluster(
-                    n_workers=workers or available_cores(),
-                    threads_per_worker=1,
-                    processes=True,
-                    host="127.0.0.1",
-                    dashboard_address=None,
-                    scheduler_kwargs={"dashboard": False},
-                )
+                with _sigint_ignored():  # the worker processes inherit "ignore Ctrl-C"
+                    self._cluster = distributed.LocalCluster(
+                        n_workers=workers or available_cores(),
+                        threads_per_worker=1,
+                        processes=True,
+                        host="127.0.0.1",
+                        dashboard_address=None,
+                        scheduler_kwargs={"dashboard": False},
+                    )
                 self._client: Any = distributed.Client(self._cluster, timeout=timeout_s)
             else:
                 _probe_scheduler(address, timeout_s)
