@@ -197,9 +197,9 @@ def _status(args: argparse.Namespace) -> int:
                 {"cell": client.cell, "robots": {r: statuses[r].raw for r in sorted(statuses)}}
             )
         else:
+            alive = set(client.robots_alive(1.0))
             views = {
-                r: view.RobotView(robot=r, status=s, received_s=time.time())
-                for r, s in statuses.items()
+                r: view.RobotView(robot=r, alive=r in alive, status=s) for r, s in statuses.items()
             }
             for line in view.table(client.cell, views, time.time()):
                 print(line)

@@ -26,6 +26,7 @@ message over (a ``queue.Queue.put`` or ``loop.call_soon_threadsafe``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import queue
@@ -344,7 +345,15 @@ class OperatorClient:
             raise ConfigError(f"status: {exc}") from exc
         wanted = set(expect) | ({robot} if robot else set())
         deadline = time.monotonic() + timeout
+        if robot is None:
+            # Robots holding a liveliness token must answer too.
+            with contextlib.suppress(ServiceError):
+                wanted |= set(self.robots_alive(min(timeout, 1.0)))
         found: dict[str, RobotStatus] = {}
+        # A peer-mode session meets the other peers through gossip, some
+        # milliseconds after it opened: ask "all" until two rounds agree.
+        settle = robot is None and self.options.mode == "peer"
+        previous: set[str] | None = None
         while True:
             remaining = max(deadline - time.monotonic(), 0.05)
             # A short per-round timeout: replies of live robots arrive in
@@ -365,9 +374,15 @@ class OperatorClient:
                 )
                 found[rid] = RobotStatus(robot=rid, reply=status, tables=tables, raw=raw)
             if found and wanted <= found.keys():
-                return found
+                if not settle or previous == set(found):
+                    return found
+                previous = set(found)
             if time.monotonic() >= deadline:
+                if found and wanted <= found.keys():
+                    return found
                 break
+            if settle:
+                time.sleep(0.2)  # let gossip connect the remaining peers
         if not found:
             raise NoReplyError(
                 f"no status reply from {'robot ' + repr(robot) if robot else 'any robot'} "

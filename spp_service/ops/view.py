@@ -45,7 +45,7 @@ def robot_line(view: RobotView, now_s: float) -> str:
     alive = "-" if view.alive is None else ("yes" if view.alive else "NO")
     if state is None:
         return f"{view.robot:<8} {alive:<5} {'(no state yet)':<9}"
-    age = None if view.received_s is None else now_s - state.stamp
+    age = now_s - state.stamp
     return (
         f"{state.robot:<8} {alive:<5} {state.mode.value:<9} {(state.job or '-')[:20]:<20} "
         f"{(state.problem.value if state.problem else '-'):<4} {(state.strategy or '-')[:16]:<16} "
