@@ -60,22 +60,22 @@ async def _stream(url: str, path: Path_, ticks: int, config: DriverConfig) -> di
         await arm.servo(True)
         await arm.move_to(path(0), 1.0)
         loop = asyncio.get_running_loop()
-        per_tick: list[tuple[int, int, float, bool]] = []
         deadline = loop.time()
         for k in range(1, ticks + 1):
-            before = arm.stats.ticks
             await arm.send_waypoint(path(k), TICK_S)
-            last = arm.stats.last
-            if last is not None and arm.stats.ticks > before:
-                per_tick.append((last.bytes_out, last.bytes_in, last.seconds, last.read))
             deadline = max(deadline + TICK_S, loop.time())
             await asyncio.sleep(deadline - loop.time())
+        await arm.read_joints()  # the last streamed LISTPV reply is in after this
         stats = arm.stats
+        per_tick = [
+            (t.bytes_out, t.bytes_in, t.seconds, t.read, t.line_s) for t in arm.tick_history()
+        ]
     outs = [t[0] for t in per_tick]
     ins = [t[1] for t in per_tick]
     secs = [t[2] for t in per_tick]
     read_secs = [t[2] for t in per_tick if t[3]] or [0.0]
     plain_secs = [t[2] for t in per_tick if not t[3]] or [0.0]
+    line = [t[4] for t in per_tick]
     return {
         "ticks": len(per_tick),
         "bytes_out_mean": sum(outs) / len(outs),
@@ -86,6 +86,8 @@ async def _stream(url: str, path: Path_, ticks: int, config: DriverConfig) -> di
         "seconds_max": max(secs),
         "seconds_max_read_ticks": max(read_secs),
         "seconds_max_other_ticks": max(plain_secs),
+        "line_s_mean": sum(line) / len(line),
+        "line_s_max": max(line),
         "over_budget_ticks": stats.over_budget_ticks,
         "capacity_bytes_per_tick": stats.capacity_bytes_per_tick,
         "budget_bytes_per_tick": stats.budget_bytes_per_tick,
@@ -105,13 +107,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ticks", type=int, default=50, help="ticks per path (default 50)")
+    parser.add_argument("--ticks", type=int, default=50, help="ticks per path, 2..250 (default 50)")
     parser.add_argument("--baud", type=int, default=9600, help="line rate (default 9600)")
     parser.add_argument("--read-every", type=int, default=2, help="LISTPV every n-th tick")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     args = parser.parse_args()
-    if args.ticks < 2:
-        parser.error(f"--ticks {args.ticks} must be at least 2")
+    if not 2 <= args.ticks <= 250:
+        parser.error(f"--ticks {args.ticks} must be within 2..250 (the driver keeps 250 ticks)")
     results = asyncio.run(_main(args))
     if args.json:
         print(json.dumps({"baud": args.baud, "tick_s": TICK_S, "paths": results}))
@@ -125,7 +127,7 @@ def main() -> int:
     header = (
         f"{'path':<12} {'ticks':>5} {'out mean':>9} {'out max':>8} {'in mean':>8} "
         f"{'in max':>7} {'s mean':>7} {'s max':>6} {'s max read':>10} {'s max other':>11} "
-        f"{'over':>5}"
+        f"{'line s max':>10} {'over':>5}"
     )
     print(header)
     for name, r in results.items():
@@ -133,7 +135,8 @@ def main() -> int:
             f"{name:<12} {r['ticks']:>5} {r['bytes_out_mean']:>9.1f} {r['bytes_out_max']:>8} "
             f"{r['bytes_in_mean']:>8.1f} {r['bytes_in_max']:>7} {r['seconds_mean']:>7.3f} "
             f"{r['seconds_max']:>6.3f} {r['seconds_max_read_ticks']:>10.3f} "
-            f"{r['seconds_max_other_ticks']:>11.3f} {r['over_budget_ticks']:>5}"
+            f"{r['seconds_max_other_ticks']:>11.3f} {r['line_s_max']:>10.3f} "
+            f"{r['over_budget_ticks']:>5}"
         )
     return 0
 

@@ -370,6 +370,7 @@ class _Pending:
     lines: list[str] = field(default_factory=list)
     echo_seen: bool = False
     abandoned: bool = False
+    background: bool = False
 
 
 class AclSession:
@@ -392,6 +393,7 @@ class AclSession:
         self._parser = ReplyParser(max_line)
         self._pending: deque[_Pending] = deque()
         self._done: deque[Reply] = deque()
+        self._background: deque[Reply] = deque()
         self.history: deque[str] = deque(maxlen=history)
         self.unsolicited: deque[str] = deque(maxlen=history)
         self.prompts = 0
@@ -403,10 +405,15 @@ class AclSession:
         """Commands sent whose reply has not been closed by a prompt."""
         return len(self._pending)
 
-    def send(self, commands: Sequence[Command]) -> bytes:
-        """Register ``commands`` as sent (in order) and return their bytes."""
+    def send(self, commands: Sequence[Command], *, background: bool = False) -> bytes:
+        """Register ``commands`` as sent (in order) and return their bytes.
+
+        ``background``: nobody waits for these replies; they are kept apart
+        and taken with :meth:`pop_background` (e.g. a LISTPV read while the
+        caller goes on).
+        """
         for command in commands:
-            self._pending.append(_Pending(command))
+            self._pending.append(_Pending(command, background=background))
             self.history.append(f"> {command.text}")
         return encode_all(commands)
 
@@ -424,8 +431,11 @@ class AclSession:
                 self.prompts += 1
                 if self._pending and self._pending[0].lines:
                     head = self._pending.popleft()
-                    if not head.abandoned:
-                        self._done.append(Reply(head.command, tuple(head.lines)))
+                    reply = Reply(head.command, tuple(head.lines))
+                    if head.background:
+                        self._background.append(reply)
+                    elif not head.abandoned:
+                        self._done.append(reply)
             else:
                 self.page_breaks += 1
                 self.history.append("< Type <cr>")
@@ -451,6 +461,17 @@ class AclSession:
         self._done.clear()
         return replies
 
+    def pop_background(self) -> list[Reply]:
+        """The completed replies of background commands, oldest first (removed)."""
+        replies = list(self._background)
+        self._background.clear()
+        return replies
+
+    @property
+    def background_pending(self) -> int:
+        """Background commands whose reply has not been closed yet."""
+        return sum(1 for p in self._pending if p.background)
+
     def abandon(self) -> None:
         """Nobody waits for the pending replies any more (the caller was cancelled).
 
@@ -466,6 +487,7 @@ class AclSession:
         self._parser = ReplyParser(self._parser._max_line)
         self._pending.clear()
         self._done.clear()
+        self._background.clear()
 
 
 def check_reply(reply: Reply, history: Iterable[str] = ()) -> Reply:

@@ -20,11 +20,12 @@ call with capped exponential backoff (``auto_reconnect``).
 
 Streaming (:meth:`ScorbotDriver.send_waypoint`): the waypoint goes into the
 next slot of a ring of ACL positions ``W[1..ring_size]``; only the axes whose
-counts differ from what that slot already holds are sent (``SETPV``), together
-with ``LISTPV POSITION`` every ``read_every``-th tick, in one write; when those
-are confirmed, ``MOVE W[k] dur`` queues the move. The MOVE is never sent before
-its SETPVs are confirmed, so a lost or garbled SETPV cannot send the arm to a
-stale point.
+counts differ from what that slot already holds are sent (``SETPV``, one
+write); once they are confirmed, ``MOVE W[k] dur`` queues the move -- so a
+lost or garbled SETPV can never send the arm to a stale point. Every
+``read_every``-th tick a ``LISTPV POSITION`` follows the MOVE in the same
+write; the call does not wait for its ~90-byte reply, which is read in the
+background and returned by the next call (and kept in ``joints``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import asyncio
 import contextlib
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import structlog
@@ -62,6 +64,15 @@ _MIN_DURATION_S = 0.01
 _MAX_DURATION_S = 1000.0
 #: Faults that a successful ``CON`` ends (the controller accepted servo control again).
 _CLEARED_BY_SERVO_ON: tuple[FaultKind, ...] = ("impact", "control_disabled", "controller_restarted")
+
+
+@dataclass(frozen=True)
+class _OpenTick:
+    tick: int
+    bytes_out: int
+    seconds: float
+    commands: int
+    read: bool
 
 
 class ScorbotDriver(ArmDriver):
@@ -115,6 +126,9 @@ class ScorbotDriver(ArmDriver):
         self._consecutive_timeouts = 0
         self._fault: Fault | None = None
         self._joints: JointReading | None = None
+        self._fresh: JointReading | None = None  # streamed, not yet returned
+        self._open_tick: _OpenTick | None = None  # waits for its background LISTPV
+        self._rx_mark = 0  # bytes received before the current tick's window
         self._stats = StatsRecorder(cfg.baud, cfg.tick_period_s, cfg.budget_fraction)
         self.banner_seen = False
 
@@ -133,6 +147,10 @@ class ScorbotDriver(ArmDriver):
     def stats(self) -> LinkStats:
         """Bytes each way and seconds per streamed tick, against the tick's budget."""
         return self._stats.snapshot()
+
+    def tick_history(self) -> tuple[TickStats, ...]:
+        """The last 250 streamed ticks, oldest first (for benchmarks and diagnostics)."""
+        return self._stats.recent()
 
     @property
     def joints(self) -> JointReading | None:
@@ -197,9 +215,10 @@ class ScorbotDriver(ArmDriver):
     async def send_waypoint(self, q_rad: Sequence[float], duration_s: float) -> JointReading | None:
         """Queue a joint move to ``q_rad`` (5 radians) taking ``duration_s`` (0.01..1000 s).
 
-        Call once per tick; every ``read_every``-th call also measures the
-        joints and returns them (else None). See the module docstring for the
-        exchange and docs/acl.md for its byte budget.
+        Call once per tick. Every ``read_every``-th call also asks for the
+        joints (LISTPV, not waited for); the call returns the newest reading
+        that arrived since the previous call, else None. See the module
+        docstring for the exchange and docs/acl.md for its byte budget.
         """
         duration_cs = self._duration_cs(duration_s)
         counts = self.calibration.to_counts(q_rad)
@@ -213,14 +232,14 @@ class ScorbotDriver(ArmDriver):
             self._next_slot = slot % cfg.ring_size + 1
             held = self._slots[slot - 1]
             read = tick % cfg.read_every == 0
-            phase1: list[Command] = [dialect.listpv_position()] if read else []
             changed = [a for a in range(N_AXES) if held[a] != counts[a]]
-            phase1 += [dialect.setpv(cfg.point_name, slot, a + 1, counts[a]) for a in changed]
-            rx0, tx0, t0 = self._rx_count, self._tx_count, loop.time()
-            reading: JointReading | None = None
-            if phase1:
+            setpvs = [dialect.setpv(cfg.point_name, slot, a + 1, counts[a]) for a in changed]
+            if self._open_tick is None:
+                self._rx_mark = self._rx_count  # earlier bytes belong to other calls
+            tx0, t0 = self._tx_count, loop.time()
+            if setpvs:
                 try:
-                    replies = await self._transact(phase1, retry=True, check=False)
+                    replies = await self._transact(setpvs, retry=True, check=False)
                 except AclError:
                     self._slots[slot - 1] = [None] * N_AXES
                     raise
@@ -232,25 +251,62 @@ class ScorbotDriver(ArmDriver):
                         first_error = first_error or exc
                         self._on_controller_error(exc)
                         continue
-                    if reply.command.expect is dialect.Expect.POSITION:
-                        reading = self._reading(reply)
-                    else:
-                        axis = int(reply.command.text.split()[2])
-                        held[axis - 1] = counts[axis - 1]
+                    axis = int(reply.command.text.split()[2])
+                    held[axis - 1] = counts[axis - 1]
                 if first_error is not None:
                     raise first_error
-            await self._transact([dialect.move(cfg.point_name, slot, duration_cs)], retry=False)
-            self._stats.record(
-                TickStats(
-                    tick=tick,
-                    bytes_out=self._tx_count - tx0,
-                    bytes_in=self._rx_count - rx0,
-                    seconds=loop.time() - t0,
-                    commands=len(phase1) + 1,
-                    read=reading is not None,
-                )
+            listpv = [dialect.listpv_position()] if read else []
+            await self._transact(
+                [dialect.move(cfg.point_name, slot, duration_cs)], retry=False, background=listpv
             )
-            return reading
+            if self._open_tick is not None:  # the previous tick's LISTPV reply was lost
+                self._finish_tick(self._open_tick)
+                self._open_tick = None
+            done = _OpenTick(
+                tick=tick,
+                bytes_out=self._tx_count - tx0,
+                seconds=loop.time() - t0,
+                commands=len(setpvs) + 1 + len(listpv),
+                read=read,
+            )
+            if read and self._session.background_pending:
+                self._open_tick = done
+            else:
+                self._finish_tick(done)
+            fresh, self._fresh = self._fresh, None
+            return fresh
+
+    def _finish_tick(self, tick: _OpenTick) -> None:
+        """Record a streamed tick once its last reply is in (bytes in: its window)."""
+        bytes_in = self._rx_count - self._rx_mark
+        self._rx_mark = self._rx_count
+        self._stats.record(
+            TickStats(
+                tick=tick.tick,
+                bytes_out=tick.bytes_out,
+                bytes_in=bytes_in,
+                seconds=tick.seconds,
+                line_s=max(tick.bytes_out, bytes_in) * self.config.byte_s,
+                commands=tick.commands,
+                read=tick.read,
+            )
+        )
+
+    def _on_background_reply(self, reply: Reply) -> None:
+        """A streamed LISTPV reply: the newest measured joints, and the end of its tick."""
+        try:
+            check_reply(reply, self._session.history)
+            self._fresh = self._reading(reply)
+        except ControllerError as exc:
+            self._on_controller_error(exc)
+            _log.warning("acl.read_error", line=exc.line)
+            self._stats.read_errors += 1
+        except AclIOError as exc:
+            _log.info("acl.read_garbled", error=exc.message)
+            self._stats.read_errors += 1
+        if self._open_tick is not None:
+            self._finish_tick(self._open_tick)
+            self._open_tick = None
 
     async def move_to(self, q_rad: Sequence[float], duration_s: float | None = None) -> None:
         """Move to ``q_rad`` (5 radians) and return when arrived (``MOVED``).
@@ -310,8 +366,13 @@ class ScorbotDriver(ArmDriver):
         retry: bool,
         extra_s: float = 0.0,
         check: bool = True,
+        background: Sequence[Command] = (),
     ) -> list[Reply]:
-        """Run ``commands`` (lock held): ready the link, send, wait, retry, check."""
+        """Run ``commands`` (lock held): ready the link, send, wait, retry, check.
+
+        ``background`` commands are written after ``commands`` in the same write
+        and not waited for (their replies go to :meth:`_on_background_reply`).
+        """
         attempts = 1 + (self.config.retries if retry else 0)
         last: AclError | None = None
         for attempt in range(attempts):
@@ -320,7 +381,7 @@ class ScorbotDriver(ArmDriver):
                 _log.info("acl.retry", commands=[c.text for c in commands], error=str(last))
             try:
                 await self._ensure_ready()
-                replies = await self._roundtrip(commands, extra_s)
+                replies = await self._roundtrip(commands, extra_s, background)
             except AclTimeout as exc:
                 self._on_timeout(exc)
                 last = exc
@@ -388,20 +449,29 @@ class ScorbotDriver(ArmDriver):
             self._set_fault("no_answer", exc.message)
 
     def _set_fault(self, kind: FaultKind, detail: str, line: str | None = None) -> None:
+        if kind == "control_disabled" and self._fault is not None and self._fault.kind == "impact":
+            return  # the servo is off because of the impact: keep the cause
         if self._fault is None or self._fault.kind != kind:
             _log.warning("acl.fault", kind=kind, detail=detail, line=line)
         self._fault = Fault(kind, detail, line)
 
-    async def _roundtrip(self, commands: Sequence[Command], extra_s: float) -> list[Reply]:
+    async def _roundtrip(
+        self, commands: Sequence[Command], extra_s: float, background: Sequence[Command] = ()
+    ) -> list[Reply]:
         if self.config.pipeline:
-            return await self._send_and_wait(commands, extra_s)
+            return await self._send_and_wait(commands, extra_s, background)
         replies: list[Reply] = []
-        for command in commands:
-            replies += await self._send_and_wait([command], extra_s)
+        for i, command in enumerate(commands):
+            last = i == len(commands) - 1
+            replies += await self._send_and_wait([command], extra_s, background if last else ())
         return replies
 
-    async def _send_and_wait(self, commands: Sequence[Command], extra_s: float) -> list[Reply]:
+    async def _send_and_wait(
+        self, commands: Sequence[Command], extra_s: float, background: Sequence[Command] = ()
+    ) -> list[Reply]:
         data = self._session.send(commands)
+        if background:
+            data += self._session.send(background, background=True)
         try:
             await self._write(data)
             return await self._wait_replies(commands, len(data), extra_s)
@@ -471,6 +541,8 @@ class ScorbotDriver(ArmDriver):
         self._stats.count_bytes(into=len(data))
         self._last_rx = asyncio.get_running_loop().time()
         answer = self._session.receive(data)
+        for reply in self._session.pop_background():
+            self._on_background_reply(reply)
         if answer and self._transport is not None:
             self._session.note_sent("<cr> (page)")
             task = asyncio.get_running_loop().create_task(

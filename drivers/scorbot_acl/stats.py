@@ -15,12 +15,20 @@ from typing import Any
 
 @dataclass(frozen=True)
 class TickStats:
-    """One streamed tick: bytes sent and received, seconds from first write to last prompt."""
+    """One streamed tick.
+
+    ``bytes_out``: written by the tick's call; ``bytes_in``: received from the
+    end of the previous tick to the last reply of this one (its background
+    LISTPV included); ``seconds``: how long the call took (what the caller
+    waited); ``line_s``: how long the line was busy with the tick, the larger
+    direction at ``baud/10`` bytes per second.
+    """
 
     tick: int
     bytes_out: int
     bytes_in: int
     seconds: float
+    line_s: float
     commands: int
     read: bool
 
@@ -46,6 +54,7 @@ class LinkStats:
     max_bytes_in: int
     mean_seconds: float
     max_seconds: float
+    max_line_s: float
     over_budget_ticks: int
     slow_ticks: int
     total_bytes_out: int
@@ -54,6 +63,7 @@ class LinkStats:
     retries: int
     resyncs: int
     reconnects: int
+    read_errors: int
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
@@ -75,6 +85,7 @@ class StatsRecorder:
         self.max_out = 0
         self.max_in = 0
         self.max_seconds = 0.0
+        self.max_line_s = 0.0
         self.over_budget = 0
         self.slow = 0
         self.total_out = 0
@@ -83,6 +94,7 @@ class StatsRecorder:
         self.retries = 0
         self.resyncs = 0
         self.reconnects = 0
+        self.read_errors = 0
 
     def record(self, tick: TickStats) -> None:
         """Add one streamed tick."""
@@ -91,10 +103,15 @@ class StatsRecorder:
         self.max_out = max(self.max_out, tick.bytes_out)
         self.max_in = max(self.max_in, tick.bytes_in)
         self.max_seconds = max(self.max_seconds, tick.seconds)
+        self.max_line_s = max(self.max_line_s, tick.line_s)
         if max(tick.bytes_out, tick.bytes_in) > self.budget:
             self.over_budget += 1
         if tick.seconds > self.tick_period_s:
             self.slow += 1
+
+    def recent(self) -> tuple[TickStats, ...]:
+        """The last ``window`` ticks, oldest first."""
+        return tuple(self._recent)
 
     def count_bytes(self, out: int = 0, into: int = 0) -> None:
         """Add to the link totals (every exchange, streamed or not)."""
@@ -118,6 +135,7 @@ class StatsRecorder:
             max_bytes_in=self.max_in,
             mean_seconds=sum(t.seconds for t in recent) / n if n else 0.0,
             max_seconds=self.max_seconds,
+            max_line_s=self.max_line_s,
             over_budget_ticks=self.over_budget,
             slow_ticks=self.slow,
             total_bytes_out=self.total_out,
@@ -126,4 +144,5 @@ class StatsRecorder:
             retries=self.retries,
             resyncs=self.resyncs,
             reconnects=self.reconnects,
+            read_errors=self.read_errors,
         )

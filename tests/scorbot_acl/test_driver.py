@@ -153,7 +153,8 @@ async def test_servo_off_reports_the_arm_faulted(arm: ScorbotDriver, sim: SimCon
 async def test_impact_protection_faults_the_arm(arm: ScorbotDriver, sim: SimController) -> None:
     await arm.servo(True)
     await arm.send_waypoint([math.radians(60.0), 0.0, 0.0, 0.0, 0.0], 3.0)
-    assert sim.wait_for(lambda s: s.joint_counts()[0] > 100, 5.0)
+    # moving, and the streamed LISTPV already answered: the impact hits the next command
+    assert sim.wait_for(lambda s: s.joint_counts()[0] > 100 and s.idle, 5.0)
     sim.inject_impact(1)
     with pytest.raises(ControllerError) as info:
         await arm.read_joints()
@@ -319,3 +320,19 @@ async def test_close_during_reconnect_backoff(sim: SimController, config: Driver
     with pytest.raises(DriverUnavailable):
         await call
     assert not arm.connected
+
+
+async def test_an_error_on_the_streamed_read_faults_the_arm(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    await arm.servo(True)
+    sim.inject_error("*** IMPACT PROTECTION AXIS 2", command="LISTPV")
+    assert await arm.send_waypoint([0.01] * 5, 0.2) is None  # tick 0 asks for the joints
+    assert sim.wait_for(lambda s: s.idle, 5.0)
+    assert await arm.send_waypoint([0.02] * 5, 0.2) is None  # the read failed: no reading
+    assert arm.fault is not None and arm.fault.kind == "impact"
+    assert arm.fault.line == "*** IMPACT PROTECTION AXIS 2"
+    assert arm.stats.read_errors == 1
+    reading = await arm.send_waypoint([0.03] * 5, 0.2)  # tick 2 reads again
+    assert reading is None
+    assert (await arm.send_waypoint([0.04] * 5, 0.2)) is not None
