@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import socket
 import subprocess
@@ -132,7 +133,12 @@ def main() -> int:
     lat = result["peer_latency_ms"]
     jit = result["tick_jitter_ms"]
     tc = result["tick_compute_us"]
-    print(f"spp cell: exit {cell.returncode}, {wall:.1f} s, jobs {summary['jobs']}")
+    jobs = summary["jobs"]
+    print(
+        f"spp cell: exit {cell.returncode}, {wall:.1f} s, jobs {jobs['done']}/{jobs.get('total')} "
+        f"done, {jobs['failed']} failed, overlaps {summary['overlaps']}; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
     print("peer-state latency (publish -> receiver), target p99 <= 5 ms")
     for name in ("monitor", "outside_client"):
         d = lat[name]
