@@ -6,6 +6,7 @@ Each command runs as its own ``spp`` process, as from a second terminal.
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from typing import Any
@@ -81,3 +82,28 @@ def test_estop_engages_all_fails_the_active_job_and_releases(idle_cell: Any) -> 
     off = spp("estop", "off", "--json", *idle_cell.flags())
     assert off.returncode == 0, off.stderr
     assert set(json.loads(off.stdout)["modes"].values()) == {"idle"}
+
+
+def test_watch_refreshes_until_ctrl_c(idle_cell: Any) -> None:
+    watch = subprocess.Popen(
+        [sys.executable, "-m", "spp_service.cli.main", "watch", "--interval", "0.2",
+         *idle_cell.flags()],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert watch.stdout is not None
+    # Read frames until two complete ones showed every robot alive.
+    frames = 0
+    rows: set[str] = set()
+    for line in watch.stdout:
+        parts = line.split()
+        if parts[:1] in (["r1"], ["r2"], ["r3"]) and parts[1] == "yes":
+            rows.add(parts[0])
+        if not line.strip():
+            frames += 1 if rows == {"r1", "r2", "r3"} else 0
+            rows = set()
+            if frames >= 2:
+                break
+    watch.send_signal(signal.SIGINT)
+    _, err = watch.communicate(timeout=30)
+    assert watch.returncode == 0, err
+    assert frames >= 2
