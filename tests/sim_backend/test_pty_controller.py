@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -126,3 +127,29 @@ def test_fault_parameters_are_validated(sim: SimController) -> None:
         sim.set_faults(drop_rate=2.0)
     with pytest.raises(SimConfigError, match="unknown fault"):
         sim.set_faults(explode=True)
+
+
+def test_output_is_paced_at_the_baud(term: Terminal, sim: SimController) -> None:
+    term.ask(b"NOECHO\r", b"Done.\r\n>")
+    start = time.monotonic()
+    reply = term.ask(b"LISTPV POSITION\r" * 8, b"R:0.00\r\n>")
+    for _ in range(7):
+        reply += term.read_until(b"R:0.00\r\n>")
+    elapsed = time.monotonic() - start
+    assert reply.count(b"R:0.00") == 8
+    # An upper bound only: a loaded machine makes the emulator slower, never faster.
+    assert len(reply) <= elapsed * 960 + 16, (len(reply), elapsed)
+
+
+def test_xoff_holds_the_output_until_xon(tmp_path: Path) -> None:
+    with SimController(SimConfig(xonxoff=True, banner=()), link=tmp_path / "x") as sim:
+        assert sim.wait_for(lambda s: s.idle, 5.0)  # the power-up prompt is gone
+        term = Terminal(sim.port)
+        try:
+            term.port.write(b"\x13OPEN\r")
+            assert sim.wait_for(lambda s: s.state()["commands_run"] == 1 and not s.idle, 5.0)
+            term.port.timeout = 0.2
+            assert term.port.read(100) == b""  # held by XOFF
+            assert term.ask(b"\x11", b"Done.\r\n>").endswith(b"OPEN\r\nDone.\r\n>")
+        finally:
+            term.close()
