@@ -27,7 +27,7 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "sim-controller",
         help="run an emulated Scorbot ACL controller on a pty",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description=__doc__.split("\n\n")[0].replace("``", "") if __doc__ else None,
     )
     parser.add_argument(
         "--link", required=True, type=Path, metavar="PATH", help="symlink to make to the pty"
