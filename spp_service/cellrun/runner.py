@@ -100,7 +100,14 @@ class CellRunOptions:
             msg.cell_prefix(self.name)
         except ValueError as exc:
             raise ConfigError(f"--name: {exc}") from exc
-        ConnectOptions(endpoints=(), listen=(self.listen,))  # raises on a malformed endpoint
+        try:
+            ConnectOptions(endpoints=(), listen=(self.listen,))
+        except ConfigError:
+            raise ConfigError(
+                f"--listen {self.listen!r} is not a Zenoh endpoint like tcp/127.0.0.1:7447"
+            ) from None
+        if not (math.isfinite(self.max_delay_s) and self.max_delay_s >= 0):
+            raise ConfigError(f"--max-delay must be a finite number >= 0, got {self.max_delay_s}")
 
     def time_limit_s(self) -> float:
         if self.duration_s is not None:
