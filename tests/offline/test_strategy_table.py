@@ -14,7 +14,9 @@ from spp_service.offline.strategy_table import (
     FORMAT,
     StrategyEntry,
     StrategyTable,
+    default_table_path,
     dump_table,
+    load_default_table,
     load_table,
     lookup,
     merge_entries,
@@ -198,3 +200,24 @@ def test_tables_are_immutable_values() -> None:
     table = StrategyTable(cell="c", created_by="x")
     with pytest.raises(Exception, match="frozen"):
         table.cell = "d"  # type: ignore[misc]
+
+
+def test_the_shipped_default_table_is_valid_and_made_by_our_command() -> None:
+    table = load_default_table()
+    assert default_table_path().name == "strategies.json"
+    assert table.cell == "paper-1.1"
+    commands = table.created_by.split(" && ")
+    assert all(c.startswith("spp epf optimize --problem ") for c in commands)
+    assert {(e.problem, e.robot) for e in table.entries} == {
+        ("p2", "r1"),
+        ("p2", "r2"),
+        ("p3", "r1"),
+        ("p3", "r2"),
+        ("p3", "r3"),
+    }
+    for entry in table.entries:
+        assert entry.method in ("nelder-mead", "manual")
+        assert entry.ci_method == "wilson"
+        assert f"--problem {entry.problem[1]}" in table.created_by
+    found = lookup(table, "p3", "r2", "L2->L3")
+    assert found is not None and found.task == "*"
