@@ -49,6 +49,9 @@ FloatArray = NDArray[np.float64]
 # candidates, which are exact for parallel segments, decide. The error that
 # leaves is below 1e-12 * length^2 / distance.
 _PARALLEL_SIN2 = 1e-12
+# The hot path's threshold: below it s starts from q0's projection (exact for
+# parallel pairs, off by at most angle x length for nearly parallel ones).
+_PARALLEL_SIN2_FAST = 1e-16
 _TINY = 1e-300
 
 
@@ -62,40 +65,36 @@ def _unit(x: FloatArray) -> FloatArray:
 
 
 def _min_sq_distance(
-    a: FloatArray, b: FloatArray, c: FloatArray, e: FloatArray, f: FloatArray, rr: FloatArray
+    a: FloatArray,
+    b: FloatArray,
+    c: FloatArray,
+    e: FloatArray,
+    f: FloatArray,
+    rr: FloatArray,
+    inv_e: FloatArray,
 ) -> FloatArray:
-    """Minimum over s, t in [0, 1] of |r + s d1 - t d2|^2 from its six dot products.
+    """Minimum over s, t in [0, 1] of |r + s d1 - t d2|^2 from its dot products (hot path).
 
-    ``a = d1·d1, b = d1·d2, c = d1·r, e = d2·d2, f = d2·r, rr = r·r``. The
-    function is a convex quadratic on the unit square, so its minimum is the
-    interior stationary point when that lies inside, else on an edge; each
-    edge's minimum is a point-to-segment projection. We evaluate all five
-    candidates and take the smallest, which is exact for parallel and
-    degenerate (zero-length) segments as well.
+    ``a = d1·d1, b = d1·d2, c = d1·r, e = d2·d2, f = d2·r, rr = r·r``,
+    ``inv_e = 1/max(e, tiny)``. Ericsson's clamped solution (Real-Time
+    Collision Detection, 5.1.9): s from the infinite lines, clamped; t for
+    that s; if t leaves [0, 1], clamp it and recompute s. For parallel lines
+    and point segments s starts at q0's projection onto p instead, which is
+    exact for exactly parallel pairs too. Rounding limits it only for lines
+    within about 1e-8 rad of parallel (error below 1e-8 x length);
+    :func:`segment_distance` evaluates all five candidates and has no such
+    limit.
     """
     inv_a = 1.0 / np.maximum(a, _TINY)
-    inv_e = 1.0 / np.maximum(e, _TINY)
-    two_c = 2.0 * c
-    two_f = 2.0 * f
-    # Edges s = 0 and s = 1 (project p0, p1 onto q), t = 0 and t = 1 (q0, q1 onto p).
-    t0 = _unit(f * inv_e)
-    t1 = _unit((f + b) * inv_e)
-    s2 = _unit(-c * inv_a)
-    s3 = _unit((b - c) * inv_a)
-    best = t0 * (e * t0 - two_f)
-    best = np.minimum(best, a + two_c + t1 * (e * t1 - two_f - 2.0 * b))
-    best = np.minimum(best, s2 * (a * s2 + two_c))
-    best = np.minimum(best, s3 * (a * s3 + two_c - 2.0 * b) + e - two_f)
-    # Interior stationary point, where the segments are not (nearly) parallel.
+    s_lo = _unit(-c * inv_a)  # q0 projected onto p
     denom = a * e - b * b
-    ok = denom > _PARALLEL_SIN2 * a * e
-    inv_d = 1.0 / np.where(ok, denom, np.inf)
-    si = (b * f - c * e) * inv_d
-    ti = (a * f - b * c) * inv_d
-    inside = ok & (si >= 0.0) & (si <= 1.0) & (ti >= 0.0) & (ti <= 1.0)
-    qi = si * (a * si + two_c - 2.0 * b * ti) + ti * (e * ti - two_f)
-    best = np.minimum(best, np.where(inside, qi, np.inf))
-    result: FloatArray = np.maximum(best + rr, 0.0)
+    ok = denom > _PARALLEL_SIN2_FAST * a * e
+    s = np.where(ok, _unit((b * f - c * e) / np.where(ok, denom, 1.0)), s_lo)
+    t = (b * s + f) * inv_e
+    s = np.where(t < 0.0, s_lo, np.where(t > 1.0, _unit((b - c) * inv_a), s))
+    t = _unit(t)
+    q = rr + s * (a * s + 2.0 * (c - b * t)) + t * (e * t - 2.0 * f)
+    result: FloatArray = np.maximum(q, 0.0)
     return result
 
 
@@ -155,6 +154,7 @@ class Capsules:
     _right: FloatArray = field(init=False, repr=False, compare=False)
     _d2o: FloatArray = field(init=False, repr=False, compare=False)
     _oo: FloatArray = field(init=False, repr=False, compare=False)
+    _inv_len2: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         starts = np.ascontiguousarray(self.starts, dtype=np.float64).reshape(-1, 3)
@@ -182,7 +182,9 @@ class Capsules:
         rel = starts - ref
         right = np.concatenate([rel, dirs]).T  # (3, 2m)
         object.__setattr__(self, "_dirs", dirs)
-        object.__setattr__(self, "_len2", (dirs * dirs).sum(axis=1))
+        len2 = (dirs * dirs).sum(axis=1)
+        object.__setattr__(self, "_len2", len2)
+        object.__setattr__(self, "_inv_len2", 1.0 / np.maximum(len2, _TINY))
         object.__setattr__(self, "_ref", ref)
         object.__setattr__(self, "_right", right)
         object.__setattr__(self, "_d2o", (dirs * rel).sum(axis=1))
@@ -217,9 +219,10 @@ def capsule_clearances(
     describe any batch of capsules; returns (...) metres (negative = overlap,
     ``inf`` when there are no obstacles). One broadcast evaluation over all
     (capsule, obstacle) pairs, no Python loop. The squared distance comes from
-    the expanded quadratic, so it is exact to rounding for separated segments
-    but only to about 1e-8 m where two segments touch (deep overlap), which
-    no decision depends on.
+    the expanded quadratic (Ericsson's closest points, :func:`_min_sq_distance`):
+    exact to rounding for separated segments, to about 1e-8 m where two
+    segments touch (deep overlap) or lie within 1e-8 rad of parallel — no
+    decision depends on those digits.
     """
     s = np.asarray(starts, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)
@@ -237,7 +240,13 @@ def capsule_clearances(
     d1_s = np.einsum("ij,ij->i", d1, flat)[:, None]
     s_s = np.einsum("ij,ij->i", flat, flat)[:, None]
     sq = _min_sq_distance(
-        a, b, d1_s - d1_o, obstacles._len2, s_d2 - obstacles._d2o, s_s - 2.0 * s_o + obstacles._oo
+        a,
+        b,
+        d1_s - d1_o,
+        obstacles._len2,
+        s_d2 - obstacles._d2o,
+        s_s - 2.0 * s_o + obstacles._oo,
+        obstacles._inv_len2,
     )
     surface = np.sqrt(sq) - obstacles.radii
     result: FloatArray = surface.min(axis=-1).reshape(batch) - rad
@@ -367,11 +376,13 @@ class BoxSet:
         best: FloatArray = np.minimum(cap, upper.min(axis=1))
         need = lower < best[:, None]
         if need.any():
-            rows, cols = np.nonzero(need)
-            seg = rows * n + cols // nb
-            box = cols % nb
-            exact = _segment_box_distance_local(a[seg, box], b[seg, box], h[box]) - rad[cols]
-            np.minimum.at(best, rows, exact)
+            flat_need = need.reshape(-1)
+            pair_a = a.reshape(-1, 3)[flat_need]  # pairs in (set, capsule, box) order
+            pair_b = b.reshape(-1, 3)[flat_need]
+            pair_h = np.broadcast_to(h, a.shape).reshape(-1, 3)[flat_need]
+            exact = np.full(k * n * nb, np.inf)
+            exact[flat_need] = _segment_box_distance_local(pair_a, pair_b, pair_h)
+            best = np.minimum(best, (exact.reshape(k, n * nb) - rad).min(axis=1))
         return best
 
     def top_below(self, points: ArrayLike) -> FloatArray:
@@ -410,34 +421,36 @@ def _segment_box_distance_local(a: FloatArray, b: FloatArray, h: FloatArray) -> 
     linear interpolation.
     """
     m = a.shape[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / b
-        knots = np.concatenate(
-            [(-h - a) * inv, (h - a) * inv, np.zeros((m, 1)), np.ones((m, 1))], axis=1
-        )
-    # Axes the segment does not cross give +-inf (or nan for 0/0): clamp them away.
-    np.nan_to_num(knots, copy=False, nan=0.0, posinf=1.0, neginf=0.0)
-    np.clip(knots, 0.0, 1.0, out=knots)
+    # 1/b, with 0 where the segment does not move along an axis (no crossing there:
+    # those knots land on t = 0, a harmless extra knot).
+    inv = 1.0 / np.where(np.abs(b) < _TINY, np.inf, b)
+    knots = np.empty((m, 8))
+    knots[:, 0:3] = (-h - a) * inv
+    knots[:, 3:6] = (h - a) * inv
+    knots[:, 6] = 0.0
+    knots[:, 7] = 1.0
+    np.minimum(np.maximum(knots, 0.0, out=knots), 1.0, out=knots)
     hk = h[:, None, :]
     pts = a[:, None, :] + knots[..., None] * b[:, None, :]  # (M, 8, 3)
     gap = pts - np.minimum(np.maximum(pts, -hk), hk)
-    g = np.einsum("mkj,mj->mk", gap, b)
+    g = (gap * b[:, None, :]).sum(axis=2)  # half the derivative at each knot
     below = g <= 0.0
-    lo_t = np.where(below, knots, -1.0)
-    i_lo = lo_t.argmax(axis=1)[:, None]
-    hi_t = np.where(below, 2.0, knots)
-    i_hi = hi_t.argmin(axis=1)[:, None]
-    t_lo = np.take_along_axis(lo_t, i_lo, 1)[:, 0]
-    t_hi = np.take_along_axis(hi_t, i_hi, 1)[:, 0]
-    g_lo = np.take_along_axis(g, i_lo, 1)[:, 0]
-    g_hi = np.take_along_axis(g, i_hi, 1)[:, 0]
+    rows = np.arange(m)
+    i_lo = np.where(below, knots, -1.0).argmax(axis=1)
+    i_hi = np.where(below, 2.0, knots).argmin(axis=1)
+    any_below = below[rows, i_lo]
+    any_above = ~below[rows, i_hi]
+    t_lo, t_hi = knots[rows, i_lo], knots[rows, i_hi]
+    g_lo, g_hi = g[rows, i_lo], g[rows, i_hi]
     span = g_hi - g_lo
-    bracketed = (t_lo >= 0.0) & (t_hi <= 1.0) & (span > 0.0)
+    bracketed = any_below & any_above & (span > 0.0)
     root = t_lo - g_lo * (t_hi - t_lo) / np.where(bracketed, span, 1.0)
-    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0, np.where(bracketed, root, t_lo)))
+    # No knot with g <= 0: g > 0 everywhere, minimum at t = 0; no knot with g > 0:
+    # minimum at t = 1; else the root between the two knots.
+    t = np.where(~any_below, 0.0, np.where(~any_above, 1.0, np.where(bracketed, root, t_lo)))
     p = a + t[:, None] * b
     gp = p - np.minimum(np.maximum(p, -h), h)
-    result: FloatArray = np.sqrt(np.einsum("mj,mj->m", gp, gp))
+    result: FloatArray = np.sqrt((gp * gp).sum(axis=1))
     return result
 
 

@@ -131,16 +131,20 @@ def _as_point(p: ArrayLike, name: str) -> NDArray[np.float64]:
 
 
 def joint_points(
-    p: RobotParams, base_m: ArrayLike, yaw_rad: float, q: ArrayLike
+    p: RobotParams, base_m: ArrayLike, yaw_rad: float | ArrayLike, q: ArrayLike
 ) -> NDArray[np.float64]:
     """The points ``b, B, S, E, W, T`` of the arm (DESIGN.md §2), in metres.
 
     ``base_m`` is the base origin ``b`` (3,), ``yaw_rad`` the base yaw ``psi``
     (q1 = 0 points along it), ``q`` joint angles of shape (..., 5) in radians.
-    Returns an array of shape (..., 6, 3). Raises ConfigError on wrong shapes.
+    Several robots at once: ``base_m`` (..., 3) and ``yaw_rad`` (...) broadcast
+    against q's batch shape. Returns an array of shape (..., 6, 3). Raises
+    ConfigError on wrong shapes.
     """
     qa = _as_q(q)
-    b = _as_point(base_m, "base_m")
+    b = np.asarray(base_m, dtype=np.float64)
+    if b.ndim == 0 or b.shape[-1] != 3:
+        raise ConfigError(f"base_m must be a point (x, y, z) in metres, got shape {b.shape}")
     th2 = qa[..., 1]
     th3 = th2 + qa[..., 2]
     th4 = th3 + qa[..., 3]
@@ -163,18 +167,20 @@ def joint_points(
     z[..., 4] = z[..., 3] + p.a3_m * s3
     r[..., 5] = r[..., 4] + p.lt_m * c4
     z[..., 5] = z[..., 4] + p.lt_m * s4
-    heading = yaw_rad + qa[..., 0]
+    heading = np.asarray(yaw_rad, dtype=np.float64) + qa[..., 0]
     hx = np.cos(heading)[..., None]
     hy = np.sin(heading)[..., None]
+    if b.ndim > 1:
+        shape = np.broadcast_shapes(shape, b.shape[:-1])
     out = np.empty((*shape, 6, 3))
-    out[..., 0] = b[0] + r * hx
-    out[..., 1] = b[1] + r * hy
-    out[..., 2] = b[2] + z
+    out[..., 0] = b[..., 0, None] + r * hx
+    out[..., 1] = b[..., 1, None] + r * hy
+    out[..., 2] = b[..., 2, None] + z
     return out
 
 
 def capsules(
-    p: RobotParams, base_m: ArrayLike, yaw_rad: float, q: ArrayLike
+    p: RobotParams, base_m: ArrayLike, yaw_rad: float | ArrayLike, q: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Segment ends of the four capsules: base, upper arm, forearm, tool.
 

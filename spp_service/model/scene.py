@@ -41,7 +41,7 @@ from spp_service.model.geometry import (
 )
 from spp_service.model.robot import RobotParams, expand, joint_points, within_limits
 
-__all__ = ["Backend", "Scene"]
+__all__ = ["Backend", "Scene", "robot_obstacles"]
 
 Backend = Literal["numpy", "fcl"]
 FloatArray = NDArray[np.float64]
@@ -126,10 +126,13 @@ class Scene:
     def _valid_points(self, q5: FloatArray, points: FloatArray) -> NDArray[np.bool_]:
         ok = within_limits(self.robot, q5)
         tip_wrist = points[:, [5, 4], :]  # (k, 2, 3)
-        floor = np.full(tip_wrist.shape[:2], self.table_top_z_m)
-        if self.boxes:
-            floor = np.maximum(floor, self._box_set.top_below(tip_wrist))
-        result: NDArray[np.bool_] = ok & (tip_wrist[..., 2] >= floor).all(axis=-1)
+        heights = tip_wrist[..., 2]
+        if self._box_set.tops.size and self._box_set.tops.max() > self.table_top_z_m:
+            # Some table stands above the working surface: look up what is below.
+            floor = np.maximum(self.table_top_z_m, self._box_set.top_below(tip_wrist))
+            result: NDArray[np.bool_] = ok & (heights >= floor).all(axis=-1)
+        else:
+            result = ok & (heights >= self.table_top_z_m).all(axis=-1)
         return result
 
     def evaluate(self, q: ArrayLike) -> tuple[FloatArray, NDArray[np.bool_]]:
@@ -154,3 +157,30 @@ class Scene:
         the working surface (module docstring)."""
         q5 = self._full(q)
         return self._valid_points(q5, joint_points(self.robot, self.base_m, self.yaw_rad, q5))
+
+
+def robot_obstacles(
+    robot: RobotParams, bases_m: ArrayLike, yaws_rad: ArrayLike, qs: ArrayLike
+) -> Capsules:
+    """The capsules of P robots, each at k configurations (e.g. its q and q_cmd).
+
+    ``bases_m`` (P, 3) metres, ``yaws_rad`` (P,), ``qs`` (P, k, 5) radians.
+    Each robot's base capsule is included once (it does not move), then its
+    upper arm, forearm and tool at every configuration: P + 3 P k capsules,
+    from one forward-kinematics call. Raises ConfigError on wrong shapes.
+    """
+    q = np.asarray(qs, dtype=np.float64)
+    bases = np.asarray(bases_m, dtype=np.float64)
+    yaws = np.asarray(yaws_rad, dtype=np.float64)
+    if q.ndim != 3 or bases.shape != (q.shape[0], 3) or yaws.shape != (q.shape[0],):
+        raise ConfigError(
+            f"robot_obstacles: bases_m {bases.shape}, yaws_rad {yaws.shape} and qs {q.shape} "
+            "must be (P, 3), (P,), (P, k, 5)"
+        )
+    n_robots, k = q.shape[0], q.shape[1]
+    pts = joint_points(robot, bases[:, None, :], yaws[:, None], q)  # (P, k, 6, 3)
+    radii = np.asarray(robot.radii_m, dtype=np.float64)
+    starts = np.concatenate([pts[:, 0, 0], pts[:, :, 2:5].reshape(-1, 3)])
+    ends = np.concatenate([pts[:, 0, 1], pts[:, :, 3:6].reshape(-1, 3)])
+    rad = np.concatenate([np.full(n_robots, radii[0]), np.tile(radii[1:], n_robots * k)])
+    return Capsules(starts, ends, rad)

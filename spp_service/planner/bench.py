@@ -26,9 +26,7 @@ from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell, load_cell
-from spp_service.model.geometry import Capsules
-from spp_service.model.robot import capsules
-from spp_service.model.scene import Backend, Scene
+from spp_service.model.scene import Backend, Scene, robot_obstacles
 from spp_service.planner.params import default_step_params
 from spp_service.planner.step import Behaviour, StepParams, plan_step
 from spp_service.planner.subspace import STRATEGIES, Subspace, make_subspace
@@ -89,17 +87,12 @@ def tick(
     backend: Backend,
 ) -> Behaviour:
     """One planning tick: peers' capsules, the scene, one plan_step. Returns the behaviour."""
-    radii = np.asarray(cell.robot.radii_m, dtype=np.float64)
-    per_peer = np.concatenate([radii, radii[1:]])  # base once, arm at q and at q_cmd
-    starts, ends = [], []
-    for pid, q, q_cmd in situation.peers:
-        pl = cell.placement(pid)
-        s, e = capsules(cell.robot, np.asarray(pl.base_m), pl.yaw_rad, np.stack([q, q_cmd]))
-        # The base capsule does not move: keep it once.
-        starts.append(np.concatenate([s[0], s[1, 1:]]))
-        ends.append(np.concatenate([e[0], e[1, 1:]]))
-    obstacles = Capsules(
-        np.concatenate(starts), np.concatenate(ends), np.tile(per_peer, len(starts))
+    places = [cell.placement(pid) for pid, _, _ in situation.peers]
+    obstacles = robot_obstacles(
+        cell.robot,
+        np.array([p.base_m for p in places]),
+        np.array([p.yaw_rad for p in places]),
+        np.array([[q, q_cmd] for _, q, q_cmd in situation.peers]),
     )
     pl = cell.placement(robot_id)
     scene = Scene(

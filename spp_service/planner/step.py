@@ -142,7 +142,8 @@ def plan_step(
     cands = np.empty((_CURRENT + 1, qa.shape[0]))
     cands[:_CURRENT] = qa + delta * (_OFFSETS @ plane)
     cands[_CURRENT] = qa
-    within = float(np.linalg.norm(goal - qa)) <= delta
+    gap = goal - qa
+    within = float(gap @ gap) <= delta * delta
     if within:
         cands[0] = goal
     clearance, valid = scene.evaluate(cands)

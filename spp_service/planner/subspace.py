@@ -97,6 +97,7 @@ class Subspace:
     u2: FloatArray
     goal_x: FloatArray
     _basis: FloatArray = field(init=False, repr=False, compare=False)
+    _goal: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("origin", "u1", "u2", "goal_x"):
@@ -106,6 +107,9 @@ class Subspace:
         basis = np.stack([self.u1, self.u2])
         basis.setflags(write=False)
         object.__setattr__(self, "_basis", basis)
+        goal = self.origin + self.goal_x @ basis
+        goal.setflags(write=False)
+        object.__setattr__(self, "_goal", goal)
 
     @property
     def basis(self) -> FloatArray:
@@ -114,8 +118,8 @@ class Subspace:
 
     @property
     def goal(self) -> FloatArray:
-        """The goal configuration ``qf`` (n,)."""
-        return self.to_q(self.goal_x)
+        """The goal configuration ``qf`` (n,), read-only."""
+        return self._goal
 
     def to_q(self, x: ArrayLike) -> FloatArray:
         """Configurations (..., n) of plane coordinates x (..., 2)."""

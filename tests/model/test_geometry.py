@@ -19,6 +19,7 @@ from spp_service.model.geometry import (
     box_set,
     capsule_box_clearance,
     capsule_clearance,
+    capsule_clearances,
     segment_box_distance,
     segment_distance,
 )
@@ -305,3 +306,29 @@ def test_boxes_are_immutable_and_stacked_once() -> None:
     assert box_set((box,)) is box_set((box,))
     top = BoxSet([box]).top_below(np.array([[0.2, 0.2, 3.0], [2.0, 0.0, 3.0]]))
     assert top.tolist() == [0.5, -np.inf]
+
+
+def test_batched_clearances_match_exact_distance_in_special_cases() -> None:
+    # The hot path (Ericsson's closest points) against the five-candidate exact
+    # distance, including parallel, anti-parallel, collinear and point segments.
+    x, y, z = np.eye(3)
+    o = np.zeros(3)
+    cases = [
+        (o, x, 0.5 * x + y, 2 * x + y),
+        (o, x, 2 * x + y, 3 * x + y),
+        (o, x, 3 * x, 2 * x),
+        (o, o, 0.5 * x + y, 2 * x + y),
+        (0.5 * x + y, 2 * x + y, o, o),
+        (3 * x + 4 * y, 3 * x + 4 * y, o, o),
+        (-x, x, -y + z, y + z),
+        (o, 0.266 * np.array([6e-17, 6e-17, -1.0]), 0.3 * x, 0.3 * x + 0.266 * -z),
+    ]
+    rng = np.random.default_rng(17)
+    for _ in range(200):
+        p0, p1, q0, q1 = rng.normal(size=(4, 3))
+        cases.append((p0, p1, q0, q1))
+    for p0, p1, q0, q1 in cases:
+        obs = Capsules(np.array([q0]), np.array([q1]), np.zeros(1))
+        fast = float(capsule_clearances(p0, p1, 0.0, obs))
+        exact = float(segment_distance(p0, p1, q0, q1))
+        assert fast == pytest.approx(exact, abs=1e-9 if exact > 1e-6 else 1e-7)

@@ -156,3 +156,14 @@ def test_point_speed_bound_holds() -> None:
         joint_points(P, BASE, 0.0, step)[5] - joint_points(P, BASE, 0.0, np.zeros(5))[5]
     )
     assert moved_tip == pytest.approx(bound * 1e-6, rel=1e-3)
+
+
+def test_several_robots_at_once() -> None:
+    rng = np.random.default_rng(4)
+    bases = rng.uniform(-1, 1, size=(3, 3))
+    yaws = rng.uniform(-3, 3, size=3)
+    q = rng.uniform(-1, 1, size=(3, 2, 5))
+    batch = joint_points(P, bases[:, None, :], yaws[:, None], q)
+    assert batch.shape == (3, 2, 6, 3)
+    for i in range(3):
+        np.testing.assert_allclose(batch[i], joint_points(P, bases[i], float(yaws[i]), q[i]))

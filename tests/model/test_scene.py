@@ -11,7 +11,7 @@ from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell, load_cell
 from spp_service.model.geometry import Box, Capsules, segment_distance
 from spp_service.model.robot import capsules, expand, joint_points
-from spp_service.model.scene import Scene
+from spp_service.model.scene import Scene, robot_obstacles
 
 
 @pytest.fixture(scope="module")
@@ -159,3 +159,30 @@ def test_empty_scene_is_inf_and_bad_backend_is_named(cell: Cell) -> None:
     assert np.all(np.isinf(scene.clearance(np.zeros((2, 5)))))
     with pytest.raises(ConfigError, match=r"backend.*'gpu'"):
         Scene(cell.robot, np.array(pl.base_m), pl.yaw_rad, Capsules.empty(), backend="gpu")  # type: ignore[arg-type]
+
+
+def test_robot_obstacles_match_capsules(cell: Cell) -> None:
+    rng = np.random.default_rng(12)
+    ids = ["r2", "r3"]
+    qs = rng.uniform(-1, 1, size=(2, 2, 5))
+    places = [cell.placement(r) for r in ids]
+    obs = robot_obstacles(
+        cell.robot, np.array([p.base_m for p in places]), np.array([p.yaw_rad for p in places]), qs
+    )
+    assert len(obs) == 2 + 3 * 2 * 2
+    expected = []
+    for i, p in enumerate(places):
+        s, e = capsules(cell.robot, np.array(p.base_m), p.yaw_rad, qs[i])
+        expected.append((s[0, 0], e[0, 0], cell.robot.radii_m[0]))
+        for k in range(2):
+            for j in (1, 2, 3):
+                expected.append((s[k, j], e[k, j], cell.robot.radii_m[j]))
+    got = sorted(zip(obs.starts.tolist(), obs.ends.tolist(), obs.radii.tolist(), strict=True))
+    want = sorted((a.tolist(), b.tolist(), r) for a, b, r in expected)
+    np.testing.assert_allclose(
+        np.array([g[0] + g[1] + [g[2]] for g in got]),
+        np.array([w[0] + w[1] + [w[2]] for w in want]),
+        atol=1e-12,
+    )
+    with pytest.raises(ConfigError, match="robot_obstacles"):
+        robot_obstacles(cell.robot, np.zeros((1, 3)), np.zeros(2), qs)
