@@ -17,6 +17,7 @@ bad input. Rows run in a process pool (``--workers``).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 from pathlib import Path
@@ -33,12 +34,14 @@ from spp_service.sim.tables import (
     Row,
     RowSummary,
     SweepPoint,
+    WorkloadParams,
     pf_sweep,
     run_rows,
     table2_rows,
     table3_rows,
 )
 from spp_service.sim.trace import write_trace
+from spp_service.sim.workload import BALL_RADIUS_RAD, DELAY_MAX_S
 
 log = structlog.get_logger(__name__)
 
@@ -81,6 +84,19 @@ def register(subparsers: Any) -> None:
         default=DEFAULT_SWEEP_TASKS,
         help=f"tasks per robot for each sweep setting (default {DEFAULT_SWEEP_TASKS})",
     )
+    parser.add_argument(
+        "--ball-rad",
+        type=float,
+        default=BALL_RADIUS_RAD,
+        help=f"radius of the joint-space ball of task ends around a spot, rad "
+        f"(default {BALL_RADIUS_RAD}; docs/reproduction.md)",
+    )
+    parser.add_argument(
+        "--delay-max-s",
+        type=float,
+        default=DELAY_MAX_S,
+        help=f"longest random wait before a task, s (default {DELAY_MAX_S})",
+    )
     add_report_flags(parser)
     parser.set_defaults(func=run)
 
@@ -98,21 +114,26 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"--sweep-tasks must be >= 1, got {args.sweep_tasks}")
     if args.seed < 0:
         return fail(f"--seed must be >= 0, got {args.seed}")
+    if not (math.isfinite(args.ball_rad) and args.ball_rad >= 0):
+        return fail(f"--ball-rad must be >= 0, got {args.ball_rad}")
+    if not (math.isfinite(args.delay_max_s) and args.delay_max_s >= 0):
+        return fail(f"--delay-max-s must be >= 0, got {args.delay_max_s}")
     if args.pf_sweep and args.table != "table3":
         return fail("--pf-sweep applies to table3 only")
     t0 = time.perf_counter()
     try:
         cell = load_cell(args.cell)
+        work = WorkloadParams(ball_radius_rad=args.ball_rad, delay_max_s=args.delay_max_s)
         sweep: tuple[SweepPoint, list[SweepPoint]] | None = None
         if args.table == "table2":
-            rows = table2_rows(cell, args.tasks)
+            rows = table2_rows(cell, args.tasks, work)
         else:
             pf = DEFAULT_PF
             if args.pf_sweep:
-                sweep = pf_sweep(cell, args.sweep_tasks, args.seed, args.workers)
+                sweep = pf_sweep(cell, args.sweep_tasks, args.seed, args.workers, work=work)
                 pf = sweep[0].params
                 log.info("pf_sweep_best", eta=pf.eta, rho0_m=pf.rho0_m, k_att=pf.k_att)
-            rows = table3_rows(cell, args.tasks, pf)
+            rows = table3_rows(cell, args.tasks, pf, work)
         results = run_rows(rows, args.seed, args.workers, keep_trajectory=args.trace is not None)
         traces: list[str | None] = [None] * len(rows)
         if args.trace is not None:
@@ -131,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
             "seed": args.seed,
             "cell": cell.name,
             "tasks_per_robot": args.tasks,
+            "ball_radius_rad": args.ball_rad,
+            "delay_max_s": args.delay_max_s,
             "wall_s": round(wall, 3),
             "rows": [
                 {**s.to_json(), **({"trace": t} if t is not None else {})}
@@ -148,6 +171,10 @@ def run(args: argparse.Namespace) -> int:
         if sweep is not None:
             _print_sweep(sweep, args.sweep_tasks)
         _print_table(args.table, rows, summaries, args.seed, cell.name)
+        print(
+            f"workload: {args.tasks} tasks per robot, task ends in a {args.ball_rad} rad ball "
+            f"around the spots, random delays 0-{args.delay_max_s} s"
+        )
         print(f"wall time {wall:.1f} s")
     unsafe = [s.name for s in summaries if s.method == PlannerKind.STRATEGY.value and s.overlaps]
     if unsafe:

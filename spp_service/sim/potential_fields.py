@@ -75,12 +75,19 @@ DEFAULT_PF = PotentialFieldParams(eta=1e-3, rho0_m=0.15, k_att=1.0)
 
 @dataclass(frozen=True)
 class FieldStep:
-    """One potential-field step: next configuration, clearance there (m), arrived, held."""
+    """One potential-field step: next configuration, clearance there (m), arrived, held.
+
+    ``blocked``: the straight step towards the goal (the strategy planner's
+    "go to goal" candidate) would have come within h of an obstacle, i.e. the
+    strategy planner would have had to go around here; measured the same way
+    for both planners so that their ``met_fraction`` compare.
+    """
 
     q_next: Array
     clearance_m: float
     arrived: bool
     held: bool
+    blocked: bool = False
 
 
 def _link_points(p: NDArray[np.float64]) -> Array:
@@ -136,7 +143,12 @@ def repulsive_step(scene: Scene, q: Array, params: PotentialFieldParams) -> tupl
 
 
 def field_step(
-    scene: Scene, q: Array, goal: Array, params: PotentialFieldParams, delta_rad: float
+    scene: Scene,
+    q: Array,
+    goal: Array,
+    params: PotentialFieldParams,
+    delta_rad: float,
+    h_m: float = 0.0,
 ) -> FieldStep:
     """One tick of the potential-field planner for the robot of ``scene``.
 
@@ -146,6 +158,7 @@ def field_step(
         goal: task end (5,), rad.
         params: the field's gains.
         delta_rad: the step limit Δ (rad, Euclidean norm in joint space), > 0.
+        h_m: threshold for :attr:`FieldStep.blocked` (m); the field itself ignores it.
 
     Raises:
         ConfigError: on a non-positive ``delta_rad``.
@@ -154,17 +167,22 @@ def field_step(
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     p = scene.robot
     to_goal = goal - q
-    if float(np.linalg.norm(to_goal)) <= delta_rad:
+    dist = float(np.linalg.norm(to_goal))
+    if dist <= delta_rad:
         clearance, valid = scene.evaluate(goal[None])
         if bool(valid[0]):
-            return FieldStep(goal.copy(), float(clearance[0]), True, False)
+            return FieldStep(goal.copy(), float(clearance[0]), True, False, clearance[0] <= h_m)
+        straight = goal
+    else:
+        straight = q + to_goal * (delta_rad / dist)
     rep, _ = repulsive_step(scene, q, params)
     step = params.k_att * to_goal + rep
     norm = float(np.linalg.norm(step))
     if norm > delta_rad:
         step *= delta_rad / norm
     q_next = np.clip(q + step, np.asarray(p.lower_rad), np.asarray(p.upper_rad))
-    clearance, valid = scene.evaluate(np.stack([q_next, q]))
+    clearance, valid = scene.evaluate(np.stack([q_next, q, straight]))
+    blocked = bool(clearance[2] <= h_m)
     if not bool(valid[0]):
-        return FieldStep(q.copy(), float(clearance[1]), False, True)
-    return FieldStep(q_next, float(clearance[0]), False, False)
+        return FieldStep(q.copy(), float(clearance[1]), False, True, blocked)
+    return FieldStep(q_next, float(clearance[0]), False, False, blocked)

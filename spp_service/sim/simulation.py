@@ -106,6 +106,9 @@ class SimSpec:
         deadline_factor: a task is abandoned after this times its direct time.
         keep_trajectory: keep the (ticks, robots, 5) trajectory in the result.
         audit: run the continuous safety audit on the trajectory.
+        prune: leave far peers and boxes out of each tick's scene. The pruning
+            is exact (it never changes a decision, see :class:`_Placed` and
+            :func:`run_batch`); ``False`` exists to test that claim.
     """
 
     cell: Cell
@@ -121,6 +124,7 @@ class SimSpec:
     deadline_factor: float = 5.0
     keep_trajectory: bool = False
     audit: bool = True
+    prune: bool = True
 
     def __post_init__(self) -> None:
         ids = [r.robot_id for r in self.robots]
@@ -161,9 +165,11 @@ class TaskRecord:
     ``ticks``: from the first planning tick to arrival (or abandonment);
     ``direct_ticks``: the obstacle-free M-line time; ``time_ratio`` their
     quotient. ``went_around``: some tick took a go-around, a direction change
-    or a hold (potential field: a hold); ``met``: went around, or came within
-    h of a peer. ``min_clearance_m``: the smallest surface distance to any
-    peer over the task's ticks (commanded configurations; inf without peers).
+    or a hold (potential field: a hold, or a tick where the straight step
+    to the goal came within h of a peer, as for the strategy planner);
+    ``met``: went around, or came within h of a peer. ``min_clearance_m``:
+    the smallest surface distance to any peer over the task's ticks
+    (commanded configurations; inf without peers).
     """
 
     robot_id: str
@@ -255,7 +261,7 @@ class _Placed:
     margin_m: float
 
     @staticmethod
-    def of(cell: Cell, robot_id: str, h_m: float, delta_rad: float) -> _Placed:
+    def of(cell: Cell, robot_id: str, h_m: float, delta_rad: float, prune: bool = True) -> _Placed:
         pl = cell.placement(robot_id)
         p = cell.robot
         base = np.asarray(pl.base_m, dtype=np.float64)
@@ -266,7 +272,7 @@ class _Placed:
         valid_boxes, arm_boxes = [], []
         for box in cell.boxes():
             level = np.array([base[0], base[1], float(box.center[2])])
-            if (
+            if not prune or (
                 float(box.center[2] + box.size[2] / 2) > top_z
                 and float(segment_box_distance(level, level, box)) <= p.reach_m + 1e-9
             ):
@@ -390,7 +396,9 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     records: list[TaskRecord] = []
     trajectory: list[Array] = [np.stack([r.q for r in robots])]
     n = len(robots)
-    placed = [_Placed.of(cell, rid, spec.step.h_m, spec.step.delta_rad) for rid in ids]
+    placed = [
+        _Placed.of(cell, rid, spec.step.h_m, spec.step.delta_rad, prune=spec.prune) for rid in ids
+    ]
     # A peer farther than this from a robot at the start of a tick cannot change its
     # decision: candidates move at most L·Δ, the peer's command at most L·Δ too, and the
     # planner compares with h (the potential field with its influence distance ρ0).
@@ -398,6 +406,8 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     if spec.planner is PlannerKind.POTENTIAL_FIELDS:
         influence = max(influence, spec.pf.rho0_m)
     reach = influence + 2.0 * max_point_speed_m_per_rad(cell.robot) * spec.step.delta_rad
+    if not spec.prune:
+        reach = math.inf
     caps_now = [placed[i].capsules(robots[i].q) for i in range(n)]
     gaps = _pairwise_clearance(caps_now, radii)
     k = 0
@@ -583,8 +593,8 @@ def _decide(
         rob.local_direction = res.local_direction
         rob.arrived = res.arrived
         return np.asarray(res.q_next, dtype=np.float64)
-    fs = field_step(scene, rob.q, goal, spec.pf, spec.step.delta_rad)
-    if fs.held:
+    fs = field_step(scene, rob.q, goal, spec.pf, spec.step.delta_rad, spec.step.h_m)
+    if fs.held or fs.blocked:
         rob.went_around = True
     rob.arrived = fs.arrived
     return fs.q_next

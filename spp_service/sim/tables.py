@@ -42,6 +42,7 @@ from spp_service.sim.simulation import (
     SimSpec,
     run_batch,
 )
+from spp_service.sim.workload import BALL_RADIUS_RAD, DELAY_MAX_S
 
 
 @dataclass(frozen=True)
@@ -56,8 +57,17 @@ class Row:
         return self.spec.planner.value
 
 
-def table2_rows(cell: Cell, tasks: int) -> list[Row]:
+@dataclass(frozen=True)
+class WorkloadParams:
+    """The workload knobs of a table: task-end ball radius (rad) and longest delay (s)."""
+
+    ball_radius_rad: float = BALL_RADIUS_RAD
+    delay_max_s: float = DELAY_MAX_S
+
+
+def table2_rows(cell: Cell, tasks: int, work: WorkloadParams | None = None) -> list[Row]:
     """The four strategy pairs of Table II (r1 and r2 only, Problem 2)."""
+    w = work if work is not None else WorkloadParams()
     names = [
         ("go-up", "go-up"),
         ("fold", "fold-r2"),
@@ -71,18 +81,28 @@ def table2_rows(cell: Cell, tasks: int) -> list[Row]:
             cell=cell,
             robots=(RobotSpec("r1", s1), RobotSpec("r2", s2)),
             tasks_per_robot=tasks,
+            ball_radius_rad=w.ball_radius_rad,
+            delay_max_s=w.delay_max_s,
         )
         rows.append(Row(name=f"{_label(s1)} vs {_label(s2)}", spec=spec))
     return rows
 
 
-def table3_rows(cell: Cell, tasks: int, pf: PotentialFieldParams = DEFAULT_PF) -> list[Row]:
+def table3_rows(
+    cell: Cell,
+    tasks: int,
+    pf: PotentialFieldParams = DEFAULT_PF,
+    work: WorkloadParams | None = None,
+) -> list[Row]:
     """Table III: fold vs fold vs fold (paper strategies) and the potential-field baseline."""
+    w = work if work is not None else WorkloadParams()
     fold, fold_r2 = STRATEGIES["fold"], STRATEGIES["fold-r2"]
     strategy = SimSpec(
         cell=cell,
         robots=(RobotSpec("r1", fold), RobotSpec("r2", fold_r2), RobotSpec("r3", fold_r2)),
         tasks_per_robot=tasks,
+        ball_radius_rad=w.ball_radius_rad,
+        delay_max_s=w.delay_max_s,
     )
     fields = SimSpec(
         cell=cell,
@@ -90,6 +110,8 @@ def table3_rows(cell: Cell, tasks: int, pf: PotentialFieldParams = DEFAULT_PF) -
         planner=PlannerKind.POTENTIAL_FIELDS,
         pf=pf,
         tasks_per_robot=tasks,
+        ball_radius_rad=w.ball_radius_rad,
+        delay_max_s=w.delay_max_s,
     )
     return [
         Row(name="strategy-based (fold vs fold vs fold)", spec=strategy),
@@ -239,10 +261,16 @@ def run_rows(
     return out
 
 
+def _sweep_rank(p: SweepPoint) -> tuple[int, int, float, float]:
+    s = p.summary
+    clearance = s.min_clearance_m if s.min_clearance_m is not None else math.inf
+    return (s.robot_task_success, -s.overlaps, clearance, -s.mean_time_over_direct)
+
+
 PF_SWEEP_GRID: dict[str, tuple[float, ...]] = {
-    "eta": (1e-4, 3e-4, 1e-3, 3e-3, 1e-2),
-    "rho0_m": (0.08, 0.15, 0.25),
-    "k_att": (0.1, 0.3, 1.0),
+    "eta": (1e-4, 1e-3, 1e-2, 1e-1),
+    "rho0_m": (0.1, 0.2, 0.3),
+    "k_att": (0.3, 1.0, 3.0),
 }
 """The gains the sweep tries (every combination)."""
 
@@ -277,28 +305,23 @@ def pf_sweep(
     seed: int,
     workers: int,
     grid: dict[str, Iterable[float]] | None = None,
+    work: WorkloadParams | None = None,
 ) -> tuple[SweepPoint, list[SweepPoint]]:
     """Sweep the potential field's gains on the Table III workload; return (best, all points).
 
     Every setting runs the same tasks (same seed). Best: most successful
-    robot tasks, then fewest overlaps, then the shortest mean time; an
-    overlap is not a success criterion of the paper, so it only breaks ties
-    — the table reports it next to the success count.
+    robot tasks (the paper's criterion), then fewest overlaps, then the
+    largest smallest clearance between robots (the safer of equals), then
+    the shortest mean time. Overlaps and clearance only break ties; the
+    table reports them next to the success count.
     """
     g = grid if grid is not None else PF_SWEEP_GRID
     settings = [
         PotentialFieldParams(eta=eta, rho0_m=rho0, k_att=k)
         for eta, rho0, k in itertools.product(g["eta"], g["rho0_m"], g["k_att"])
     ]
-    rows = [table3_rows(cell, tasks, pf)[1] for pf in settings]
+    rows = [table3_rows(cell, tasks, pf, work)[1] for pf in settings]
     results = run_rows(rows, seed, workers)
     points = [SweepPoint(params=p, summary=s) for p, (s, _r) in zip(settings, results, strict=True)]
-    best = max(
-        points,
-        key=lambda p: (
-            p.summary.robot_task_success,
-            -p.summary.overlaps,
-            -p.summary.mean_time_over_direct,
-        ),
-    )
+    best = max(points, key=_sweep_rank)
     return best, points

@@ -2,10 +2,21 @@
 
 Each robot goes back and forth between its two side tables (r1 L1/L2, r2
 L2/L3, r3 L3/L1 in the paper's cell); the end of one task is the start of the
-next. Task ends are drawn uniformly in a ball of radius 0.1 rad (joint space,
-all five joints) around the robot's spot configuration on the table, redrawn
-where the configuration is not valid (outside the joint limits or the tool
-below the table top: the planner could never arrive there). Before each task
+next. Task ends are drawn uniformly in a ball (joint space, all five joints)
+around the robot's spot configuration on the table, redrawn where the
+configuration is not valid (outside the joint limits or the tool below the
+table top: the planner could never arrive there).
+
+The ball's radius. The paper (Section 3.2) draws the ends "inside a sphere
+in the configuration space ... with 0.1 radian of radius, so that the robot
+gripper covers a circular area of 40 cm in diameter". In our model of the
+arm the two statements disagree: a 0.1 rad ball moves the tool tip at most
+5.7 cm from the spot (an 11 cm disc), and the robots then meet in only 3–9 %
+of the tasks whatever the delays (docs/reproduction.md has the measurements).
+A 0.35 rad ball gives the paper's 40 cm disc (tip up to 20 cm from the spot)
+and robots meeting in 16–29 % of tasks, the range a prototype measured with
+0–2 s delays (DESIGN.md §3). The default is therefore 0.35 rad;
+``--ball-rad 0.1`` runs the literal reading. Before each task
 the robot waits a random delay, uniform in ``[0, delay_max_s]`` and rounded
 down to whole ticks; the paper asks for delays short enough that the robots
 still meet often (Section 2.2.3), DESIGN.md §3 measured 10–20 % of tasks met
@@ -28,8 +39,9 @@ from spp_service.errors import ConfigError
 
 Array = NDArray[np.float64]
 
-BALL_RADIUS_RAD = 0.1
-"""Radius of the ball of task ends around a spot configuration (paper Section 3.2)."""
+BALL_RADIUS_RAD = 0.35
+"""Radius of the ball of task ends around a spot, rad: the paper's 40 cm gripper area
+(Section 3.2; see the module docstring for why not its 0.1 rad)."""
 
 DELAY_MAX_S = 2.0
 """Default longest random delay before a task (DESIGN.md §3: 0–2 s)."""

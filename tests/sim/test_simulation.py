@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from multiprocessing import get_context
 
 import numpy as np
@@ -108,3 +109,39 @@ def test_bad_specs_are_refused(spec: SimSpec) -> None:
         SimSpec(cell=spec.cell, robots=(RobotSpec("r1", STRATEGIES["fold"]),), tasks_per_robot=0)
     with pytest.raises(ConfigError, match="seed"):
         run_batch(spec, -1)
+
+
+def test_pruning_far_peers_and_boxes_changes_nothing(spec: SimSpec) -> None:
+    pruned = run_batch(spec, 9)
+    full = run_batch(replace(spec, prune=False), 9)
+    assert pruned.trajectory is not None and full.trajectory is not None
+    assert np.array_equal(pruned.trajectory, full.trajectory)
+    assert pruned.tasks == full.tasks
+
+
+def test_potential_fields_face_the_same_cell_safely(spec: SimSpec) -> None:
+    pf = replace(
+        spec,
+        robots=tuple(RobotSpec(r.robot_id) for r in spec.robots),
+        planner=PlannerKind.POTENTIAL_FIELDS,
+        tasks_per_robot=4,
+    )
+    result = run_batch(pf, 3)
+    assert len(result.tasks) == 12
+    assert result.audit is not None
+    assert result.trajectory is not None
+    steps = np.linalg.norm(np.diff(result.trajectory, axis=0), axis=-1)
+    assert steps.max() <= spec.step.delta_rad + 1e-9
+
+
+@pytest.mark.slow
+def test_table3_strategy_row_full_run() -> None:
+    """Table III strategy row at 300 tasks: >= 297 successes, no overlap, robots meet."""
+    from spp_service.sim.tables import run_rows, table3_rows
+
+    row = table3_rows(load_cell("paper-1.1"), 300)[0]
+    summary, _ = run_rows([row], seed=1, workers=1)[0]
+    assert summary.overlaps == 0
+    assert summary.uncertified == 0
+    assert summary.met_fraction >= 0.10
+    assert summary.success >= 297
