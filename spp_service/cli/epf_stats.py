@@ -94,7 +94,11 @@ def register(subparsers: Any) -> None:
     )
     opt.add_argument("--step", type=float, default=0.3, help="initial simplex step (default 0.3)")
     opt.add_argument(
-        "--bound", type=float, default=2.0, help="each component stays in [-bound, bound]"
+        "--bound",
+        type=float,
+        default=None,
+        help="each component stays in [-bound, bound] (default 2, or 1.25 x the largest "
+        "start component)",
     )
     opt.add_argument("--cell", default="paper-1.1", help="cell name or TOML file")
     opt.add_argument(

@@ -416,7 +416,7 @@ def nelder_mead(
         if not bound > 0:
             raise ConfigError(f"bound must be positive, got {bound}")
         if np.any(np.abs(start) > bound):
-            raise ConfigError(f"x0 must lie within ±{bound}, got {start.tolist()}")
+            raise ConfigError(f"x0 must lie within ±bound = ±{bound}, got {start.tolist()}")
         bounds = [(-bound, bound)] * start.shape[0]
     simplex = np.vstack([start, start + step * np.eye(start.shape[0])])
     if bound is not None:
@@ -532,7 +532,7 @@ def optimize_strategies(
     seed: int = 1,
     free: Sequence[str] = DEFAULT_FREE,
     step: float = 0.3,
-    bound: float = 2.0,
+    bound: float | None = None,
     progress: Progress | None = None,
     sim_options: Mapping[str, Any] | None = None,
     search: bool = True,
@@ -545,7 +545,9 @@ def optimize_strategies(
     ``fresh_tasks`` (default ``tasks``) per robot for the final estimates of
     the start and the best strategy (stream 1, audited). ``sim_options``
     are extra :class:`~spp_service.sim.simulation.SimSpec` fields (e.g.
-    ``delay_max_s``). ``search=False`` skips the search (the start is
+    ``delay_max_s``). ``bound`` (default: 2, or 1.25 times the largest
+    start component if that is larger) keeps every component in
+    [−bound, bound]. ``search=False`` skips the search (the start is
     "best"): the estimate of hand-picked (manual) strategies.
 
     Raises:
@@ -582,6 +584,8 @@ def optimize_strategies(
         audit=False,
         **dict(sim_options or {}),
     )
+    if bound is None:
+        bound = max(2.0, 1.25 * float(np.max(np.abs(param.x0()))))
     objective = SimObjective(executor, base, param, tasks, batch_tasks, seed, stream=0)
     on_eval = progress.update if progress is not None else None
     if search:

@@ -83,7 +83,7 @@ def test_penalised_points_steer_the_search_away() -> None:
         ({"max_evals": 0}, "max_evals must be at least 1, got 0"),
         ({"max_evals": 5, "step": 0.0}, "step must be positive, got 0.0"),
         ({"max_evals": 5, "bound": -1.0}, r"bound must be positive, got -1\.0"),
-        ({"max_evals": 5, "bound": 0.5}, r"x0 must lie within ±0\.5"),
+        ({"max_evals": 5, "bound": 0.5}, r"x0 must lie within ±bound = ±0\.5"),
     ],
 )
 def test_bad_search_parameters(kwargs: dict[str, float], match: str) -> None:
