@@ -52,6 +52,9 @@ _PARALLEL_SIN2 = 1e-12
 # The hot path's threshold: below it s starts from q0's projection (exact for
 # parallel pairs, off by at most angle x length for nearly parallel ones).
 _PARALLEL_SIN2_FAST = 1e-16
+# And an absolute floor (m^4) so that 1/denominator never overflows for
+# vanishingly short segments (which then count as points).
+_MIN_DENOM = 1e-200
 _TINY = 1e-300
 
 
@@ -88,7 +91,7 @@ def _min_sq_distance(
     inv_a = 1.0 / np.maximum(a, _TINY)
     s_lo = _unit(-c * inv_a)  # q0 projected onto p
     denom = a * e - b * b
-    ok = denom > _PARALLEL_SIN2_FAST * a * e
+    ok = denom > _PARALLEL_SIN2_FAST * a * e + _MIN_DENOM
     s = np.where(ok, _unit((b * f - c * e) / np.where(ok, denom, 1.0)), s_lo)
     t = (b * s + f) * inv_e
     s = np.where(t < 0.0, s_lo, np.where(t > 1.0, _unit((b - c) * inv_a), s))
@@ -107,7 +110,7 @@ def _candidate_parameters(
     zeros = np.zeros_like(a * b * c * e * f)
     ones = zeros + 1.0
     denom = a * e - b * b
-    ok = denom > _PARALLEL_SIN2 * a * e
+    ok = denom > _PARALLEL_SIN2 * a * e + _MIN_DENOM
     inv_d = 1.0 / np.where(ok, denom, np.inf)
     si = (b * f - c * e) * inv_d
     ti = (a * f - b * c) * inv_d
