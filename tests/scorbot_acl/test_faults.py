@@ -146,3 +146,21 @@ async def test_unplugged_for_good_is_driver_unavailable(
     await arm.reconnect()
     assert arm.connected
     await arm.read_joints()
+
+
+async def test_a_manipulator_reordering_nothing_but_splitting_everything(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    seen: list[bytes] = []
+
+    def split_in_two(chunk: bytes) -> list[bytes]:
+        seen.append(chunk)
+        return [chunk[: len(chunk) // 2], chunk[len(chunk) // 2 :]]
+
+    sim.set_manipulator(split_in_two)
+    await arm.servo(True)
+    await arm.send_waypoint([0.02] * 5, 0.2)
+    reading = await arm.read_joints()
+    assert len(reading.counts) == 5
+    assert seen, "the manipulator saw the output"
+    sim.set_manipulator(None)
