@@ -148,9 +148,7 @@ async def test_unplugged_for_good_is_driver_unavailable(
     await arm.read_joints()
 
 
-async def test_a_manipulator_reordering_nothing_but_splitting_everything(
-    arm: ScorbotDriver, sim: SimController
-) -> None:
+async def test_a_manipulator_splitting_every_chunk(arm: ScorbotDriver, sim: SimController) -> None:
     seen: list[bytes] = []
 
     def split_in_two(chunk: bytes) -> list[bytes]:
