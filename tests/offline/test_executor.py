@@ -179,3 +179,25 @@ def test_ctrl_c_during_a_map_stops_the_workers() -> None:
     fresh = ProcessPoolBatchExecutor(2)
     with fresh:
         assert len(map_seeded(fresh, coverage_batch, _specs(2), run_seed=1)) == 2
+
+
+def test_a_scheduler_address_is_used_through_a_client(
+    reference: list[dict[str, int | float]],
+) -> None:
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard": False},
+    ) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        with open_executor(dask=address) as executor:
+            assert isinstance(executor, DaskBatchExecutor)
+            assert executor.workers == 2
+            assert executor.map(_run, _work(7, 6)) == reference
+    assert multiprocessing.active_children() == []
