@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import time
 
 from spp_service.offline.complete import GridSpec
@@ -36,6 +38,7 @@ def main() -> None:
     parser.add_argument("--grid", type=float, default=None, help="grid resolution, rad")
     args = parser.parse_args()
 
+    load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
     problem = make_problem1("paper-0.8")
     config = SweepConfig(
@@ -49,6 +52,15 @@ def main() -> None:
     with open_executor(dask=args.dask, workers=args.workers) as executor:
         report = run_sweep(problem, config, executor)
     wall = time.perf_counter() - t0
+    # CPU of this process and of the (finished) pool workers: what the run costs
+    # on an idle machine; wall time depends on who else shares the cores.
+    cpu = sum(
+        u.ru_utime + u.ru_stime
+        for u in (
+            resource.getrusage(resource.RUSAGE_SELF),
+            resource.getrusage(resource.RUSAGE_CHILDREN),
+        )
+    )
     points = report["points"]
     band = report["no_solution"]
     evaluations = sum(p["n"] for p in points)
@@ -67,6 +79,10 @@ def main() -> None:
         "aim_s": AIM_S,
         "within_target": wall <= TARGET_S,
         "within_aim": wall <= AIM_S,
+        "cpu_s": round(cpu, 1),
+        "idle_machine_wall_estimate_s": round(cpu / max(1, report["workers"]), 1),
+        "load_average_before": round(load_before, 2),
+        "load_average_after": round(os.getloadavg()[0], 2),
         "strategy_evaluations": evaluations,
         "strategy_cpu_s": round(strategy_cpu, 2),
         "strategy_ms_per_situation": round(1e3 * strategy_cpu / evaluations, 2),

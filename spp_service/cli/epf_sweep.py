@@ -81,6 +81,12 @@ def register(subparsers: Any) -> None:
         default="wilson",
         help="interval in ci90 (default wilson; the normal one of eq. 10 is always in ci90_normal)",
     )
+    sweep.add_argument(
+        "--c-trajectory",
+        choices=("lift-swing", "via"),
+        default="lift-swing",
+        help="robot C's direct trajectory through the upper space (default lift-swing)",
+    )
     sweep.add_argument("--plot", metavar="PNG", help="draw Fig. 4 to this PNG file")
     sweep.add_argument(
         "--no-solution-grid",
@@ -158,14 +164,12 @@ def _print_table(report: dict[str, Any]) -> None:
     ompl = report.get("ompl")
     if ompl:
         ratio = ompl["ratio_ompl_over_strategy"]
+        ratio_text = f"ratio {ratio:.1f}" if ratio is not None else "no ratio"
         print(
             f"OMPL RRT-Connect ({ompl['time_limit_s']} s limit): found {ompl['found']}/{ompl['n']},"
             f" agrees with the grid on {ompl['agree_with_grid']}/{ompl['n']};"
-            f" planning {ompl['planning_s_mean'] * 1e3:.1f} ms mean vs strategy planner"
-            f" {ompl['strategy_compute_s_mean'] * 1e3:.1f} ms per situation"
-            f" (ratio {ratio:.1f})"
-            if ratio is not None
-            else ""
+            f" planning {ompl['planning_s_mean'] * 1e3:.1f} ms mean vs the strategy planner's"
+            f" {ompl['strategy_compute_s_mean'] * 1e3:.1f} ms per situation ({ratio_text})"
         )
 
 
@@ -187,9 +191,10 @@ def _sweep(args: argparse.Namespace) -> int:
             ompl=min(args.ompl, args.situations),
             ompl_time_limit_s=args.ompl_time,
         )
-        problem = make_problem1(args.cell)
+        problem = make_problem1(args.cell, c_trajectory=args.c_trajectory)
         with open_executor(dask=args.dask, workers=args.workers) as executor:
             report = run_sweep(problem, config, executor)
+        report["c_trajectory"] = args.c_trajectory
         if args.plot:
             from spp_service.offline.figure import plot_sweep
 

@@ -66,6 +66,7 @@ from spp_service.planner.subspace import Subspace, alpha_subspace
 
 __all__ = [
     "BALL_RADIUS_RAD",
+    "C_TRAJECTORIES",
     "C_VIA_Q2_RAD",
     "C_VIA_TH3_RAD",
     "PAPER_ALPHAS",
@@ -103,6 +104,9 @@ C_VIA_Q2_RAD = 1.2
 
 C_VIA_TH3_RAD = 0.45
 """Forearm elevation q2 + q3 of robot C's raised posture, rad (about 26° up)."""
+
+C_TRAJECTORIES = ("lift-swing", "via")
+"""The shapes of robot C's direct trajectory that :func:`make_problem1` knows."""
 
 BUDGET_FACTOR = 2.0
 """A task faults when it takes more than this many times the direct time (Section 3.2)."""
@@ -256,17 +260,26 @@ def make_problem1(
     a_id: str = "r1",
     b_id: str = "r2",
     c_id: str = "r3",
+    c_trajectory: str = "lift-swing",
 ) -> Problem1:
     """Build Problem 1 in ``cell`` (default the paper's D = 0.8 m cell).
 
     A's task goes from its first table to its second; B's and C's direct
     trajectories likewise (``tables`` of each placement, in order). ``params``
-    defaults to the planner's derived step parameters.
+    defaults to the planner's derived step parameters. ``c_trajectory`` is
+    C's way through the upper part of the space: ``"lift-swing"`` (the
+    default; module docstring) or ``"via"``, a single raised via
+    configuration halfway (waist facing the centroid, the raised posture),
+    linear in joints from spot to via to spot — kept to show how much the
+    results depend on that choice (docs/problem1.md).
 
     Raises:
         ConfigError: a robot id is not in the cell, a robot serves fewer than
-            two tables, or a spot is out of reach of the 3-DoF arm.
+            two tables, a spot is out of reach of the 3-DoF arm, or an
+            unknown ``c_trajectory``.
     """
+    if c_trajectory not in C_TRAJECTORIES:
+        raise ConfigError(f"c_trajectory must be one of {C_TRAJECTORIES}, got {c_trajectory!r}")
     cell_obj = load_cell(cell) if isinstance(cell, str) else cell
     if params is None:
         from spp_service.planner.params import derive_step_params
@@ -284,7 +297,10 @@ def make_problem1(
     b_path = np.stack(ends[b_id])
     c0, c1 = ends[c_id]
     raised = (C_VIA_Q2_RAD, C_VIA_TH3_RAD - C_VIA_Q2_RAD)
-    c_path = np.array([c0, (c0[0], *raised), (c1[0], *raised), c1])
+    if c_trajectory == "lift-swing":
+        c_path = np.array([c0, (c0[0], *raised), (c1[0], *raised), c1])
+    else:
+        c_path = np.array([c0, ((c0[0] + c1[0]) / 2, *raised), c1])
     return Problem1(
         cell=cell_obj,
         robot=cell_obj.robot,
