@@ -533,6 +533,7 @@ class FclScene:
             for s, e, r in zip(obstacles.starts, obstacles.ends, obstacles.radii, strict=True)
         ]
         self._boxes = [_box_object(b) for b in boxes]
+        self._moving: dict[tuple[float, float], fcl.CollisionObject] = {}
 
     @staticmethod
     def _distance(a: fcl.CollisionObject, b: fcl.CollisionObject) -> float:
@@ -559,16 +560,34 @@ class FclScene:
         out = np.full(flat_s.shape[0], np.inf)
         n = flat_s.shape[1]
         use = [True] * n if capsule_mask is None else list(capsule_mask)
+        if not targets:
+            return out.reshape(batch)
         for k in range(flat_s.shape[0]):
             best = np.inf
             for i in range(n):
                 if not use[i]:
                     continue
-                obj = _capsule_object(flat_s[k, i], flat_e[k, i], float(radii[i]))
+                obj = self._moving_object(flat_s[k, i], flat_e[k, i], float(radii[i]))
                 for target in targets:
                     best = min(best, self._distance(obj, target))
             out[k] = best
         return out.reshape(batch)
+
+    def _moving_object(
+        self, start: FloatArray, end: FloatArray, radius: float
+    ) -> fcl.CollisionObject:
+        """A capsule object for the query, reusing the geometry of equal capsules (a link's
+        length and radius never change; only its transform does)."""
+        tf, length = _capsule_transform(start, end)
+        key = (round(length, 12), radius)
+        obj = self._moving.get(key)
+        if obj is None:
+            shape = fcl.Capsule(radius, length) if length > 0.0 else fcl.Sphere(radius)
+            obj = fcl.CollisionObject(shape, tf)
+            self._moving[key] = obj
+        else:
+            obj.setTransform(tf)
+        return obj
 
     def capsule_clearance(self, starts: ArrayLike, ends: ArrayLike, radii: ArrayLike) -> FloatArray:
         """As :func:`capsule_clearance`: capsule sets (..., n, 3), radii (n,) -> (...,) metres."""
