@@ -16,21 +16,33 @@ from collections.abc import Sequence
 
 from spp_service.cli.common import configure_logging
 
-# Subcommand modules, in the order they appear in ``spp --help``.
-_MODULES = (
-    "reproduce",
-    "bench",
-    "epf",
-    "cell",
-    "service",
-    "config",
-    "ops",
-    "acl",
-    "sim_controller",
-)
+# Subcommand modules, in the order they appear in ``spp --help``, with the
+# commands each registers. Only the module of the command being run is
+# imported (the others pull in numpy, Zenoh or matplotlib for nothing).
+_MODULES: dict[str, tuple[str, ...]] = {
+    "reproduce": ("reproduce",),
+    "bench": ("bench",),
+    "epf": ("epf",),
+    "cell": ("cell",),
+    "service": ("service",),
+    "config": ("config",),
+    "ops": ("dispatch", "status", "estop", "watch"),
+    "acl": ("acl",),
+    "sim_controller": ("sim-controller",),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _modules_for(argv: Sequence[str]) -> list[str]:
+    """The subcommand modules needed to parse ``argv``: one, or all for help."""
+    command = next((arg for arg in argv if not arg.startswith("-")), None)
+    for module, commands in _MODULES.items():
+        if command in commands:
+            return [module]
+    return list(_MODULES)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``spp`` parser; with ``argv``, only the subcommand it names is loaded."""
     parser = argparse.ArgumentParser(
         prog="spp",
         description="Strategy-based on-line path planning for robot arms sharing a cell.",
@@ -39,22 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
         "-v", "--verbose", action="count", default=0, help="more log output on stderr"
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in _MODULES:
-        try:
-            module = importlib.import_module(f"spp_service.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"spp_service.cli.{name}":
-                raise
-            continue  # subcommand not built yet
+    names = list(_MODULES) if argv is None else _modules_for(argv)
+    for name in names:
+        module = importlib.import_module(f"spp_service.cli.{name}")
         module.register(subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    configure_logging(args.verbose)
+    arguments = list(sys.argv[1:] if argv is None else argv)
     try:
+        parser = build_parser(arguments)
+        args = parser.parse_args(arguments)
+        configure_logging(args.verbose)
         status: int = args.func(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
