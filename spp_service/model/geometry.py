@@ -237,11 +237,12 @@ def capsule_clearances(
     d1 = np.asarray(ends, dtype=np.float64).reshape(-1, 3) - obstacles._ref - flat
     n = flat.shape[0]
     # All dot products between (s, d1) and (o, d2) in one matrix product.
-    g = np.concatenate([flat, d1]) @ obstacles._right  # (2n, 2m)
+    both = np.concatenate([flat, d1])
+    g = both @ obstacles._right  # (2n, 2m)
     s_o, s_d2, d1_o, b = g[:n, :m], g[:n, m:], g[n:, :m], g[n:, m:]
-    a = np.einsum("ij,ij->i", d1, d1)[:, None]
+    squares = np.einsum("ij,ij->i", both, both)[:, None]
+    s_s, a = squares[:n], squares[n:]
     d1_s = np.einsum("ij,ij->i", d1, flat)[:, None]
-    s_s = np.einsum("ij,ij->i", flat, flat)[:, None]
     sq = _min_sq_distance(
         a,
         b,

@@ -19,6 +19,7 @@ Everything here is pure numpy and vectorised over any batch shape ``...``.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Annotated
 
@@ -145,38 +146,36 @@ def joint_points(
     b = np.asarray(base_m, dtype=np.float64)
     if b.ndim == 0 or b.shape[-1] != 3:
         raise ConfigError(f"base_m must be a point (x, y, z) in metres, got shape {b.shape}")
-    th2 = qa[..., 1]
-    th3 = th2 + qa[..., 2]
-    th4 = th3 + qa[..., 3]
-    c2, s2 = np.cos(th2), np.sin(th2)
-    c3, s3 = np.cos(th3), np.sin(th3)
-    c4, s4 = np.cos(th4), np.sin(th4)
-    # Planar coordinates (r along the heading, z up) of the six points.
-    shape = qa.shape[:-1]
-    r = np.empty((*shape, 6))
-    z = np.empty((*shape, 6))
-    r[..., 0] = 0.0
-    z[..., 0] = 0.0
-    r[..., 1] = 0.0
-    z[..., 1] = p.d1_m
-    r[..., 2] = p.a1_m
-    z[..., 2] = p.d1_m
-    r[..., 3] = p.a1_m + p.a2_m * c2
-    z[..., 3] = p.d1_m + p.a2_m * s2
-    r[..., 4] = r[..., 3] + p.a3_m * c3
-    z[..., 4] = z[..., 3] + p.a3_m * s3
-    r[..., 5] = r[..., 4] + p.lt_m * c4
-    z[..., 5] = z[..., 4] + p.lt_m * s4
-    heading = np.asarray(yaw_rad, dtype=np.float64) + qa[..., 0]
-    hx = np.cos(heading)[..., None]
-    hy = np.sin(heading)[..., None]
-    if b.ndim > 1:
-        shape = np.broadcast_shapes(shape, b.shape[:-1])
+    links, r0, z0 = _chain(p)
+    # Angles (heading, th2, th3, th4) at once; planar coordinates (r along the
+    # heading, z up) of the six points as constant offsets plus link vectors.
+    ang = np.empty((*qa.shape[:-1], 4))
+    ang[..., 0] = qa[..., 0] + np.asarray(yaw_rad, dtype=np.float64)
+    np.cumsum(qa[..., 1:4], axis=-1, out=ang[..., 1:])
+    cos = np.cos(ang)
+    sin = np.sin(ang)
+    r = cos[..., 1:] @ links + r0
+    z = sin[..., 1:] @ links + z0
+    shape = np.broadcast_shapes(qa.shape[:-1], b.shape[:-1])
     out = np.empty((*shape, 6, 3))
-    out[..., 0] = b[..., 0, None] + r * hx
-    out[..., 1] = b[..., 1, None] + r * hy
+    out[..., 0] = b[..., 0, None] + r * cos[..., 0, None]
+    out[..., 1] = b[..., 1, None] + r * sin[..., 0, None]
     out[..., 2] = b[..., 2, None] + z
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _chain(p: RobotParams) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Constant parts of the planar chain: ``r = cos(th2..th4) @ links + r0`` and
+    ``z = sin(th2..th4) @ links + z0`` give the six points' (r, z)."""
+    links = np.zeros((3, 6))
+    for i, length in enumerate((p.a2_m, p.a3_m, p.lt_m)):
+        links[i, 3 + i :] = length
+    r0 = np.array([0.0, 0.0, p.a1_m, p.a1_m, p.a1_m, p.a1_m])
+    z0 = np.array([0.0, p.d1_m, p.d1_m, p.d1_m, p.d1_m, p.d1_m])
+    for arr in (links, r0, z0):
+        arr.setflags(write=False)
+    return links, r0, z0
 
 
 def capsules(
