@@ -14,7 +14,8 @@ ratio. It also checks that every executor returned bit-identical results.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_dask.py [--batches 6] [--batch-tasks 3] [--repeats 3] [--json]
+    .venv/bin/python benchmarks/bench_dask.py [--batches 8] [--batch-tasks 10] [--repeats 3]
+                                              [--json]
 
 Numbers depend on the machine and on what else runs on it (this one has 2
 cores shared with other work); nothing here is asserted.
@@ -71,8 +72,8 @@ def _measure(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batches", type=int, default=6)
-    parser.add_argument("--batch-tasks", type=int, default=3, help="tasks per robot per batch")
+    parser.add_argument("--batches", type=int, default=8)
+    parser.add_argument("--batch-tasks", type=int, default=10, help="tasks per robot per batch")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--json", action="store_true")
