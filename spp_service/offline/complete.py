@@ -20,7 +20,11 @@ configuration space ``(q1, q2, q3)`` inside the joint limits:
   at ``substeps - 1`` interior points (default 2 sub-steps: the midpoint,
   i.e. samples 0.05 rad apart, about the planner's Δ).
 - **Start and goal** connect to the corners of their grid cell by straight
-  segments checked at the same sub-step spacing.
+  segments checked at the same sub-step spacing. The start itself only has
+  to be free of overlap (clearance > 0): the robot is there, and the on-line
+  planner may leave a start closer than h (it checks where it steps, not
+  where it stands); the goal must keep the margin (the planner arrives only
+  where it qualifies). "start-blocked" therefore means an overlap at the start.
 - **Straight first**: when the segment ``qi -> qf`` itself keeps clearance >
   margin at the sub-step spacing it is the path, and no grid is searched.
 - **Search**: connected components of the free graph (scipy.sparse.csgraph,
@@ -298,14 +302,16 @@ class CompleteResult:
     compute_s: float
 
 
-def _segment_ok(scene: Scene, q_from: Array, q_to: Array, step: float, margin: float) -> BoolArray:
+def _segment_ok(
+    scene: Scene, q_from: Array, q_to: Array, step: float, margin: float, skip_start: bool = False
+) -> BoolArray:
     """For segments ``q_from[k] -> q_to[k]`` (k, 3): clearance > margin at samples ≤ step apart.
 
-    Both ends included.
+    Both ends included, unless ``skip_start`` (the start is where the robot is).
     """
     length = np.linalg.norm(q_to - q_from, axis=-1)
     n = max(1, math.ceil(float(length.max(initial=0.0)) / step))
-    t = np.linspace(0.0, 1.0, n + 1)
+    t = np.linspace(0.0, 1.0, n + 1)[1 if skip_start else 0 :]
     pts = q_from[:, None, :] + t[None, :, None] * (q_to - q_from)[:, None, :]
     flat = expand(pts.reshape(-1, 3))
     ok = np.asarray(scene.valid(flat) & (scene.clearance(flat) > margin), dtype=bool)
@@ -343,12 +349,16 @@ def solve(
     sub = res / field.spec.substeps
     qi = np.asarray(qi, dtype=np.float64)
     qf = np.asarray(qf, dtype=np.float64)
-    ends_ok = _segment_ok(scene, np.stack([qi, qf]), np.stack([qi, qf]), sub, margin)
-    if not ends_ok[0]:
+    # The robot stands at qi: it must not overlap anything there, but like the
+    # on-line planner (which only checks where it steps) it may start closer
+    # than the margin and move out. It may only arrive where the margin holds.
+    q_ends = expand(np.stack([qi, qf]))
+    ok_ends = scene.valid(q_ends) & (scene.clearance(q_ends) > np.array([0.0, margin]))
+    if not ok_ends[0]:
         return CompleteResult(False, "start-blocked", None, 0, time.perf_counter() - t0)
-    if not ends_ok[1]:
+    if not ok_ends[1]:
         return CompleteResult(False, "goal-blocked", None, 0, time.perf_counter() - t0)
-    if _segment_ok(scene, qi[None, :], qf[None, :], sub, margin)[0]:
+    if _segment_ok(scene, qi[None, :], qf[None, :], sub, margin, skip_start=True)[0]:
         # The straight segment is a path: no search needed.
         path = np.stack([qi, qf])
         return CompleteResult(True, "found", path, 0, time.perf_counter() - t0)
@@ -396,7 +406,7 @@ def solve(
     _, labels = connected_components(graph, directed=False)
     nodes_flat = None
 
-    def attach(q: Array) -> NDArray[np.int64]:
+    def attach(q: Array, is_start: bool) -> NDArray[np.int64]:
         nonlocal nodes_flat
         cand = _corners(field, q)
         cand = cand[free.reshape(-1)[cand]]
@@ -405,12 +415,17 @@ def solve(
         if nodes_flat is None:
             nodes_flat = field.nodes().reshape(-1, 3)
         ok = _segment_ok(
-            scene, np.repeat(q[None, :], cand.size, axis=0), nodes_flat[cand], sub, margin
+            scene,
+            np.repeat(q[None, :], cand.size, axis=0),
+            nodes_flat[cand],
+            sub,
+            margin,
+            skip_start=is_start,
         )
         return cand[ok]
 
-    starts = attach(qi)
-    goals = attach(qf)
+    starts = attach(qi, True)
+    goals = attach(qf, False)
     n_free = int(free.sum())
     common: NDArray[np.int32] = np.intersect1d(labels[starts], labels[goals])
     if common.size == 0:

@@ -405,13 +405,16 @@ def draw_situations(
     """Draw set ``set_index`` of ``n`` situations from ``seed`` (deterministic).
 
     ``s1``, ``s2`` are uniform on [0, 1]; A's start and end uniform in the
-    ball around its spots, redrawn where invalid or within h of a table
-    (the stopped robots do not take part: a robot stopped on A's goal is a
-    situation with no solution, as in the paper). Set j of a run seed is
-    always the same, whatever else is drawn.
+    ball around its spots, redrawn where invalid or within h of a table. A
+    draw where a stopped robot overlaps A *at its start* is redrawn whole:
+    B and C stopped while A stood there, so they cannot be inside it. A
+    robot stopped on (or within h of) A's goal stays: that situation has no
+    solution, as in the paper. Set ``set_index`` of ``stream`` of a run
+    seed is always the same, whatever else is drawn.
 
     Raises:
-        ConfigError: ``n`` < 1 or ``seed``/``set_index`` negative.
+        ConfigError: ``n`` < 1, ``seed``/``set_index`` negative, or no valid
+            draw in 10 000 attempts.
     """
     if n < 1:
         raise ConfigError(f"situations must be at least 1, got {n!r}")
@@ -419,9 +422,18 @@ def draw_situations(
     empty = empty_scene(problem)
     out = []
     for i in range(n):
-        s1, s2 = (float(v) for v in rng.random(2))
-        qi = _draw_end(problem, rng, problem.a_start, empty)
-        qf = _draw_end(problem, rng, problem.a_goal, empty)
+        for _ in range(_MAX_REDRAWS):
+            s1, s2 = (float(v) for v in rng.random(2))
+            qi = _draw_end(problem, rng, problem.a_start, empty)
+            qf = _draw_end(problem, rng, problem.a_goal, empty)
+            q_b, q_c = obstacle_configs(problem, s1, s2)
+            scene = scene_with(problem, obstacle_capsules(problem, q_b, q_c))
+            if float(scene.clearance(qi[None, :])[0]) > 0.0:
+                break
+        else:
+            raise ConfigError(
+                f"no situation without an overlap at A's start in {_MAX_REDRAWS} draws"
+            )
         out.append(
             Situation(
                 set_index=set_index,

@@ -52,6 +52,8 @@ def test_situations_are_valid_task_ends_near_the_spots(problem: Problem1) -> Non
         ends = expand(np.array([s.qi, s.qf]))
         assert scene.valid(ends).all()
         assert (scene.clearance(ends) > problem.params.h_m).all()
+        # The stopped robots never overlap A where it stands.
+        assert float(situation_scene(problem, s).clearance(ends[:1])[0]) > 0.0
 
 
 def test_obstacle_trajectories_run_from_table_to_table(problem: Problem1) -> None:
