@@ -438,20 +438,16 @@ def _segment_box_distance_local(a: FloatArray, b: FloatArray, h: FloatArray) -> 
     pts = a[:, None, :] + knots[..., None] * b[:, None, :]  # (M, 8, 3)
     gap = pts - np.minimum(np.maximum(pts, -hk), hk)
     g = (gap * b[:, None, :]).sum(axis=2)  # half the derivative at each knot
+    # g is non-decreasing in t, so among the knots with g <= 0 the last one also
+    # has the largest g, and among those with g > 0 the first has the smallest.
     below = g <= 0.0
-    rows = np.arange(m)
-    i_lo = np.where(below, knots, -1.0).argmax(axis=1)
-    i_hi = np.where(below, 2.0, knots).argmin(axis=1)
-    any_below = below[rows, i_lo]
-    any_above = ~below[rows, i_hi]
-    t_lo, t_hi = knots[rows, i_lo], knots[rows, i_hi]
-    g_lo, g_hi = g[rows, i_lo], g[rows, i_hi]
-    span = g_hi - g_lo
-    bracketed = any_below & any_above & (span > 0.0)
-    root = t_lo - g_lo * (t_hi - t_lo) / np.where(bracketed, span, 1.0)
-    # No knot with g <= 0: g > 0 everywhere, minimum at t = 0; no knot with g > 0:
-    # minimum at t = 1; else the root between the two knots.
-    t = np.where(~any_below, 0.0, np.where(~any_above, 1.0, np.where(bracketed, root, t_lo)))
+    t_lo = np.where(below, knots, -1.0).max(axis=1)  # -1: no knot with g <= 0
+    t_hi = np.where(below, 2.0, knots).min(axis=1)  # 2: no knot with g > 0
+    g_lo = np.where(t_lo < 0.0, 0.0, np.where(below, g, -np.inf).max(axis=1))
+    g_hi = np.where(t_hi > 1.0, 1.0, np.where(below, np.inf, g).min(axis=1))
+    root = t_lo - g_lo * (t_hi - t_lo) / (g_hi - g_lo)  # g_hi > 0 >= g_lo here
+    # No knot with g <= 0: g > 0 everywhere, minimum at t = 0; none with g > 0: at t = 1.
+    t = np.where(t_lo < 0.0, 0.0, np.where(t_hi > 1.0, 1.0, root))
     p = a + t[:, None] * b
     gp = p - np.minimum(np.maximum(p, -h), h)
     result: FloatArray = np.sqrt((gp * gp).sum(axis=1))
