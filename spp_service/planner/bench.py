@@ -26,12 +26,13 @@ from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell, load_cell
+from spp_service.model.geometry import Box
 from spp_service.model.scene import Backend, Scene, robot_obstacles
 from spp_service.planner.params import default_step_params
 from spp_service.planner.step import Behaviour, StepParams, plan_step
 from spp_service.planner.subspace import STRATEGIES, Subspace, make_subspace
 
-__all__ = ["BACKENDS", "Situation", "bench_tick", "draw_situations", "tick"]
+__all__ = ["BACKENDS", "Situation", "TickSetup", "bench_tick", "draw_situations", "tick"]
 
 BACKENDS: tuple[Backend, ...] = ("numpy", "fcl")
 _WARMUP = 20
@@ -41,11 +42,43 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Situation:
-    """One tick's inputs: own q, local direction, peers' (q, q_cmd) by robot id."""
+    """One tick's inputs: own q (5,), local direction, peers' q and q_cmd (P, 2, 5)."""
 
     q: FloatArray
     local_direction: int
-    peers: tuple[tuple[str, FloatArray, FloatArray], ...]
+    peers_q: FloatArray
+
+
+@dataclass(frozen=True)
+class TickSetup:
+    """What does not change from tick to tick: the robot, its peers' placements, the tables."""
+
+    cell: Cell
+    robot_id: str
+    peer_ids: tuple[str, ...]
+    base_m: FloatArray
+    yaw_rad: float
+    peer_bases_m: FloatArray
+    peer_yaws_rad: FloatArray
+    boxes: tuple[Box, ...]
+    table_top_z_m: float
+
+    @classmethod
+    def of(cls, cell: Cell, robot_id: str) -> TickSetup:
+        """The set-up of ``robot_id`` with every other robot of ``cell`` as a peer."""
+        own = cell.placement(robot_id)
+        peers = [r for r in cell.robots if r.id != robot_id]
+        return cls(
+            cell=cell,
+            robot_id=robot_id,
+            peer_ids=tuple(r.id for r in peers),
+            base_m=np.array(own.base_m),
+            yaw_rad=own.yaw_rad,
+            peer_bases_m=np.array([r.base_m for r in peers]).reshape(-1, 3),
+            peer_yaws_rad=np.array([r.yaw_rad for r in peers]),
+            boxes=tuple(cell.boxes()),
+            table_top_z_m=cell.table_top_z_m(robot_id),
+        )
 
 
 def _task_subspace(cell: Cell, robot_id: str, strategy: str) -> Subspace:
@@ -57,51 +90,45 @@ def _task_subspace(cell: Cell, robot_id: str, strategy: str) -> Subspace:
 
 
 def draw_situations(
-    cell: Cell, robot_id: str, n: int, rng: np.random.Generator, params: StepParams
+    setup: TickSetup, n: int, rng: np.random.Generator, params: StepParams
 ) -> tuple[Subspace, list[Situation]]:
-    """``n`` situations for ``robot_id`` with every other robot of the cell as a moving peer."""
-    own = _task_subspace(cell, robot_id, "fold")
-    peer_ids = [r.id for r in cell.robots if r.id != robot_id]
-    peer_tasks = {pid: _task_subspace(cell, pid, "fold-r2") for pid in peer_ids}
+    """``n`` situations: the robot anywhere in its R-subspace (fold) between its two side-table
+    spots, each peer anywhere in its own (fold-r2), commanded one step of Δ ahead."""
+    own = _task_subspace(setup.cell, setup.robot_id, "fold")
+    peer_tasks = [_task_subspace(setup.cell, pid, "fold-r2") for pid in setup.peer_ids]
     length = float(own.goal_x[0])
     out = []
     for _ in range(n):
         x = np.array([rng.uniform(0.0, length), rng.uniform(-0.1, 0.4)])
         peers = []
-        for pid, sub in peer_tasks.items():
+        for sub in peer_tasks:
             xp = np.array([rng.uniform(0.0, float(sub.goal_x[0])), rng.uniform(-0.1, 0.4)])
             qp = sub.to_q(xp)
             step = rng.normal(size=qp.shape)
-            qp_cmd = qp + params.delta_rad * step / np.linalg.norm(step)
-            peers.append((pid, qp, qp_cmd))
-        out.append(Situation(own.to_q(x), int(rng.choice([1, -1])), tuple(peers)))
+            peers.append([qp, qp + params.delta_rad * step / np.linalg.norm(step)])
+        peers_q = np.array(peers).reshape(len(peer_tasks), 2, -1)
+        out.append(Situation(own.to_q(x), int(rng.choice([1, -1])), peers_q))
     return own, out
 
 
 def tick(
-    cell: Cell,
-    robot_id: str,
+    setup: TickSetup,
     subspace: Subspace,
     situation: Situation,
     params: StepParams,
     backend: Backend,
 ) -> Behaviour:
     """One planning tick: peers' capsules, the scene, one plan_step. Returns the behaviour."""
-    places = [cell.placement(pid) for pid, _, _ in situation.peers]
     obstacles = robot_obstacles(
-        cell.robot,
-        np.array([p.base_m for p in places]),
-        np.array([p.yaw_rad for p in places]),
-        np.array([[q, q_cmd] for _, q, q_cmd in situation.peers]),
+        setup.cell.robot, setup.peer_bases_m, setup.peer_yaws_rad, situation.peers_q
     )
-    pl = cell.placement(robot_id)
     scene = Scene(
-        robot=cell.robot,
-        base_m=np.asarray(pl.base_m),
-        yaw_rad=pl.yaw_rad,
+        robot=setup.cell.robot,
+        base_m=setup.base_m,
+        yaw_rad=setup.yaw_rad,
         obstacles=obstacles,
-        boxes=tuple(cell.boxes()),
-        table_top_z_m=cell.table_top_z_m(robot_id),
+        boxes=setup.boxes,
+        table_top_z_m=setup.table_top_z_m,
         backend=backend,
     )
     return plan_step(situation.q, subspace, situation.local_direction, scene, params).behaviour
@@ -135,26 +162,27 @@ def bench_tick(
     the_cell = cell if isinstance(cell, Cell) else load_cell(cell)
     params = default_step_params()
     rng = np.random.default_rng(seed)
-    subspace, situations = draw_situations(the_cell, robot_id, ticks + _WARMUP, rng, params)
+    setup = TickSetup.of(the_cell, robot_id)
+    subspace, situations = draw_situations(setup, ticks + _WARMUP, rng, params)
     result: dict[str, Any] = {
         "seed": seed,
         "cell": the_cell.name,
         "robot": robot_id,
-        "peers": [p for p, _, _ in situations[0].peers],
+        "peers": list(setup.peer_ids),
         "delta_rad": params.delta_rad,
         "h_m": params.h_m,
         "backends": {},
     }
     for backend in backends:
         for s in situations[:_WARMUP]:
-            tick(the_cell, robot_id, subspace, s, params, backend)
+            tick(setup, subspace, s, params, backend)
         times: list[int] = []
         cpu: list[int] = []
         counts: dict[str, int] = {b.value: 0 for b in Behaviour}
         for s in situations[_WARMUP:]:
             c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
-            behaviour = tick(the_cell, robot_id, subspace, s, params, backend)
+            behaviour = tick(setup, subspace, s, params, backend)
             times.append(time.perf_counter_ns() - t0)
             cpu.append(time.thread_time_ns() - c0)
             counts[behaviour.value] += 1

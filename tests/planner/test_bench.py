@@ -10,7 +10,7 @@ import pytest
 from spp_service.cli.main import main
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
-from spp_service.planner.bench import bench_tick, draw_situations, tick
+from spp_service.planner.bench import TickSetup, bench_tick, draw_situations, tick
 from spp_service.planner.params import default_step_params
 
 
@@ -28,9 +28,10 @@ def test_bench_reports_both_backends() -> None:
 
 def test_backends_agree_tick_by_tick(cell: Cell) -> None:
     params = default_step_params()
-    sub, situations = draw_situations(cell, "r1", 40, np.random.default_rng(9), params)
+    setup = TickSetup.of(cell, "r1")
+    sub, situations = draw_situations(setup, 40, np.random.default_rng(9), params)
     for s in situations:
-        assert tick(cell, "r1", sub, s, params, "numpy") == tick(cell, "r1", sub, s, params, "fcl")
+        assert tick(setup, sub, s, params, "numpy") == tick(setup, sub, s, params, "fcl")
 
 
 def test_bad_arguments() -> None:
