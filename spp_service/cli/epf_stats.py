@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import shlex
+from pathlib import Path
 from typing import Any
 
 import structlog
@@ -27,7 +29,7 @@ from spp_service.offline.optimize import (
     result_entries,
 )
 from spp_service.offline.stats import n_min
-from spp_service.offline.strategy_table import update_table_file
+from spp_service.offline.strategy_table import load_table, update_table_file
 
 
 def register(subparsers: Any) -> None:
@@ -155,6 +157,25 @@ def _command_line(args: argparse.Namespace) -> str:
     return shlex.join(parts)
 
 
+def _check_out(out: str, cell: str) -> None:
+    """Refuse an ``--out`` that could not be written or merged, before the run starts.
+
+    Raises:
+        ConfigError: the directory is missing or not writable, or the existing
+            table is invalid or belongs to another cell.
+    """
+    path = Path(out)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir() or not os.access(directory, os.W_OK):
+        raise ConfigError(f"--out {out!r}: directory {str(directory)!r} is missing or not writable")
+    if path.exists():
+        existing = load_table(path)
+        if existing.cell != cell:
+            raise ConfigError(
+                f"--out {out!r} is a strategy table for cell {existing.cell!r}, not {cell!r}"
+            )
+
+
 def _start_strategies(
     spec: str, robots: tuple[str, ...]
 ) -> list[tuple[str, tuple[float, ...], int]]:
@@ -195,6 +216,7 @@ def _optimize(args: argparse.Namespace) -> int:
         start = _start_strategies(args.start, robots)
         free = tuple(n.strip() for n in args.free.split(",") if n.strip())
         cell = load_cell(args.cell)
+        _check_out(args.out, cell.name)  # before minutes of simulation, not after
         sim_options = {} if args.delay_max is None else {"delay_max_s": args.delay_max}
         with open_executor(args.dask, args.workers) as executor:
             log.info("optimize", problem=args.problem, executor=repr(executor), tasks=args.tasks)

@@ -163,14 +163,15 @@ class Parametrisation:
 # --------------------------------------------------------------------------- batches
 
 
-def batch_sizes(tasks: int, batch_tasks: int) -> list[int]:
+def batch_sizes(tasks: int, batch_tasks: int, name: str = "tasks") -> list[int]:
     """Cut ``tasks`` tasks per robot into batches of at most ``batch_tasks`` (last one shorter).
 
     Raises:
-        ConfigError: ``tasks`` or ``batch_tasks`` below 1.
+        ConfigError: ``tasks`` (called ``name`` in the message) or
+            ``batch_tasks`` below 1.
     """
     if tasks < 1:
-        raise ConfigError(f"tasks must be at least 1, got {tasks}")
+        raise ConfigError(f"{name} must be at least 1, got {tasks}")
     if batch_tasks < 1:
         raise ConfigError(f"batch_tasks must be at least 1, got {batch_tasks}")
     full, rest = divmod(tasks, batch_tasks)
@@ -567,7 +568,7 @@ def optimize_strategies(
         )
     fresh = tasks if fresh_tasks is None else fresh_tasks
     batch_sizes(tasks, batch_tasks)
-    batch_sizes(fresh, batch_tasks)
+    batch_sizes(fresh, batch_tasks, name="fresh_tasks")
     began = time.monotonic()
     param = Parametrisation(
         robots=robots,

@@ -138,6 +138,9 @@ def test_cli_writes_and_updates_a_table(tmp_path: Path, capsys: pytest.CaptureFi
         (["--max-evals", "0"], "max_evals must be at least 1, got 0"),
         (["--free", "alpha,omega"], "free must be distinct names"),
         (["--workers", "0"], "workers must be at least 1, got 0"),
+        (["--fresh-tasks", "0"], "fresh_tasks must be at least 1, got 0"),
+        (["--step", "-1"], "step must be positive, got -1.0"),
+        (["--cell", "no-such-cell"], "no-such-cell"),
     ],
 )
 def test_cli_bad_input_is_named(
@@ -147,3 +150,21 @@ def test_cli_bad_input_is_named(
     assert _cli(["optimize", "--problem", "2", "--out", str(out), "--workers", "1", *extra]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_cli_refuses_a_bad_out_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = tmp_path / "no" / "t.json"
+    assert _cli(["optimize", "--problem", "2", "--out", str(missing)]) == 2
+    assert "is missing or not writable" in capsys.readouterr().err
+    other = tmp_path / "other.json"
+    other.write_text(
+        json.dumps({"format": "spp-strategy-table/1", "cell": "lab", "created_by": "x"})
+    )
+    assert _cli(["optimize", "--problem", "2", "--out", str(other)]) == 2
+    assert "for cell 'lab', not 'paper-1.1'" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    assert _cli(["optimize", "--problem", "2", "--out", str(broken)]) == 2
+    assert "broken.json" in capsys.readouterr().err
