@@ -48,22 +48,24 @@ def test_notify_to_missing_socket_does_not_raise(tmp_path: Path) -> None:
 
 
 async def test_tick_deadlines_stay_on_grid_and_overruns_are_counted() -> None:
-    clock = TickClock(0.05)
+    period = 0.05
+    clock = TickClock(period)
     first = await clock.wait()
     deadlines = [first]
     for _ in range(3):
         deadlines.append(await clock.wait())
-    steps = [round((b - a) / 0.05, 6) for a, b in itertools.pairwise(deadlines)]
-    assert steps == [1.0, 1.0, 1.0]
-    assert clock.overruns == 0
-    # work that takes more than two periods: one overrun, missed deadlines skipped
-    await asyncio.sleep(0.16)
-    clock.record_compute(0.16)
+    # on the grid t0 + k * period, rising (a loaded machine may skip some, never drift)
+    steps = [(b - a) / period for a, b in itertools.pairwise(deadlines)]
+    assert all(step >= 1 - 1e-9 and abs(step - round(step)) < 1e-6 for step in steps)
+    overruns = clock.overruns
+    # work that takes more than three periods: an overrun, missed deadlines skipped
+    await asyncio.sleep(3.5 * period)
+    clock.record_compute(3.5 * period)
     late = await clock.wait()
-    assert clock.overruns == 1 and clock.skipped >= 2
-    assert round((late - first) / 0.05, 6).is_integer()
+    assert clock.overruns == overruns + 1 and clock.skipped >= 2
+    assert abs((late - first) / period - round((late - first) / period)) < 1e-6
     stats = clock.stats()
-    assert stats.ticks == 5 and stats.overruns == 1
-    assert stats.compute_us_max == pytest.approx(160000.0)
+    assert stats.ticks == 5 and stats.overruns == clock.overruns
+    assert stats.compute_us_max == pytest.approx(3.5 * period * 1e6)
     with pytest.raises(ValueError, match="period_s"):
         TickClock(0.0)

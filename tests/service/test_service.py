@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,8 @@ from spp_service.service.build import build_service
 from spp_service.service.config import ServiceConfig, parse_config
 
 CELL = "t"
+#: Allowance for a message to cross loopback Zenoh and reach the loop, s.
+DELIVERY_S = 0.1
 #: Fast line and tick so that a job takes seconds (the pacing stays real).
 BAUD = 115200
 PERIOD_S = 0.05
@@ -444,25 +447,32 @@ async def test_two_services_cross_at_a_shared_table_without_overlap(
 async def test_estop_engages_within_one_tick_keeps_queue_and_releases(
     tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
 ) -> None:
+    # the real 0.2 s tick (with longer steps so that the jobs stay short)
+    period = 0.2
     with _sim(cell, tmp_path) as sim:
-        service = build_service(_config(tmp_path, sim.port, endpoint))
+        config = _config(
+            tmp_path, sim.port, endpoint, tick={"period_s": period}, planner={"delta_rad": 0.1}
+        )
+        service = build_service(config)
         async with running(service):
             obs = await observer()
             assert (await obs.job({"job_id": "e-1", "pick": "L2", "place": "L1"}))[0]
             assert (await obs.job({"job_id": "e-2", "pick": "L2", "place": "L1"}))[0]
             await obs.state(lambda s: s.mode is m.Mode.MOVING and s.job == "e-1")
+            put_at = time.time()
             obs.put(m.estop_key(CELL), m.EStop(engage=True, reason="operator"))
-            # at most one state of the tick in progress, then estopped
-            late = 0
-            async with asyncio.timeout(10):
-                while (await obs.states.get()).mode is not m.Mode.ESTOPPED:
-                    late += 1
-            assert late <= 1
+            # within one tick of the put (plus delivery), and estopped from then on
+            first = await obs.state(lambda s: s.mode is m.Mode.ESTOPPED)
+            assert first.stamp <= put_at + period + DELIVERY_S
+            later = await obs.state(lambda s: s.stamp > first.stamp + period)
+            assert later.mode is m.Mode.ESTOPPED
             failed = await obs.event(lambda e: e.event is m.EventKind.FAILED)
             assert failed.job_id == "e-1" and failed.detail == "estop"
-            stopped = await obs.state(lambda s: s.mode is m.Mode.ESTOPPED)
             # the arm stands still: the emulator's joints match what the robot reports
             assert sim.wait_for(lambda c: not c.state()["moving"], 5)
+            still_at = time.time()
+            stopped = await obs.state(lambda s: s.stamp > still_at + period)
+            assert stopped.mode is m.Mode.ESTOPPED
             assert _near(sim.joint_radians(), stopped.q)
             status = await obs.status()
             assert status.estop and [e.job_id for e in status.queue] == ["e-2"]
