@@ -161,3 +161,18 @@ def test_coverage_shows_eq10_failing_near_zero() -> None:
     assert share["normal"] < 0.85
     assert share["wilson"] > 0.85
     assert share["clopper-pearson"] >= 0.9 - 0.03
+
+
+@pytest.mark.parametrize(
+    ("p", "expected"),
+    [
+        (0.01, {"normal": 779, "wilson": 922, "clopper-pearson": 977}),
+        (0.03, {"normal": 823, "wilson": 895, "clopper-pearson": 895}),
+        (0.10, {"normal": 865, "wilson": 890, "clopper-pearson": 907}),
+    ],
+)
+def test_the_coverage_table_of_docs_epf(p: float, expected: dict[str, int]) -> None:
+    """docs/epf.md's coverage table comes from this code (N = 157, 1000 experiments, seed 3)."""
+    with open_executor(workers=1) as executor:
+        batches = map_seeded(executor, coverage_batch, [CoverageSpec(p, 157, 500)] * 2, 3)
+    assert {m: sum(int(b[m]) for b in batches) for m in expected} == expected
