@@ -116,6 +116,10 @@ def plan_step(
 ) -> StepResult:
     """One reactive step from ``q`` inside ``subspace`` (eq. 12; module docstring).
 
+    Candidates ``ΔuF, Δ(uF + s uT)/√2, Δ s uT, Δ(−uF + s uT)/√2, −ΔuF``: the
+    diagonals are scaled back to length Δ, so no step is longer than Δ. All
+    candidates of both local directions, and ``q`` itself, are scored in one
+    batched :meth:`Scene.evaluate` call (clearance and validity together).
     ``q`` (n,) rad has the subspace's dimension (5, or 3 for Problem 1, which
     the scene expands). A ``q`` off the plane keeps its offset: steps are
     added in joint space along ``u1``, ``u2``. Never returns a configuration
