@@ -50,7 +50,8 @@ from spp_service.planner.step import Behaviour, StepParams
 from spp_service.service import messages as msg
 from spp_service.service.arm import Arm, ArmFaultError, Array
 from spp_service.service.config import ServiceConfig
-from spp_service.service.journal import JobConflictError, JobRecord, Journal, Stage
+from spp_service.service.intake import take_job
+from spp_service.service.journal import JobRecord, Journal, Stage
 from spp_service.service.motion import MotionPlanner, StrategyLookup
 from spp_service.service.peers import PeerTable, PeerView
 from spp_service.service.sdnotify import Notifier, watchdog_interval_s
@@ -59,8 +60,6 @@ from spp_service.service.zenoh_bridge import BridgeHandlers, Request, ZenohBridg
 
 log = structlog.get_logger(__name__)
 
-#: At most this many unfinished jobs per robot; more are refused (queue_full).
-MAX_QUEUE = 1000
 #: Seconds between reconnection attempts after a driver fault.
 RECONNECT_S = 1.0
 #: The arm counts as at a spot within this joint error (max over joints), rad (0.5°).
@@ -396,49 +395,22 @@ class Service:
                 request.reply_err(msg.error_reply(msg.ErrorCode.INTERNAL, str(exc)))
 
     def _take_job(self, request: Request) -> None:
-        try:
-            job = msg.decode(msg.JobRequest, request.payload)
-        except msg.MessageError as exc:
-            log.warning("jobs.rejected", error=exc.code, detail=exc.detail)
-            request.reply_err(msg.error_reply(exc.code, exc.detail))
-            return
-        for name, table in (("pick", job.pick), ("place", job.place)):
-            if table not in self._tables:
-                detail = (
-                    f"{name} = {table!r}: robot {self.robot} serves tables "
-                    f"{', '.join(self._tables)}"
-                )
-                log.warning("jobs.rejected", error="unknown_table", detail=detail)
-                request.reply_err(msg.error_reply(msg.ErrorCode.UNKNOWN_TABLE, detail))
-                return
         if self._stop.is_set() or self._journal is None:
             request.reply_err(msg.error_reply(msg.ErrorCode.UNAVAILABLE, "service is stopping"))
             return
-        journal = self._journal
-        job_id = job.job_id or msg.new_job_id(self.robot)
-        if journal.get(job_id) is None and len(journal.unfinished()) >= MAX_QUEUE:
-            request.reply_err(
-                msg.error_reply(msg.ErrorCode.QUEUE_FULL, f"{MAX_QUEUE} unfinished jobs already")
-            )
+        result = take_job(request.payload, self.robot, self._tables, self._journal)
+        if not result.ok:
+            log.warning("jobs.rejected", error=result.error)
+            request.reply_err(result.payload)
             return
-        try:
-            submitted = journal.submit(job_id, job.pick, job.place)
-        except JobConflictError as exc:
-            request.reply_err(msg.error_reply(msg.ErrorCode.CONFLICT, str(exc)))
-            return
-        request.reply(
-            msg.encode(
-                msg.JobAccepted(
-                    job_id=job_id, queued=submitted.position, status=submitted.record.status
-                )
-            )
-        )
-        if submitted.new:
-            log.info("jobs.accepted", job_id=job_id, pick=job.pick, place=job.place)
+        request.reply(result.payload)
+        job = result.new_job
+        if job is not None:
+            log.info("jobs.accepted", job_id=job.job_id, pick=job.pick, place=job.place)
             self._publish_event(
-                job_id,
+                job.job_id,
                 msg.EventKind.ACCEPTED,
-                f"{job.pick}->{job.place} queued {submitted.position}",
+                f"{job.pick}->{job.place} queued {result.queued}",
             )
 
     def _next_job(self) -> None:

@@ -1,0 +1,76 @@
+"""Job intake as a pure function: request bytes in, a reply and maybe a new job out.
+
+The ``jobs`` queryable (DESIGN.md §8) hands every request to
+:func:`take_job`, which decodes it strictly, checks the tables against the
+ones this robot serves, journals it (committed before the reply is made:
+an accepted job survives a crash) and returns what to answer. No Zenoh and
+no asyncio here, so the rules are tested on their own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from spp_service.service import messages as msg
+from spp_service.service.journal import JobConflictError, JobRecord, Journal
+
+#: At most this many unfinished jobs per robot; more are refused (queue_full).
+MAX_QUEUE = 1000
+
+
+@dataclass(frozen=True)
+class Intake:
+    """What to answer: ``ok`` (a data reply) or not (an error reply), the payload,
+    and the job when it is new (the caller announces it with an ``accepted`` event)."""
+
+    ok: bool
+    payload: bytes
+    new_job: JobRecord | None = None
+    queued: int = 0
+    error: str | None = None
+
+
+def _refuse(code: msg.ErrorCode, detail: str) -> Intake:
+    return Intake(False, msg.error_reply(code, detail), error=f"{code}: {detail}")
+
+
+def take_job(
+    payload: bytes,
+    robot: str,
+    tables: tuple[str, ...],
+    journal: Journal,
+    max_queue: int = MAX_QUEUE,
+) -> Intake:
+    """Validate, journal and answer one job request for ``robot`` (serving ``tables``).
+
+    Errors (all as error replies, never raised): too_large, bad_json, invalid,
+    unknown_table, queue_full, conflict. A re-submit of a known job with the
+    same content is accepted again (its current place and status) and is not new.
+    Raises ServiceError only when the journal itself fails.
+    """
+    try:
+        job = msg.decode(msg.JobRequest, payload)
+    except msg.MessageError as exc:
+        return _refuse(exc.code, exc.detail)
+    for name, table in (("pick", job.pick), ("place", job.place)):
+        if table not in tables:
+            return _refuse(
+                msg.ErrorCode.UNKNOWN_TABLE,
+                f"{name} = {table!r}: robot {robot} serves tables {', '.join(tables)}",
+            )
+    job_id = job.job_id or msg.new_job_id(robot)
+    if journal.get(job_id) is None and len(journal.unfinished()) >= max_queue:
+        return _refuse(msg.ErrorCode.QUEUE_FULL, f"{max_queue} unfinished jobs already")
+    try:
+        submitted = journal.submit(job_id, job.pick, job.place)
+    except JobConflictError as exc:
+        return _refuse(msg.ErrorCode.CONFLICT, str(exc))
+    reply = msg.JobAccepted(
+        job_id=job_id, queued=submitted.position, status=submitted.record.status
+    )
+    return Intake(
+        True,
+        msg.encode(reply),
+        new_job=submitted.record if submitted.new else None,
+        queued=submitted.position,
+    )
