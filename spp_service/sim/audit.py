@@ -132,38 +132,45 @@ def _segments(robot: TraceRobot, q: Array) -> tuple[Array, Array]:
 def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
     """Exact distance between segments p0-p1 and q0-q1 (broadcast over (..., 3)), metres.
 
-    Closed form of the closest points (clamped parameters), correct for
-    parallel and zero-length segments.
+    The squared distance is a convex quadratic in the two segment parameters
+    (s, t) on the unit square, so its minimum is the interior stationary
+    point when that lies inside, else on an edge, where it is a clamped
+    point-to-segment projection. All five candidates are evaluated and the
+    smallest distance taken, measured between the actual points (no
+    expanded quadratic), so the result is exact to rounding also for
+    parallel, touching and zero-length segments.
     """
     d1 = p1 - p0
     d2 = q1 - q0
     r = p0 - q0
     a = np.einsum("...i,...i->...", d1, d1)
     e = np.einsum("...i,...i->...", d2, d2)
-    f = np.einsum("...i,...i->...", d2, r)
-    c = np.einsum("...i,...i->...", d1, r)
     b = np.einsum("...i,...i->...", d1, d2)
+    c = np.einsum("...i,...i->...", d1, r)
+    f = np.einsum("...i,...i->...", d2, r)
+    inv_a = np.where(a > _EPS, 1.0 / np.where(a > _EPS, a, 1.0), 0.0)
+    inv_e = np.where(e > _EPS, 1.0 / np.where(e > _EPS, e, 1.0), 0.0)
     denom = a * e - b * b
-    a_ok = a > _EPS
-    e_ok = e > _EPS
-    safe_a = np.where(a_ok, a, 1.0)
-    safe_e = np.where(e_ok, e, 1.0)
-    # s on the first segment when not parallel; 0 when parallel (any s is fine then).
-    not_parallel = denom > _PARALLEL * a * e
-    s = np.where(not_parallel, (b * f - c * e) / np.where(not_parallel, denom, 1.0), 0.0)
-    s = np.clip(s, 0.0, 1.0)
-    t = (b * s + f) / safe_e
-    # Clamp t, then recompute s for the clamped t.
-    t_clamped = np.clip(t, 0.0, 1.0)
-    s = np.where(t != t_clamped, np.clip((b * t_clamped - c) / safe_a, 0.0, 1.0), s)
-    t = t_clamped
-    # Degenerate cases: a point against a segment, or two points.
-    s = np.where(a_ok, s, 0.0)
-    t = np.where(e_ok, t, 0.0)
-    t = np.where(~a_ok & e_ok, np.clip(f / safe_e, 0.0, 1.0), t)
-    s = np.where(a_ok & ~e_ok, np.clip(-c / safe_a, 0.0, 1.0), s)
-    diff = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
-    out: Array = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+    interior_ok = denom > _PARALLEL * a * e
+    inv_d = np.where(interior_ok, 1.0 / np.where(interior_ok, denom, 1.0), 0.0)
+    si = (b * f - c * e) * inv_d
+    ti = (a * f - b * c) * inv_d
+    inside = interior_ok & (si >= 0) & (si <= 1) & (ti >= 0) & (ti <= 1)
+    zero, one = np.zeros_like(a), np.ones_like(a)
+    candidates = (
+        (zero, np.clip(f * inv_e, 0.0, 1.0)),  # p0 onto q
+        (one, np.clip((f + b) * inv_e, 0.0, 1.0)),  # p1 onto q
+        (np.clip(-c * inv_a, 0.0, 1.0), zero),  # q0 onto p
+        (np.clip((b - c) * inv_a, 0.0, 1.0), one),  # q1 onto p
+        (np.where(inside, si, 0.0), np.where(inside, ti, 0.0)),  # interior (or a repeat)
+    )
+    best = None
+    for s_, t_ in candidates:
+        diff = r + s_[..., None] * d1 - t_[..., None] * d2
+        dist = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+        best = dist if best is None else np.minimum(best, dist)
+    assert best is not None
+    out: Array = best
     return out
 
 

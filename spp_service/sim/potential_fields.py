@@ -69,8 +69,9 @@ class PotentialFieldParams:
                 )
 
 
-DEFAULT_PF = PotentialFieldParams(eta=1e-3, rho0_m=0.15, k_att=1.0)
-"""Best setting of the sweep in docs/reproduction.md (updated from its result)."""
+DEFAULT_PF = PotentialFieldParams(eta=1e-4, rho0_m=0.2, k_att=0.3)
+"""Best setting of the 36-point sweep in docs/reproduction.md (``spp reproduce table3
+--pf-sweep --sweep-tasks 60 --seed 1``: 179 of 180 robot tasks, no overlap)."""
 
 
 @dataclass(frozen=True)

@@ -355,7 +355,6 @@ class _Robot:
     moving: bool = False
     done: bool = False
     start_tick: int = 0
-    start_q: Array = field(default_factory=lambda: np.zeros(5))
     direct_ticks: int = 1
     subspace: Subspace | None = None
     local_direction: int = 1
@@ -493,7 +492,6 @@ def _start_task(spec: SimSpec, rob: _Robot, k: int) -> None:
     goal = rob.work.ends[rob.task + 1]
     rob.moving = True
     rob.start_tick = k
-    rob.start_q = rob.q.copy()
     rob.direct_ticks = _direct_ticks(rob.q, goal, spec.step.delta_rad)
     rob.direction_changed = False
     rob.went_around = False

@@ -233,8 +233,14 @@ class TraceWriter:
     def ticks_written(self) -> int:
         return self._next_k
 
-    def write_tick(self, q: Mapping[str, Sequence[float] | NDArray[np.float64]]) -> int:
-        """Append the next tick's commanded configurations; returns its k."""
+    def write_tick(
+        self, q: Mapping[str, Sequence[float] | NDArray[np.float64]], flush: bool = True
+    ) -> int:
+        """Append the next tick's commanded configurations; returns its k.
+
+        ``flush`` (default) pushes the line out at once, so a live trace is
+        readable while it grows; :meth:`write_array` flushes once at the end.
+        """
         if self._closed:
             raise ConfigError("trace writer: write_tick after close")
         missing = [rid for rid in self._ids if rid not in q]
@@ -255,7 +261,8 @@ class TraceWriter:
             line[rid] = values
         k = self._next_k
         self._stream.write(json.dumps({"k": k, "q": line}, allow_nan=False) + "\n")
-        self._stream.flush()
+        if flush:
+            self._stream.flush()
         self._next_k += 1
         return k
 
@@ -268,7 +275,8 @@ class TraceWriter:
                 f"got {arr.shape}"
             )
         for row in arr:
-            self.write_tick({rid: row[i] for i, rid in enumerate(self._ids)})
+            self.write_tick({rid: row[i] for i, rid in enumerate(self._ids)}, flush=False)
+        self._stream.flush()
 
     def close(self) -> None:
         """Flush and close (idempotent); a stream passed in is flushed, not closed."""

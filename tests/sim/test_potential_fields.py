@@ -51,15 +51,25 @@ def _run(scene: Scene, params: PotentialFieldParams, ticks: int) -> tuple[np.nda
     return np.array(path), False
 
 
-def test_free_space_goes_straight_to_the_goal() -> None:
-    path, arrived = _run(_scene(Capsules.empty()), DEFAULT_PF, 100)
+@pytest.mark.parametrize("params", [DEFAULT_PF, PotentialFieldParams(1e-3, 0.15, 1.0)])
+def test_free_space_goes_straight_to_the_goal(params: PotentialFieldParams) -> None:
+    path, arrived = _run(_scene(Capsules.empty()), params, 100)
     assert arrived
     assert np.array_equal(path[-1], Q_GOAL)
-    # the direct M-line time: ceil(|qf - qi| / Δ) ticks, every step at most Δ
-    assert len(path) - 1 == math.ceil(np.linalg.norm(Q_GOAL - Q_START) / DELTA)
     assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() <= DELTA + 1e-12
+    # straight along the M-line, always closer
     dist = np.linalg.norm(path - Q_GOAL, axis=1)
     assert np.all(np.diff(dist) < 0)
+    direction = (Q_GOAL - Q_START) / np.linalg.norm(Q_GOAL - Q_START)
+    off_line = (path - Q_START) - np.outer((path - Q_START) @ direction, direction)
+    assert np.abs(off_line).max() < 1e-12
+    # the direct M-line time ceil(|qf - qi| / Δ) when the well saturates the step
+    # (k_att >= 1); a weaker well slows down near the goal
+    direct = math.ceil(np.linalg.norm(Q_GOAL - Q_START) / DELTA)
+    if params.k_att >= 1.0:
+        assert len(path) - 1 == direct
+    else:
+        assert len(path) - 1 > direct
 
 
 @pytest.mark.parametrize(
