@@ -60,6 +60,8 @@ from spp_service.service.zenoh_bridge import BridgeHandlers, Request, ZenohBridg
 
 log = structlog.get_logger(__name__)
 
+#: How long the start-up question to the peers ("are you estopped?") waits, s.
+STATUS_QUERY_S = 1.0
 #: Seconds between reconnection attempts after a driver fault.
 RECONNECT_S = 1.0
 #: The arm counts as at a spot within this joint error (max over joints), rad (0.5°).
@@ -269,6 +271,7 @@ class Service:
             await bridge.open()
             self._bridge = bridge
             self._zenoh_up.set()
+            await self._sync_estop_with_peers(bridge)
             self._up.set()
             await self._release_zenoh.wait()
         finally:
@@ -342,6 +345,39 @@ class Service:
             self._estop_reason = flag
             log.warning("estop.latched_from_journal", reason=flag)
 
+    async def _sync_estop_with_peers(self, bridge: ZenohBridge) -> None:
+        """Take the cell's e-stop from the peers at start (Zenoh keeps no messages).
+
+        A peer that reports ``estop`` latches this robot too (it may have been
+        down when the e-stop was put). A latch restored from the journal is
+        released only when peers answered and none is estopped (the release
+        was put while this robot was down).
+        """
+        answers: list[tuple[str, bool, str | None]] = []
+        for robot, payload in await bridge.ask_status(STATUS_QUERY_S):
+            try:
+                status = msg.decode(msg.StatusReply, payload)
+            except msg.MessageError as exc:
+                log.warning("estop.peer_status_rejected", peer=robot, detail=exc.detail)
+                continue
+            answers.append((robot, status.estop, status.estop_reason))
+        engaged = [(robot, reason) for robot, estop, reason in answers if estop]
+        if engaged:
+            robot, reason = engaged[0]
+            log.warning("estop.adopted_from_peer", peer=robot, reason=reason)
+            await self._engage_estop(reason or f"estop (reported by {robot})")
+        elif answers and self._estopped:
+            log.warning("estop.released_by_peers", peers=[a[0] for a in answers])
+            self._release_estop()
+
+    def _release_estop(self) -> None:
+        self._estopped = False
+        self._estop_reason = None
+        if self._journal is not None:
+            self._journal.set_flag("estop", None)
+        log.info("estop.released")
+        self._publish_event(None, msg.EventKind.ESTOP, "released")
+
     async def _estop_task(self) -> None:
         while True:
             payload = await self._estops.get()
@@ -353,12 +389,7 @@ class Service:
             if estop.engage:
                 await self._engage_estop(estop.reason or "estop")
             elif self._estopped:
-                self._estopped = False
-                self._estop_reason = None
-                if self._journal is not None:
-                    self._journal.set_flag("estop", None)
-                log.info("estop.released")
-                self._publish_event(None, msg.EventKind.ESTOP, "released")
+                self._release_estop()
 
     async def _engage_estop(self, reason: str) -> None:
         first = not self._estopped

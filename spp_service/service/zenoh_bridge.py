@@ -271,6 +271,37 @@ class ZenohBridge:
         if self._events_pub is not None:
             self._events_pub.put(payload, encoding=messages.ENCODING)
 
+    async def ask_status(self, timeout_s: float) -> list[tuple[str, bytes]]:
+        """Ask every robot's ``status`` (this one's excluded); (robot, payload) per data reply.
+
+        Runs the query on a worker thread (it blocks until all replies or the
+        timeout). Error replies and malformed keys are skipped.
+        """
+        session = self._session
+        if session is None or self._closed:
+            return []
+        selector = messages.all_status_key(self.cell)
+
+        def ask() -> list[tuple[str, bytes]]:
+            out: list[tuple[str, bytes]] = []
+            for reply in session.get(selector, timeout=timeout_s):
+                sample = reply.ok
+                if sample is None:
+                    continue
+                try:
+                    robot = messages.robot_of_key(str(sample.key_expr))
+                except ValueError:
+                    continue
+                if robot != self.robot:
+                    out.append((robot, sample.payload.to_bytes()))
+            return out
+
+        try:
+            return await asyncio.to_thread(ask)
+        except zenoh.ZError as exc:
+            log.warning("zenoh.status_query_failed", error=str(exc))
+            return []
+
     # --- inbound (Zenoh threads: hand over, nothing else) ----------------------------
 
     def _hand_over(self, fn: Callable[..., None], *args: Any) -> None:

@@ -482,6 +482,59 @@ async def test_estop_engages_within_one_tick_keeps_queue_and_releases(
             assert done.event is m.EventKind.DONE and done.job_id == "e-2"
 
 
+async def test_estop_is_taken_from_the_peers_at_start(
+    tmp_path: Path, endpoint: str, new_endpoint: Callable[[], str], cell: Cell
+) -> None:
+    peer_estop = {"engage": True}
+    q2 = tuple(float(x) for x in cell.spot("r2", "L3"))
+
+    def answer(query: zenoh.Query) -> None:
+        state = m.RobotState.model_validate(
+            {"robot": "r2", "seq": 1, "stamp": 0.0, "q": q2, "q_cmd": q2, "mode": "idle"}
+        )
+        reply = m.StatusReply(
+            state=state,
+            active=None,
+            queue=(),
+            estop=peer_estop["engage"],
+            estop_reason="door" if peer_estop["engage"] else None,
+        )
+        query.reply(m.status_key(CELL, "r2"), m.encode(reply), encoding=m.ENCODING)
+
+    # the peer r2's PC: listens, answers status (the cell is estopped); r1 connects to it
+    peer_endpoint = new_endpoint()
+    conf = zenoh.Config()
+    conf.insert_json5("listen/endpoints", json.dumps([peer_endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    peer = await asyncio.to_thread(zenoh.open, conf)
+    try:
+        queryable = peer.declare_queryable(m.status_key(CELL, "r2"), answer)
+        obs = Observer(peer, asyncio.get_running_loop())
+        obs.start()
+        with _sim(cell, tmp_path) as sim:
+            config = _config(
+                tmp_path,
+                sim.port,
+                endpoint,
+                zenoh={"listen": [endpoint], "connect": [peer_endpoint]},
+            )
+            async with running(build_service(config)):
+                first = await obs.state(lambda s: s.robot == "r1")
+                assert first.mode is m.Mode.ESTOPPED
+                assert (await obs.status()).estop_reason == "door"
+            # released while r1 was down: its journal latch gives way to the peers' word
+            peer_estop["engage"] = False
+            async with running(build_service(config)):
+                first = await obs.state(lambda s: s.robot == "r1")
+                assert first.mode is m.Mode.IDLE
+                assert not (await obs.status()).estop
+        queryable.undeclare()
+        for sub in obs.subscribers:
+            sub.undeclare()
+    finally:
+        await asyncio.to_thread(peer.close)
+
+
 async def test_driver_fault_fails_the_job_with_the_reason_and_recovers(
     tmp_path: Path, endpoint: str, cell: Cell, observer: Callable[[], Awaitable[Observer]]
 ) -> None:
