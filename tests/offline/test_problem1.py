@@ -14,6 +14,7 @@ from spp_service.offline.problem1 import (
     PAPER_ALPHAS,
     FaultReason,
     Problem1,
+    _ik_3dof,  # the spot IK, tested directly
     alpha_grid,
     draw_situations,
     empty_scene,
@@ -169,3 +170,17 @@ def test_m_line_shortcut_gives_the_tick_loop_result(problem: Problem1) -> None:
             )
             assert fast.min_clearance_m == pytest.approx(slow.min_clearance_m, abs=1e-9)
     assert 0 < shortcuts < 30  # both branches are exercised
+
+
+def test_a_spot_out_of_reach_of_the_3dof_arm_is_named(problem: Problem1) -> None:
+    place = problem.cell.placement(problem.a_id)
+    far = np.asarray(place.base_m) + np.array([2.0, 0.0, 0.1])
+    with pytest.raises(ConfigError, match=r"target_xyz=.*out of reach"):
+        _ik_3dof(problem.robot, np.asarray(place.base_m), place.yaw_rad, far)
+
+
+def test_unknown_robots_and_trajectories_are_refused() -> None:
+    with pytest.raises(ConfigError, match="a_id='r9'"):
+        make_problem1("paper-0.8", a_id="r9")
+    with pytest.raises(ConfigError, match="c_trajectory"):
+        make_problem1("paper-0.8", c_trajectory="loop")

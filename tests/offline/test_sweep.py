@@ -110,6 +110,11 @@ def test_bad_sweep_sizes_are_refused(capsys: pytest.CaptureFixture[str]) -> None
     assert "must be at least 1" in capsys.readouterr().err
 
 
+def test_sweep_cli_names_a_bad_cell(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["epf", "sweep", "--problem", "1", "--cell", "no-such-cell"]) == 2
+    assert "no-such-cell" in capsys.readouterr().err
+
+
 def test_table1_cli(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["epf", "table1", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
