@@ -12,6 +12,7 @@ optionally, OMPL's RRT-Connect side by side (DESIGN.md §10 for the JSON).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -51,6 +52,18 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _alpha_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not a comma-separated list of numbers: {text!r}"
+        ) from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"need finite alpha values, got {text!r}")
+    return values
+
+
 def register(subparsers: Any) -> None:
     """Add ``table1`` and ``sweep`` to the ``spp epf`` subparsers."""
     table1 = subparsers.add_parser(
@@ -71,6 +84,13 @@ def register(subparsers: Any) -> None:
     )
     sweep.add_argument(
         "--situations", type=_positive_int, default=157, help="N situations (default 157)"
+    )
+    sweep.add_argument(
+        "--alphas",
+        type=_alpha_list,
+        default=None,
+        metavar="A1,A2,...",
+        help="explicit alpha values, rad (instead of --strategies; e.g. to refine a minimum)",
     )
     sweep.add_argument(
         "--crn", action="store_true", help="common situations for every alpha (paired)"
@@ -190,6 +210,7 @@ def _sweep(args: argparse.Namespace) -> int:
             grid=grid,
             ompl=min(args.ompl, args.situations),
             ompl_time_limit_s=args.ompl_time,
+            alphas=args.alphas,
         )
         problem = make_problem1(args.cell, c_trajectory=args.c_trajectory)
         with open_executor(dask=args.dask, workers=args.workers) as executor:

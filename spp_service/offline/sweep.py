@@ -75,6 +75,10 @@ Result = list[Outcome] | list[CompleteResult] | list[OmplResult]
 class SweepConfig:
     """Sizes and options of one sweep (``spp epf sweep``).
 
+    ``alphas`` lists the strategies explicitly (rad; e.g. to refine around
+    the minimum, as the paper did); otherwise ``strategies`` values spread
+    over (0, 2π) (:func:`alpha_grid`).
+
     Raises:
         ConfigError: strategies, situations or batch sizes < 1, ompl < 0 or
             more than the situations, a level outside (0, 1).
@@ -91,8 +95,13 @@ class SweepConfig:
     ompl_time_limit_s: float = DEFAULT_TIME_LIMIT_S
     strategy_batch: int = 40
     complete_batch: int = 10
+    alphas: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.alphas is not None:
+            if not self.alphas or not all(math.isfinite(a) for a in self.alphas):
+                raise ConfigError(f"alphas must be finite numbers, got {self.alphas!r}")
+            object.__setattr__(self, "strategies", len(self.alphas))
         for name in ("strategies", "situations", "strategy_batch", "complete_batch"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -155,7 +164,7 @@ def _mean(values: Sequence[float]) -> float:
 def run_sweep(problem: Problem1, config: SweepConfig, executor: BatchExecutor) -> dict[str, Any]:
     """Run the sweep; return the report (DESIGN.md §10 keys and more), JSON-ready."""
     t0 = time.perf_counter()
-    alphas = alpha_grid(config.strategies)
+    alphas = list(config.alphas) if config.alphas is not None else alpha_grid(config.strategies)
     per_strategy, band = situation_sets(problem, config)
     field_ = static_field(problem, config.grid)
     items: list[Item] = [

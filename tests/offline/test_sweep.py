@@ -110,6 +110,23 @@ def test_bad_sweep_sizes_are_refused(capsys: pytest.CaptureFixture[str]) -> None
     assert "must be at least 1" in capsys.readouterr().err
 
 
+def test_explicit_alphas_refine_a_minimum(capsys: pytest.CaptureFixture[str]) -> None:
+    doc = _run_cli(
+        capsys,
+        "--alphas",
+        "2.7,2.8",
+        "--situations",
+        "3",
+        "--no-solution-grid",
+        "0.25",
+        "--workers",
+        "1",
+        "--crn",
+    )
+    assert [p["alpha"] for p in doc["points"]] == [2.7, 2.8]
+    assert doc["strategies"] == 2
+
+
 def test_sweep_cli_names_a_bad_cell(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["epf", "sweep", "--problem", "1", "--cell", "no-such-cell"]) == 2
     assert "no-such-cell" in capsys.readouterr().err
