@@ -11,7 +11,10 @@ What the bridge declares (keys in :mod:`spp_service.service.messages`):
 
 - publisher ``robots/<me>/state``: express, priority REAL_TIME, congestion DROP
   (a late state is worthless, the next one is 0.2 s away);
-- publisher ``robots/<me>/events``: reliable, congestion BLOCK (events must arrive);
+- publisher ``robots/<me>/events``: reliable, priority INTERACTIVE_HIGH,
+  congestion DROP: a put runs on the event loop and must never block the tick
+  (BLOCK would stall it while a link is congested); the journal and the
+  ``status`` reply hold the truth if an event is lost;
 - liveliness token ``robots/<me>/alive`` (declared after the queryables, so a
   peer that sees it can send jobs);
 - subscriber ``robots/*/state`` (own state filtered out), liveliness subscriber
@@ -184,7 +187,8 @@ class ZenohBridge:
             self._events_pub = session.declare_publisher(
                 messages.events_key(cell, me),
                 encoding=messages.ENCODING,
-                congestion_control=zenoh.CongestionControl.BLOCK,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._declared.append(self._events_pub)
