@@ -46,7 +46,7 @@ from spp_service.sim.workload import BALL_RADIUS_RAD, DELAY_MAX_S
 log = structlog.get_logger(__name__)
 
 DEFAULT_TASKS = 300
-DEFAULT_SWEEP_TASKS = 30
+DEFAULT_SWEEP_TASKS = 60
 
 
 def register(subparsers: Any) -> None:
