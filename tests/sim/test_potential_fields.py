@@ -11,6 +11,9 @@ from spp_service.errors import ConfigError
 from spp_service.model.geometry import Capsules
 from spp_service.model.robot import RobotParams
 from spp_service.model.scene import Scene
+from spp_service.planner.params import default_step_params
+from spp_service.planner.step import Behaviour, StepParams, plan_step
+from spp_service.planner.subspace import STRATEGIES, make_subspace
 from spp_service.sim.potential_fields import (
     DEFAULT_PF,
     PotentialFieldParams,
@@ -100,3 +103,23 @@ def test_bad_gains_are_refused() -> None:
         PotentialFieldParams(eta=1e-3, rho0_m=0.0, k_att=1.0)
     with pytest.raises(ConfigError, match="delta_rad"):
         field_step(_scene(POLE), Q_START, Q_GOAL, DEFAULT_PF, 0.0)
+
+
+def test_the_go_up_strategy_passes_the_pole_that_stops_the_field() -> None:
+    # The pole's local minimum is not a dead end: going up inside the R-subspace
+    # (eq. 12) gets over it, without ever changing the local direction.
+    strategy = STRATEGIES["go-up"]
+    subspace = make_subspace(Q_START, Q_GOAL, strategy.v2)
+    params = StepParams(delta_rad=DELTA, h_m=default_step_params().h_m)
+    scene = _scene(POLE)
+    q = Q_START.copy()
+    behaviours = set()
+    for _ in range(300):
+        step = plan_step(q, subspace, strategy.local_direction, scene, params)
+        behaviours.add(step.behaviour)
+        q = step.q_next
+        if step.arrived:
+            break
+    assert step.arrived
+    assert Behaviour.AROUND in behaviours
+    assert Behaviour.DIRECTION_CHANGED not in behaviours
