@@ -47,7 +47,7 @@ from spp_service.model.cell import Cell
 from spp_service.model.geometry import Box, Capsules, segment_box_distance, segment_distance
 from spp_service.model.robot import capsules, max_point_speed_m_per_rad
 from spp_service.model.scene import Scene
-from spp_service.planner.params import default_step_params
+from spp_service.planner.params import TICK_S, default_step_params
 from spp_service.planner.step import Behaviour, StepParams, plan_step
 from spp_service.planner.subspace import Strategy, Subspace, make_subspace
 from spp_service.sim.audit import AuditReport, audit_trace
@@ -62,9 +62,6 @@ from spp_service.sim.workload import (
 )
 
 Array = NDArray[np.float64]
-
-TICK_S = 0.2
-"""The paper's planning period (Section 2.3)."""
 
 CAUSE_DIRECTION = "direction-changed"
 CAUSE_SLOW = "slow"
