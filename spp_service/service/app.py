@@ -484,6 +484,16 @@ class Service:
         )
 
     def _on_status(self, request: Request) -> None:
+        try:
+            payload = self._status_payload()
+        except Exception as exc:  # a bug must not leave the querier waiting
+            log.exception("status.internal_error")
+            request.reply_err(msg.error_reply(msg.ErrorCode.INTERNAL, str(exc)))
+            return
+        request.reply(payload)
+
+    def _status_payload(self) -> bytes:
+        """The ``status`` reply: latest state, active job, queue (+ e-stop, tick extras)."""
         queue = self._queue_entries()
         active = next((e for e in queue if e.status is msg.JobStatus.ACTIVE), None)
         tick = self._clock.stats() if self._clock is not None else None
@@ -502,7 +512,7 @@ class Service:
             estop_reason=self._estop_reason,
             tick=tick,
         )
-        request.reply(msg.encode(reply))
+        return msg.encode(reply)
 
     def _publish_event(self, job_id: str | None, kind: msg.EventKind, detail: str | None) -> None:
         bridge = self._bridge
