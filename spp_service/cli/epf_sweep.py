@@ -42,6 +42,16 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -113,7 +123,15 @@ def register(subparsers: Any) -> None:
         type=_positive_float,
         default=None,
         metavar="RES",
-        help="grid resolution of the complete planner, rad (default 0.1)",
+        help="grid resolution of the complete planner, rad (default 0.1; edges are "
+        "sampled every planner step Δ)",
+    )
+    sweep.add_argument(
+        "--no-solution-margin",
+        type=_non_negative_float,
+        default=None,
+        metavar="M",
+        help="clearance a path must keep in the grid search, m (default the planner's h)",
     )
     sweep.add_argument(
         "--ompl",
@@ -200,7 +218,10 @@ def _sweep(args: argparse.Namespace) -> int:
     from spp_service.offline.sweep import SweepConfig, run_sweep
 
     try:
-        grid = GridSpec() if args.no_solution_grid is None else GridSpec(args.no_solution_grid)
+        problem = make_problem1(args.cell, c_trajectory=args.c_trajectory)
+        grid = GridSpec.matching(
+            args.no_solution_grid or 0.1, problem.params.delta_rad, args.no_solution_margin
+        )
         config = SweepConfig(
             strategies=args.strategies,
             situations=args.situations,
@@ -212,7 +233,6 @@ def _sweep(args: argparse.Namespace) -> int:
             ompl_time_limit_s=args.ompl_time,
             alphas=args.alphas,
         )
-        problem = make_problem1(args.cell, c_trajectory=args.c_trajectory)
         with open_executor(dask=args.dask, workers=args.workers) as executor:
             report = run_sweep(problem, config, executor)
         report["c_trajectory"] = args.c_trajectory

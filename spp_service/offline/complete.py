@@ -118,6 +118,24 @@ class GridSpec:
         ):
             raise ConfigError(f"margin_m must be a finite number >= 0, got {self.margin_m!r}")
 
+    @classmethod
+    def matching(
+        cls, resolution_rad: float, delta_rad: float, margin_m: float | None = None
+    ) -> GridSpec:
+        """A grid whose edges are sampled at most ``delta_rad`` apart — the planner's step.
+
+        The on-line planner checks its configurations Δ apart; sampling the
+        grid's edges more finely would make the complete planner stricter
+        than the planner it bounds.
+
+        Raises:
+            ConfigError: a non-positive ``delta_rad`` or a bad resolution/margin.
+        """
+        if not (delta_rad > 0.0 and math.isfinite(delta_rad)):
+            raise ConfigError(f"delta_rad must be a positive number, got {delta_rad!r}")
+        substeps = max(1, math.ceil(resolution_rad / delta_rad - 1e-9))
+        return cls(resolution_rad=resolution_rad, substeps=substeps, margin_m=margin_m)
+
 
 def lever_arms(p: RobotParams) -> Array:
     """Lipschitz constants of clearance per joint (q1, q2, q3), metres per radian.

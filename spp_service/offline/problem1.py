@@ -162,10 +162,6 @@ class Problem1:
     ball_rad: float = BALL_RADIUS_RAD
     budget_factor: float = BUDGET_FACTOR
 
-    def a_scene(self, q_b: Array, q_c: Array) -> Scene:
-        """The scene robot A must keep clear of with B at ``q_b`` and C at ``q_c`` (3-DoF)."""
-        return scene_with(self, obstacle_capsules(self, q_b, q_c))
-
 
 @dataclass(frozen=True)
 class Situation:

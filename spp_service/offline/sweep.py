@@ -236,6 +236,16 @@ def run_sweep(problem: Problem1, config: SweepConfig, executor: BatchExecutor) -
     ompl_res: list[OmplResult] = [o for res in results2[n_best:] for o in res]  # type: ignore[misc]
     best_fail = [not o.success for o in best_outs]
     grid_none = [not r.found for r in complete]
+    # A strategy that got through proves a path the grid missed (a passage
+    # thinner than the grid). Under CRN every strategy ran on the band's
+    # situations; otherwise the paired run of the best one did.
+    solved = [not f for f in best_fail]
+    if config.crn:
+        for outs in outcomes:
+            solved = [a or o.success for a, o in zip(solved, outs, strict=True)]
+    witnessed = sum(g and w for g, w in zip(grid_none, solved, strict=True))
+    no_solution["strategy_solved"] = witnessed
+    no_solution["witnessed"] = _estimate(none_found - witnessed, len(complete), config)
     paired = {
         "alpha": best_alpha,
         **_estimate(sum(best_fail), len(best_outs), config),
@@ -292,6 +302,4 @@ def run_sweep(problem: Problem1, config: SweepConfig, executor: BatchExecutor) -
             "ratio_ompl_over_strategy": ompl_mean / strat_mean if strat_mean > 0 else None,
         }
     report["wall_s"] = time.perf_counter() - t0
-    if not math.isfinite(report["wall_s"]):  # pragma: no cover - defensive
-        report["wall_s"] = 0.0
     return report

@@ -64,6 +64,14 @@ def wall(problem: Problem1) -> Capsules:
     )
 
 
+def test_matching_grid_samples_edges_at_the_planner_step() -> None:
+    assert GridSpec.matching(0.1, 0.05).substeps == 2
+    assert GridSpec.matching(0.05, 0.05).substeps == 1
+    assert GridSpec.matching(0.12, 0.05).substeps == 3
+    with pytest.raises(ConfigError, match="delta_rad"):
+        GridSpec.matching(0.1, 0.0)
+
+
 def test_bad_grid_specs_are_refused() -> None:
     with pytest.raises(ConfigError, match="resolution_rad"):
         GridSpec(resolution_rad=0.0)

@@ -46,6 +46,8 @@ def test_sweep_cli_returns_the_contract_keys(capsys: pytest.CaptureFixture[str])
         assert len(point["u2"]) == 3
     band = doc["no_solution"]
     assert {"faults", "n", "p", "ci90"} <= band.keys() and band["n"] == 4
+    assert 0 <= band["strategy_solved"] <= band["faults"]
+    assert band["witnessed"]["faults"] == band["faults"] - band["strategy_solved"]
     assert doc["ci_method"] == "wilson"
 
 
