@@ -7,6 +7,11 @@ best strategy re-run on the band's situations; OMPL is off unless
 
     .venv/bin/python benchmarks/bench_sweep.py [--workers N] [--dask ADDR|local]
         [--strategies 30] [--situations 157] [--seed 1] [--crn] [--ompl 0]
+    .venv/bin/python benchmarks/bench_sweep.py --dask-scaling [--strategies 10]
+
+``--dask-scaling`` runs the same sweep on a Dask ``LocalCluster`` of 1 and
+then 2 workers and prints both throughputs (situations per second, strategy
+runs and band together) and their ratio.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import os
 import resource
 import time
 
+from spp_service.cli.common import configure_logging
 from spp_service.offline.complete import GridSpec
 from spp_service.offline.executor import available_cores, open_executor
 from spp_service.offline.problem1 import make_problem1
@@ -36,7 +42,12 @@ def main() -> None:
     parser.add_argument("--crn", action="store_true")
     parser.add_argument("--ompl", type=int, default=0)
     parser.add_argument("--grid", type=float, default=None, help="grid resolution, rad")
+    parser.add_argument("--dask-scaling", action="store_true", help="1 vs 2 Dask workers")
     args = parser.parse_args()
+    configure_logging()  # logs on stderr: stdout carries the one JSON line
+    if args.dask_scaling:
+        scaling(args)
+        return
 
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
@@ -99,6 +110,38 @@ def main() -> None:
             for k in ("found", "n", "planning_s_mean", "ratio_ompl_over_strategy")
         }
     print(json.dumps(result))
+
+
+def scaling(args: argparse.Namespace) -> None:
+    """Throughput of the same sweep on 1 and on 2 Dask workers (LocalCluster)."""
+    problem = make_problem1("paper-0.8")
+    config = SweepConfig(
+        strategies=args.strategies, situations=args.situations, seed=args.seed, crn=args.crn
+    )
+    rows = {}
+    for workers in (1, 2):
+        with open_executor(dask="local", workers=workers) as executor:
+            t0 = time.perf_counter()
+            report = run_sweep(problem, config, executor)
+            wall = time.perf_counter() - t0
+        items = config.strategies * config.situations + 2 * config.situations
+        rows[workers] = {"wall_s": round(wall, 2), "situations_per_s": round(items / wall, 1)}
+        rows[workers]["faults"] = [p["faults"] for p in report["points"]]
+    same = rows[1].pop("faults") == rows[2].pop("faults")
+    ratio = rows[2]["situations_per_s"] / rows[1]["situations_per_s"]
+    print(
+        json.dumps(
+            {
+                "bench": "sweep-problem1-dask-scaling",
+                "size": f"{config.strategies}x{config.situations}",
+                "load_average": round(os.getloadavg()[0], 2),
+                "workers_1": rows[1],
+                "workers_2": rows[2],
+                "throughput_ratio_2_over_1": round(ratio, 2),
+                "same_results": same,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
