@@ -275,6 +275,7 @@ def _print_summary(result: OptimizeResult, out: str) -> None:
         f"  fresh tasks ({result.fresh_tasks}/robot, 90% Wilson): start "
         f"{_fmt(result.fresh_start)}; best {_fmt(result.fresh_best)}"
     )
+    print(f"  best vs start on fresh tasks: {result.fresh_verdict}")
     print(f"  strategy table written: {out}")
 
 

@@ -492,6 +492,26 @@ class OptimizeResult:
     seed: int
     wall_s: float
 
+    @property
+    def fresh_verdict(self) -> str:
+        """Whether the search's best beat the start on the fresh tasks (the honest test).
+
+        "better"/"worse" only when the Wilson 90 % intervals do not overlap;
+        otherwise "indistinguishable" (or "same strategy" when nothing moved).
+        """
+        if self.best_v2 == self.start_v2:
+            return "same strategy"
+        start, best = self.fresh_start, self.fresh_best
+        if start.degenerate is not None or best.degenerate is not None:
+            return "degenerate"
+        s_low, s_high = start.interval().ci
+        b_low, b_high = best.interval().ci
+        if b_high < s_low:
+            return "better"
+        if b_low > s_high:
+            return "worse"
+        return "indistinguishable"
+
     def to_json(self) -> dict[str, Any]:
         return {
             "seed": self.seed,
@@ -506,6 +526,7 @@ class OptimizeResult:
             "evaluations": self.search.evaluations,
             "message": self.search.message,
             "history": list(self.search.history),
+            "fresh_verdict": self.fresh_verdict,
             "start": {
                 "strategies": dict(zip(self.robots, self.start_names, strict=True)),
                 "v2": {r: list(v) for r, v in zip(self.robots, self.start_v2, strict=True)},

@@ -12,8 +12,10 @@ from spp_service.offline.optimize import (
     PENALTY,
     BatchOutcome,
     Estimate,
+    OptimizeResult,
     Parametrisation,
     Progress,
+    SearchResult,
     _combine,
     batch_sizes,
     nelder_mead,
@@ -161,3 +163,39 @@ def test_progress_bar_only_on_a_terminal() -> None:
         bar.close()
     assert plain.getvalue() == ""
     assert "2/4 evaluations, best P=0.125" in tty.getvalue()
+
+
+def _result(start: Estimate, best: Estimate, moved: bool = True) -> OptimizeResult:
+    v2 = ((0.0, 1.0, -1.0, -1.0, 0.0),)
+    other = ((0.0, 0.9, -1.0, -1.0, 0.0),) if moved else v2
+    search = SearchResult(x=np.zeros(3), value=0.0, evaluations=1)
+    return OptimizeResult(
+        problem=2,
+        cell="c",
+        robots=("r1",),
+        start_names=("fold",),
+        start_v2=v2,
+        best_v2=other,
+        local_directions=(1,),
+        free=("alpha", "beta", "gamma"),
+        search=search,
+        search_start=start,
+        search_best=best,
+        fresh_start=start,
+        fresh_best=best,
+        tasks=1,
+        fresh_tasks=1,
+        batch_tasks=1,
+        seed=1,
+        wall_s=0.0,
+    )
+
+
+def test_fresh_verdict_needs_separated_intervals() -> None:
+    def est(faults: int) -> Estimate:
+        return Estimate(("r1",), (faults,), (200,), 0)
+
+    assert _result(est(40), est(2)).fresh_verdict == "better"
+    assert _result(est(2), est(40)).fresh_verdict == "worse"
+    assert _result(est(5), est(3)).fresh_verdict == "indistinguishable"
+    assert _result(est(5), est(3), moved=False).fresh_verdict == "same strategy"

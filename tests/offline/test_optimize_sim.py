@@ -115,6 +115,7 @@ def test_cli_writes_and_updates_a_table(tmp_path: Path, capsys: pytest.CaptureFi
     document = json.loads(capsys.readouterr().out)
     assert document["problem"] == "p2"
     assert document["evaluations"] <= 2
+    assert document["fresh_verdict"] in ("same strategy", "better", "worse", "indistinguishable")
     assert {"seed", "wall_s", "start", "best", "entries", "out"} <= document.keys()
     assert _cli(["optimize", "--problem", "3", "--manual", "--start", "go-up", *common]) == 0
     table = load_table(out)
