@@ -541,6 +541,7 @@ def test_events_of_a_dispatched_job(client: Client) -> None:
     client.states.wait(state_of(robot, lambda d: d["job"] == job_id), 10.0)
     status = client.status(robot)
     check_status(status, robot)
+    assert status["active"] is not None and status["active"]["job_id"] == job_id, status
     t0 = time.monotonic()
     done = client.events.wait(of_job("done"), 60.0, start)
     MEASURED["job_done_s_after_started"] = round(time.monotonic() - t0, 2)
@@ -716,6 +717,77 @@ def test_sigkilled_service_comes_back_and_resumes_its_job(cell: Cell, client: Cl
     assert done.doc()["stamp"] > resumed.doc()["stamp"]
     seqs = [m.doc()["seq"] for m in client.states.since(mark) if m.robot == robot]
     assert all(b > a for a, b in itertools.pairwise(seqs)), seqs
+
+
+def _kill_and_wait_down(cell: Cell, client: Client, robot: str) -> int:
+    """SIGKILL ``robot``'s service; returns the alive-recorder mark at its token's DELETE."""
+    key = client.key(robot, "alive")
+    mark = client.alive.mark()
+    os.kill(_service_pid(cell, robot), signal.SIGKILL)
+    client.alive.wait(lambda m: m.key == key and m.kind == "DELETE", 15.0, mark)
+    return client.alive.mark()
+
+
+def _first_states_after_restart(client: Client, robot: str, mark: int) -> list[dict[str, Any]]:
+    key = client.key(robot, "alive")
+    states0 = client.states.mark()
+    client.alive.wait(lambda m: m.key == key and m.kind == "PUT", 30.0, mark)
+    got: list[dict[str, Any]] = []
+
+    def three(m: Msg) -> bool:
+        if m.robot == robot:
+            got.append(m.doc())
+        return len(got) >= 3
+
+    client.states.wait(three, 15.0, states0)
+    return got
+
+
+def test_estop_put_while_a_service_was_down_holds_after_its_restart(
+    cell: Cell, client: Client
+) -> None:
+    """The latch is the cell's: a robot down at the put comes back estopped; one down
+    at the release comes back released (DESIGN.md §8 'latching until false')."""
+    robot = "r3"
+    mark = _kill_and_wait_down(cell, client, robot)
+    states0 = client.states.mark()
+    client.put_estop(b'{"engage": true, "reason": "while r3 was down"}')
+    for r in ("r1", "r2"):
+        client.states.wait(state_of(r, lambda d: d["mode"] == "estopped"), 10.0, states0)
+    back = _first_states_after_restart(client, robot, mark)
+    assert all(s["mode"] == "estopped" for s in back), [s["mode"] for s in back]
+    mark = _kill_and_wait_down(cell, client, robot)
+    states0 = client.states.mark()
+    client.put_estop(b'{"engage": false}')
+    for r in ("r1", "r2"):
+        client.states.wait(state_of(r, lambda d: d["mode"] != "estopped"), 10.0, states0)
+    back = _first_states_after_restart(client, robot, mark)
+    assert all(s["mode"] != "estopped" for s in back), [s["mode"] for s in back]
+
+
+def test_a_frozen_peer_makes_a_moving_robot_hold(cell: Cell, client: Client) -> None:
+    """SIGSTOP r1's service (alive, but its state goes stale): moving r2 holds."""
+    robot, (a, b) = "r2", TABLES["r2"]
+    tag = f"fz{os.getpid()}"
+    for i, (p, q) in enumerate([(a, b), (b, a)]):
+        assert client.job(robot, {"job_id": f"{tag}-{i}", "pick": p, "place": q}).ok
+    client.states.wait(state_of(robot, lambda d: d["mode"] == "moving"), 30.0)
+    pid = _service_pid(cell, "r1")
+    alive0 = client.alive.mark()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        mark = client.states.mark()
+        held = client.states.wait(state_of(robot, lambda d: d["mode"] == "holding"), 15.0, mark)
+        first = client.states.since(mark)[0].received
+        MEASURED["frozen_peer_hold_after_s"] = round(held.received - first, 2)
+        # and it keeps holding while the peer stays frozen (not a passing planner hold)
+        assert all(s["mode"] == "holding" for s in client.wait_ticks(robot, 5))
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    mark = client.states.mark()
+    client.states.wait(state_of("r1", lambda d: True), 10.0, mark)
+    client.states.wait(state_of(robot, lambda d: d["mode"] != "holding"), 15.0, mark)
+    assert not [m for m in client.alive.since(alive0) if m.kind == "DELETE"]
 
 
 # --- last: input that may crash a service -----------------------------------------------------
