@@ -37,8 +37,8 @@ def cell() -> Cell:
     return load_cell("paper-1.1")
 
 
-def _run(cell: Cell, workers: int) -> dict[str, Any]:
-    with open_executor(workers=workers) as executor:
+def _run(cell: Cell, workers: int, dask: str | None = None) -> dict[str, Any]:
+    with open_executor(dask=dask, workers=workers) as executor:
         result = optimize_strategies(
             executor, cell, 2, START, tasks=2, max_evals=3, batch_tasks=1, seed=4
         )
@@ -51,10 +51,11 @@ def _run(cell: Cell, workers: int) -> dict[str, Any]:
     return document
 
 
-def test_search_is_bit_identical_in_process_and_on_a_pool(cell: Cell) -> None:
+def test_search_is_bit_identical_in_process_on_a_pool_and_on_dask(cell: Cell) -> None:
     inline = _run(cell, workers=1)
     pooled = _run(cell, workers=2)
-    assert inline == pooled
+    on_dask = _run(cell, workers=2, dask="local")
+    assert inline == pooled == on_dask
     assert inline["fresh_tasks_per_robot"] == 2
     assert inline["best"]["fresh"]["n"] == 4
 
