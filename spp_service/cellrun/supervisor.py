@@ -31,6 +31,26 @@ from spp_service.errors import ServiceError
 _log = structlog.get_logger(__name__)
 
 
+def _group_members(pgid: int) -> list[int]:
+    """Live (not zombie) processes of process group ``pgid``, from ``/proc``.
+
+    Orphans are reparented to PID 1, which in a container may never reap them,
+    so ``killpg(pgid, 0)`` would see their zombies forever.
+    """
+    members: list[int] = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone while we looked
+        state, pgrp = fields[0], int(fields[3])
+        if pgrp == pgid and state not in ("Z", "X"):
+            members.append(int(entry.name))
+    return members
+
+
 def spp_command(*args: str) -> list[str]:
     """The argv that runs ``spp ARGS`` with this interpreter (no PATH lookup).
 
@@ -195,9 +215,13 @@ class Supervisor:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(process.pid, signal.SIGKILL)
             await process.wait()
-        # Anything the child left in its group goes too.
+        # Anything the child left in its group goes too, and is gone when we return.
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(process.pid, signal.SIGKILL)
+        for _ in range(200):  # up to 2 s; a dying orphan gives no event we could await
+            if not _group_members(process.pid):
+                break
+            await asyncio.sleep(0.01)
 
     async def stop_all(self, grace_s: float = 5.0, groups: Sequence[Sequence[str]] = ()) -> None:
         """Stop every child: SIGTERM, SIGKILL after ``grace_s``; idempotent.
