@@ -208,6 +208,7 @@ class ContractController:
         self.commands: list[str] = []
         self.moves: list[MoveRecord] = []
         self.listpv_answers: list[tuple[int, ...]] = []
+        self.reply_sizes: list[int] = []  # bytes of each command's reply, prompt included
         self.unknown: list[str] = []
         self.fail_next: dict[str, str] = {}
         self._line = bytearray(stale_input)
@@ -311,9 +312,10 @@ class ContractController:
             self._stop.wait(len(data) * self.byte_s)  # the line's pace (controller thread)
 
     def _emit(self, lines: Sequence[str]) -> None:
-        for line in lines:
-            self._write(line.encode() + self.eol)
-        self._write(b"\x11>" if self.xon_in_replies else b">")
+        data = b"".join(line.encode() + self.eol for line in lines)
+        data += b"\x11>" if self.xon_in_replies else b">"
+        self.reply_sizes.append(len(data))
+        self._write(data)
 
     def _process(self) -> None:
         while True:
@@ -631,7 +633,11 @@ async def test_driver_streams_waypoints_as_counts(
     make_controller: Callable[..., ContractController], byte_s: float
 ) -> None:
     controller = make_controller(byte_s=byte_s)
-    waypoints = [[0.01 * k, -0.02 * k, 0.5, 0.03 * (k % 3), -0.1 + 0.015 * k] for k in range(10)]
+    # every joint moves on most ticks (the worst case for the line); axis 4 sometimes stands
+    waypoints = [
+        [0.01 * k - 2.5, -0.02 * k, 0.5 + 0.01 * k, 0.03 * (k % 3), -0.1 + 0.015 * k]
+        for k in range(10)
+    ]
     readings = []
     async with driver_on(controller) as arm:
         await arm.servo(True)
@@ -653,6 +659,31 @@ async def test_driver_streams_waypoints_as_counts(
         assert reading.counts in controller.listpv_answers
         assert reading.q == pytest.approx(expected_q(reading.counts), abs=1e-12)
     assert_table_commands_only(controller)
+    # The line's budget (issue #4: 80 % of 192 bytes per 0.2 s tick at 9600 baud, each way),
+    # counted on the wire by this controller, and a LISTPV at least every other tick.
+    budget = 0.8 * 9600 / 10 * 0.2
+    first = controller.commands.index("CON") + 1
+    sent = controller.commands[first:]
+    sizes = controller.reply_sizes[first : first + len(sent)]
+    ticks: list[list[int]] = []
+    current: list[int] = []
+    for i, command in enumerate(sent):  # a tick: SETPVs, MOVE, maybe a LISTPV
+        current.append(i)
+        after = sent[i + 1] if i + 1 < len(sent) else ""
+        if command.startswith("LISTPV") or (
+            command.startswith("MOVE") and not after.startswith("LISTPV")
+        ):
+            ticks.append(current)
+            current = []
+    assert not current, [sent[i] for i in current]
+    assert len(ticks) == len(waypoints), [[sent[i] for i in t] for t in ticks]
+    for k, tick in enumerate(ticks):
+        out = sum(len(sent[i]) + 1 for i in tick)
+        back = sum(sizes[i] for i in tick)
+        assert out <= budget and back <= budget, f"tick {k}: {out} out, {back} in > {budget}"
+    for k in range(len(ticks) - 1):
+        pair = [sent[i] for i in ticks[k] + ticks[k + 1]]
+        assert "LISTPV POSITION" in pair, f"ticks {k}, {k + 1} read no joints"
 
 
 async def test_driver_gripper_and_abort(make_controller: Callable[..., ContractController]) -> None:
