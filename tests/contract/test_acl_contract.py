@@ -35,6 +35,7 @@ import asyncio
 import contextlib
 import math
 import os
+import random
 import re
 import select
 import signal
@@ -159,7 +160,8 @@ class ContractController:
         eol: output line end (``b"\\r\\n"`` per §7; ``b"\\r"`` to try a CR-only peer,
             which then also echoes CR as CR).
         listpv: ``plain`` (the §7 format), ``wide`` (column-padded like real ACL
-            printouts), ``ragged`` (tabs, spaces around the colons, no lead space).
+            printouts), ``ragged`` (tabs, spaces around the colons, no lead space),
+            ``random`` (new random spaces and tabs, 0-6 around each colon, on every reply).
         power: ``on`` (already powered up, silent), ``off_until_input`` (switched on
             by the host's first byte: the banner is printed, paced, and input during
             it is lost), ``booting`` (a long paced banner is in progress from start).
@@ -171,6 +173,8 @@ class ContractController:
         byte_s: pace the output at this many seconds a byte (0: as fast as the pty goes;
             0.00104 is 9600 baud, 8N1).
         xon_in_replies: put an XON byte before every prompt (a controller using XON/XOFF).
+        noecho_swallows_cr: the other reading of §7 -- the CR ending ``NOECHO`` is not
+            echoed any more (``NOECHODone.``).
     """
 
     def __init__(
@@ -186,7 +190,9 @@ class ContractController:
         limits_counts: Sequence[tuple[int, int]] = ((-(10**6), 10**6),) * N_AXES,
         byte_s: float = 0.0,
         xon_in_replies: bool = False,
+        noecho_swallows_cr: bool = False,
     ) -> None:
+        self.noecho_swallows_cr = noecho_swallows_cr
         self.byte_s = byte_s
         self.xon_in_replies = xon_in_replies
         self.eol = eol
@@ -209,6 +215,7 @@ class ContractController:
         self.moves: list[MoveRecord] = []
         self.listpv_answers: list[tuple[int, ...]] = []
         self.reply_sizes: list[int] = []  # bytes of each command's reply, prompt included
+        self._rng = random.Random(7)
         self.unknown: list[str] = []
         self.fail_next: dict[str, str] = {}
         self._line = bytearray(stale_input)
@@ -339,9 +346,10 @@ class ContractController:
             if byte == LF:
                 continue  # §7: the host ends commands with CR
             if byte == CR:
-                if self.echo:
-                    self._write(self.eol)
                 line = self._line.decode("ascii", errors="replace")
+                swallowed = self.noecho_swallows_cr and line.strip().upper() == "NOECHO"
+                if self.echo and not swallowed:
+                    self._write(self.eol)
                 self._line.clear()
                 self._run_line(line)
                 continue
@@ -496,6 +504,19 @@ class ContractController:
         elif self.listpv_style == "wide":
             joints = " " + "  ".join(f"{i}:{n:>9}" for i, n in enumerate(c, start=1))
             xyz = " " + "   ".join(f"{k}:{v:>9.2f}" for k, v in zip("XYZPR", cart, strict=True))
+        elif self.listpv_style == "random":  # fresh random white space on every reply
+            rng = self._rng
+
+            def ws(least: int) -> str:
+                return "".join(rng.choice(" \t") for _ in range(rng.randint(least, 6)))
+
+            joints = ws(0) + "".join(
+                f"{i}{ws(0)}:{ws(0)}{n}{ws(1) if i < N_AXES else ws(0)}"
+                for i, n in enumerate(c, start=1)
+            )
+            xyz = ws(0) + "".join(
+                f"{k}{ws(0)}:{ws(0)}{v:.2f}{ws(1)}" for k, v in zip("XYZPR", cart, strict=True)
+            )
         else:  # ragged: tabs, spaces around the colon, no leading space
             seps = ["\t", "   ", " \t ", "  "]
             parts = [f"{i} :  {n}" if i % 2 else f"{i}:{n}" for i, n in enumerate(c, start=1)]
@@ -556,6 +577,7 @@ START_COUNTS = (12_690, -45_300, 8_000, -11_000, 3_050)
     [
         pytest.param({"power": "on"}, id="powered-up-echo-on"),
         pytest.param({"power": "on", "echo": False}, id="powered-up-echo-off"),
+        pytest.param({"power": "on", "noecho_swallows_cr": True}, id="noecho-cr-not-echoed"),
         pytest.param({"power": "on", "stale_input": b"SETP"}, id="half-a-command-buffered"),
         pytest.param({"power": "off_until_input"}, id="switched-on-while-waiting"),
         pytest.param({"power": "booting"}, id="banner-in-progress"),
@@ -596,6 +618,21 @@ async def test_driver_reads_any_line_end_and_spacing(
         await eventually(lambda: len(controller.moves) == 1)
         assert_counts_of(controller.moves[0].counts, q)
     assert_table_commands_only(controller)
+
+
+@pytest.mark.parametrize("eol", [b"\r\n", b"\r"], ids=["crlf", "cr-only"])
+async def test_driver_reads_listpv_in_random_spacing(
+    make_controller: Callable[..., ContractController], eol: bytes
+) -> None:
+    controller = make_controller(eol=eol, listpv="random")
+    rng = random.Random(11)
+    async with driver_on(controller) as arm:
+        for _ in range(40):
+            counts = tuple(rng.randint(-2_000_000, 2_000_000) for _ in range(N_AXES))
+            controller.position = list(counts)
+            reading = await arm.read_joints()
+            assert reading.counts == counts
+            assert reading.q == pytest.approx(expected_q(counts), abs=1e-12)
 
 
 async def test_driver_answers_a_paged_listpv(
@@ -969,6 +1006,10 @@ def test_sim_echoes_each_character_and_cr_as_crlf(client: ContractClient) -> Non
     client.write(b"\r")
     assert client.until_prompt() == b"\r\nDone.\r\n>", "CR echoed as CRLF, then the reply"
     assert client.raw("open") == b"open\r\nDone.\r\n>"
+    # typed ahead (before the prompt): both answered, in order, each echoed
+    client.write(b"CON\rCOFF\r")
+    both = client.read_until(lambda b: b.count(b">") == 2)
+    assert both == b"CON\r\nDone.\r\n>COFF\r\nDone.\r\n>", both
 
 
 def test_sim_noecho_and_echo(client: ContractClient) -> None:
@@ -1012,6 +1053,9 @@ def test_sim_command_table_replies(sim: SimController, quiet_client: ContractCli
 def test_sim_error_lines(quiet_client: ContractClient) -> None:
     c = quiet_client
     assert c.lines("FROBNICATE 3") == ["*** UNKNOWN COMMAND"]
+    c.write(b"OPEN\r\n")  # a host ending lines in CRLF: the LF is no second command
+    assert c.until_prompt() == b"Done.\r\n>"
+    assert c.quiet() == b""
     garbage = c.lines("\x01\x7e#!garbage")
     assert len(garbage) == 1 and garbage[0].startswith("*** "), garbage
     for bad in ("SPEED 0", "SPEED 101", "X" * 300):
