@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import os
 import random
@@ -875,6 +876,46 @@ async def test_driver_connects_where_its_points_already_exist(
         await eventually(lambda: len(controller.moves) == 1)
         assert_counts_of(controller.moves[0].counts, q)
     assert set(controller.points) == defined
+
+
+def test_cli_acl_read_and_move_against_the_independent_controller(
+    make_controller: Callable[..., ContractController], tmp_path: Path
+) -> None:
+    limits = [(-(10**6), 10**6)] * N_AXES
+    limits[2] = (-32_000, 32_000)  # axis 3: +-40 degrees at 800 counts/degree
+    controller = make_controller(limits_counts=limits)
+    controller.position = list(START_COUNTS)
+    cal_file = tmp_path / "calibration.json"
+    cal_file.write_text(
+        json.dumps(
+            {
+                "axes": [
+                    {"counts_per_deg": c, "zero_offset_counts": z, "sign": s}
+                    for c, z, s in CAL_SPEC
+                ]
+            }
+        ),
+        encoding="utf-8",
+    )
+    spp = str(Path(sys.executable).with_name("spp"))
+    base = [spp, "acl", "--port", controller.port, "--calibration", str(cal_file)]
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*base, *args], capture_output=True, text=True, timeout=60)
+
+    read = run("read", "--json")
+    assert read.returncode == 0, read.stderr
+    data = json.loads(read.stdout)
+    assert data["counts"] == list(START_COUNTS)
+    assert data["q"] == pytest.approx(expected_q(START_COUNTS), abs=1e-12)
+    move = run("move", "10", "20", "-30", "0", "5", "--duration", "0.3")
+    assert move.returncode == 0, move.stderr
+    assert controller.moves[-1].verb == "MOVED" and controller.moves[-1].duration_cs == 30
+    assert_counts_of(controller.moves[-1].counts, [math.radians(d) for d in (10, 20, -30, 0, 5)])
+    bad = run("move", "0", "0", "60", "0", "0", "--duration", "0.1")
+    assert bad.returncode == 1
+    assert "*** OUT OF RANGE AXIS 3" in bad.stdout + bad.stderr
+    assert LF not in controller.raw_in
 
 
 # ============================================================================================
