@@ -339,6 +339,42 @@ def client(cell: Cell) -> Iterator[Client]:
         session.close()  # type: ignore[no-untyped-call]
 
 
+# --- DESIGN.md §10: --name and --listen, the --json document -------------------------------
+
+
+def test_cell_flags_name_listen_and_json_summary() -> None:
+    """``spp cell --jobs 0 --duration S --name N --listen EP --json``: states appear under
+    ``spp/N/`` at EP while it runs; exit 0 (no job, no overlap) with the §10 keys."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    name = f"{CELL}x"
+    args = ["--jobs", "0", "--duration", "4", "--name", name, "--listen", endpoint]
+    with CellProcess([*args, "--seed", "5", "--json", "--quiet"]) as proc:
+        proc.wait_ready(90)
+        session = zenoh.open(zenoh_config("client", endpoint))
+        try:
+            rec = Recorder()
+            sub = session.declare_subscriber(f"spp/{name}/robots/*/state", rec)
+            for robot in ROBOTS:
+                rec.wait(lambda m, r=robot: m.robot == r, 15.0)  # type: ignore[misc]
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+        status, out = proc.finish(60)
+    assert status == 0, proc.stderr_lines[-10:]
+    doc = strict_json(out.encode())
+    assert isinstance(doc, dict), out
+    assert {"seed", "wall_s", "jobs", "overlaps", "min_clearance_m", "tick_compute_us"} <= set(
+        doc
+    ), sorted(doc)
+    assert doc["seed"] == 5 and is_number(doc["wall_s"]) and doc["wall_s"] >= 4.0, doc
+    assert doc["jobs"]["done"] == 0 and doc["jobs"]["failed"] == 0, doc["jobs"]
+    assert doc["overlaps"] == 0
+    assert doc["min_clearance_m"] is None or is_number(doc["min_clearance_m"])
+    assert {"p50", "p99"} <= set(doc["tick_compute_us"]), doc["tick_compute_us"]
+
+
 # --- state -------------------------------------------------------------------------------
 
 
@@ -739,7 +775,7 @@ def _first_states_after_restart(client: Client, robot: str, mark: int) -> list[d
             got.append(m.doc())
         return len(got) >= 3
 
-    client.states.wait(three, 15.0, states0)
+    client.states.wait(three, 10.0, states0)
     return got
 
 
@@ -806,6 +842,34 @@ def test_deeply_nested_estop_payload_does_not_stop_services(client: Client) -> N
     start = client.alive.mark()
     client.put_estop(b"[" * 2000 + b"]" * 2000)
     for robot in ROBOTS:
-        client.wait_ticks(robot, 10)  # two seconds of ticks
+        client.wait_ticks(robot, 10, timeout=5.0)  # two seconds of ticks
     gone = [m.key for m in client.alive.since(start) if m.kind == "DELETE"]
     assert not gone, f"liveliness tokens withdrawn (services stopped): {gone}"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "DEFECT: a deeply nested JSON reply on robots/*/status (any queryable in the cell) "
+        "raises RecursionError in messages.parse_json, which ops/client.py _decode_ok "
+        "(line ~260) does not catch; spp cell's status poll (runner.py _poll_status) dies "
+        "and the whole cell stops. The same uncaught decode is in app.py "
+        "_sync_estop_with_peers (a starting service) and in spp status"
+    ),
+)
+def test_a_malformed_status_reply_does_not_stop_the_cell(cell: Cell, client: Client) -> None:
+    start = client.states.mark()
+    client.states.wait(lambda m: m.robot == "r1", 20.0, start)  # up (after earlier tests)
+
+    def poison(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, b"[" * 2000 + b"]" * 2000, encoding=JSON)
+
+    rogue = client.session.declare_queryable(f"spp/{client.cell}/robots/zz/status", poison)
+    try:
+        alive0 = client.alive.mark()
+        for robot in ROBOTS:  # the runner polls status every 2 s: 4 s of ticks
+            client.wait_ticks(robot, 20, timeout=8.0)
+        assert cell.process.proc.poll() is None, "spp cell ended"
+        assert not [m.key for m in client.alive.since(alive0) if m.kind == "DELETE"]
+    finally:
+        rogue.undeclare()  # type: ignore[no-untyped-call]
