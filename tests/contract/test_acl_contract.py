@@ -170,6 +170,8 @@ class ContractController:
         stale_input: half a command already in the line buffer.
         page_listpv: page LISTPV after its first line with ``Type <cr>``.
         home_s: how long HOME takes (s).
+        homing_at_start_s: a HOME from an earlier session still runs this long (s);
+            input waits meanwhile.
         limits_counts: allowed counts per axis for MOVE targets.
         byte_s: pace the output at this many seconds a byte (0: as fast as the pty goes;
             0.00104 is 9600 baud, 8N1).
@@ -188,6 +190,7 @@ class ContractController:
         stale_input: bytes = b"",
         page_listpv: bool = False,
         home_s: float = 0.3,
+        homing_at_start_s: float = 0.0,
         limits_counts: Sequence[tuple[int, int]] = ((-(10**6), 10**6),) * N_AXES,
         byte_s: float = 0.0,
         xon_in_replies: bool = False,
@@ -216,12 +219,16 @@ class ContractController:
         self.moves: list[MoveRecord] = []
         self.listpv_answers: list[tuple[int, ...]] = []
         self.reply_sizes: list[int] = []  # bytes of each command's reply, prompt included
+        self.heard_while_busy = bytearray()  # received while HOME/MOVED ran
         self._rng = random.Random(7)
         self.unknown: list[str] = []
         self.fail_next: dict[str, str] = {}
         self._line = bytearray(stale_input)
         self._input: deque[int] = deque()
         self._busy: tuple[float, list[str], Callable[[], None] | None] | None = None
+        if homing_at_start_s:  # a HOME typed by an earlier session is still running
+            self.servo = True
+            self._busy = (time.monotonic() + homing_at_start_s, ["Homing complete(robot)."], None)
         self._paging: list[str] | None = None
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -290,6 +297,8 @@ class ContractController:
                 continue  # a controller that is off hears nothing
             with self._lock:
                 self.raw_in += data
+                if self._busy is not None:
+                    self.heard_while_busy += data
                 self._input.extend(data)
                 self._process()
 
@@ -582,6 +591,7 @@ START_COUNTS = (12_690, -45_300, 8_000, -11_000, 3_050)
         pytest.param({"power": "on", "stale_input": b"SETP"}, id="half-a-command-buffered"),
         pytest.param({"power": "off_until_input"}, id="switched-on-while-waiting"),
         pytest.param({"power": "booting"}, id="banner-in-progress"),
+        pytest.param({"power": "on", "homing_at_start_s": 1.0}, id="still-homing"),
     ],
 )
 async def test_driver_connects_banner_or_not(
@@ -758,6 +768,28 @@ async def test_driver_move_to_waits_for_moved(
         await arm.move_to([0.0] * N_AXES, None)
         assert controller.moves[-1].duration_cs is None, "no duration: MOVED at SPEED"
     assert_table_commands_only(controller)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="DEFECT: docs/acl.md:50 says abort() waits at most for the exchange in flight "
+    "(<= one tick), but driver.py:320-328 (move_to) holds the lock for the whole MOVED "
+    "(timeout = duration + move_timeout_s), so abort() (driver.py:330, via _simple's lock) "
+    "sends 'A' only after the arm has arrived; home() (driver.py:205) the same for HOME",
+)
+async def test_driver_abort_is_not_held_behind_a_moved(
+    make_controller: Callable[..., ContractController],
+) -> None:
+    controller = make_controller()
+    async with driver_on(controller) as arm:
+        await arm.servo(True)
+        move = asyncio.create_task(arm.move_to([0.3] * N_AXES, 1.5), name="contract-move-to")
+        try:
+            await eventually(lambda: any(m.verb == "MOVED" for m in controller.moves))
+            await arm.abort()
+        finally:
+            await move
+    assert b"A\r" in controller.heard_while_busy, "A was held until the MOVED had finished"
 
 
 async def test_driver_surfaces_controller_errors_with_their_line(
