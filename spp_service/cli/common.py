@@ -11,6 +11,21 @@ from typing import Any
 import structlog
 
 
+class _CurrentStderr:
+    """A file that writes to whatever ``sys.stderr`` is at the time of writing.
+
+    structlog caches its logger, and with it the file object; binding the
+    stream of the moment would keep writing to a stream that was replaced
+    and closed since (pytest's capture, a redirected stderr).
+    """
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
 def configure_logging(verbosity: int = 0) -> None:
     """Configure structlog once: key-value on a terminal, JSON lines otherwise.
 
@@ -31,7 +46,7 @@ def configure_logging(verbosity: int = 0) -> None:
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(level),
-        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        logger_factory=structlog.PrintLoggerFactory(file=_CurrentStderr()),  # type: ignore[arg-type]
         cache_logger_on_first_use=True,
     )
 
