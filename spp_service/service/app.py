@@ -384,8 +384,12 @@ class Service:
             try:
                 estop = msg.decode(msg.EStop, payload)
             except msg.MessageError as exc:
-                log.warning("estop.rejected", error=exc.code, detail=exc.detail)
-                continue
+                if not msg.asks_to_engage(payload):
+                    log.warning("estop.rejected", error=exc.code, detail=exc.detail)
+                    continue
+                # Fail safe: an unambiguous engage counts even with a bad reason.
+                log.warning("estop.malformed_engage_honoured", error=exc.code, detail=exc.detail)
+                estop = msg.EStop(engage=True, reason="estop (malformed message)")
             if estop.engage:
                 await self._engage_estop(estop.reason or "estop")
             elif self._estopped:

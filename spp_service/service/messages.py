@@ -264,6 +264,19 @@ class EStop(_Message):
     reason: str | None = None
 
 
+def asks_to_engage(raw: bytes) -> bool:
+    """Whether a (possibly malformed) e-stop payload is a JSON object with ``"engage": true``.
+
+    The e-stop fails safe: a message that clearly asks to engage is honoured
+    even when another field (the reason) is malformed.
+    """
+    try:
+        obj = parse_json(raw)
+    except MessageError:
+        return False
+    return obj.get("engage") is True
+
+
 # --- key expressions ------------------------------------------------------------
 
 
@@ -404,6 +417,8 @@ def parse_json(payload: bytes | bytearray | memoryview | str) -> dict[str, Any]:
         obj = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
     except ValueError as exc:  # JSONDecodeError is a ValueError, so is _reject_constant's
         raise MessageError(ErrorCode.BAD_JSON, f"payload is not strict JSON: {exc}") from exc
+    except RecursionError as exc:  # json raises it for deeply nested arrays/objects
+        raise MessageError(ErrorCode.BAD_JSON, "payload is nested too deeply") from exc
     if not isinstance(obj, dict):
         raise MessageError(
             ErrorCode.BAD_JSON, f"payload must be a JSON object, got {type(obj).__name__}"

@@ -625,6 +625,18 @@ def test_malformed_estop_is_ignored(client: Client) -> None:
         assert client.status(robot)["state"]["mode"] != "estopped"
 
 
+def test_an_engage_with_a_malformed_reason_still_engages(client: Client) -> None:
+    """Fail safe: ``"engage": true`` is honoured even when the reason is not a string."""
+    mark = client.states.mark()
+    client.put_estop(b'{"engage": true, "reason": 5}')
+    for r in ROBOTS:
+        client.states.wait(state_of(r, lambda d: d["mode"] == "estopped"), 10.0, mark)
+    mark = client.states.mark()
+    client.put_estop(b'{"engage": false}')
+    for r in ROBOTS:
+        client.states.wait(state_of(r, lambda d: d["mode"] != "estopped"), 10.0, mark)
+
+
 def test_estop_engages_every_robot_fails_the_active_job_and_releases(client: Client) -> None:
     robot, (a, b) = "r2", TABLES["r2"]
     tag = f"es{os.getpid()}"
@@ -832,15 +844,6 @@ def test_a_frozen_peer_makes_a_moving_robot_hold(cell: Cell, client: Client) -> 
 # --- last: input that may crash a service -----------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "DEFECT: a deeply nested JSON e-stop payload (4 KB of '[') raises RecursionError in "
-        "json.loads; app.py _estop_task catches only MessageError, so the task dies, the "
-        "TaskGroup ends and every service exits (contract: malformed messages never stop a "
-        "service)"
-    ),
-)
 def test_deeply_nested_estop_payload_does_not_stop_services(client: Client) -> None:
     start = client.alive.mark()
     client.put_estop(b"[" * 2000 + b"]" * 2000)
@@ -850,16 +853,6 @@ def test_deeply_nested_estop_payload_does_not_stop_services(client: Client) -> N
     assert not gone, f"liveliness tokens withdrawn (services stopped): {gone}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "DEFECT: a deeply nested JSON reply on robots/*/status (any queryable in the cell) "
-        "raises RecursionError in messages.parse_json, which ops/client.py _decode_ok "
-        "(line ~260) does not catch; spp cell's status poll (runner.py _poll_status) dies "
-        "and the whole cell stops. The same uncaught decode is in app.py "
-        "_sync_estop_with_peers (a starting service) and in spp status"
-    ),
-)
 def test_a_malformed_status_reply_does_not_stop_the_cell(cell: Cell, client: Client) -> None:
     start = client.states.mark()
     client.states.wait(lambda m: m.robot == "r1", 20.0, start)  # up (after earlier tests)
