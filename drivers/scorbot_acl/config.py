@@ -33,7 +33,7 @@ class DriverConfig(BaseModel):
     )
     home_timeout_s: float = Field(default=120.0, gt=0, le=3600, description="HOME reply timeout")
     move_timeout_s: float = Field(
-        default=60.0, gt=0, le=3600, description="MOVED reply timeout on top of its duration"
+        default=60.0, gt=0, le=3600, description="move_to arrival timeout on top of its duration"
     )
     connect_timeout_s: float = Field(
         default=5.0, gt=0, le=600, description="time to sync with the prompt at connect"
@@ -53,9 +53,7 @@ class DriverConfig(BaseModel):
     ring_size: int = Field(
         default=4, ge=2, le=9, description="waypoint slots (one digit keeps commands short)"
     )
-    move_point: str = Field(
-        default="SPPM", pattern=_NAME, description="ACL point used by move_to (MOVED)"
-    )
+    move_point: str = Field(default="SPPM", pattern=_NAME, description="ACL point used by move_to")
     read_every: int = Field(
         default=2, ge=1, le=10, description="LISTPV POSITION every n-th streamed tick"
     )

@@ -62,6 +62,10 @@ _REPLY_BYTES_PER_COMMAND = 110
 #: Shortest and longest waypoint duration (s): MOVE takes hundredths of a second.
 _MIN_DURATION_S = 0.01
 _MAX_DURATION_S = 1000.0
+# move_to: how often it reads the joints, and how close (encoder counts per
+# axis) counts as arrived.
+_ARRIVAL_POLL_S = 0.1
+_ARRIVED_COUNTS = 2
 #: Faults that a successful ``CON`` ends (the controller accepted servo control again).
 _CLEARED_BY_SERVO_ON: tuple[FaultKind, ...] = ("impact", "control_disabled", "controller_restarted")
 
@@ -120,6 +124,7 @@ class ScorbotDriver(ArmDriver):
         self._tick = 0
         self._ring_defined = False
         self._move_point_defined = False
+        self._aborts = 0  # abort() calls so far: a move_to in progress watches it
         self._needs_sync = False
         self._connected_once = False
         self._closed = False
@@ -309,14 +314,23 @@ class ScorbotDriver(ArmDriver):
             self._open_tick = None
 
     async def move_to(self, q_rad: Sequence[float], duration_s: float | None = None) -> None:
-        """Move to ``q_rad`` (5 radians) and return when arrived (``MOVED``).
+        """Move to ``q_rad`` (5 radians) and return when the arm is there.
 
-        ``duration_s`` None: the move runs at the controller's SPEED. For
-        bringing an arm up by hand (``spp acl move``), not for streaming.
+        Queues a ``MOVE`` (answered at once) and then polls ``LISTPV POSITION``
+        every ``_ARRIVAL_POLL_S`` until every axis is within
+        ``_ARRIVED_COUNTS`` of the target. A ``MOVED`` would hold the line for
+        the whole move, and an :meth:`abort` with it. ``duration_s`` None: the
+        move runs at the controller's SPEED. For bringing an arm up by hand
+        (``spp acl move``), not for streaming.
+
+        Raises:
+            AclError: :meth:`abort` was called before the arm arrived.
+            AclTimeout: not there after ``duration_s + move_timeout_s``.
         """
         duration_cs = None if duration_s is None else self._duration_cs(duration_s)
         counts = self.calibration.to_counts(q_rad)
         name = self.config.move_point
+        aborts = self._aborts  # an abort() from now on ends this move
         async with self._lock:
             if not self._move_point_defined:
                 await self._transact([dialect.dimp(name, 1)], retry=True)
@@ -324,11 +338,31 @@ class ScorbotDriver(ArmDriver):
             await self._transact(
                 [dialect.setpv(name, 1, a + 1, counts[a]) for a in range(N_AXES)], retry=True
             )
-            extra = (duration_s or 0.0) + self.config.move_timeout_s
-            await self._transact([dialect.moved(name, 1, duration_cs)], retry=False, extra_s=extra)
+            if self._aborts != aborts:
+                raise AclError(f"move to counts {list(counts)} aborted", self.history)
+            await self._transact([dialect.move(name, 1, duration_cs)], retry=False)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + (duration_s or 0.0) + self.config.move_timeout_s
+        while True:
+            reading = await self.read_joints()
+            if all(
+                abs(c - t) <= _ARRIVED_COUNTS for c, t in zip(reading.counts, counts, strict=True)
+            ):
+                return
+            if self._aborts != aborts:
+                raise AclError(f"move to counts {list(counts)} aborted", self.history)
+            if loop.time() > deadline:
+                raise AclTimeout(
+                    f"the arm did not reach counts {list(counts)} within "
+                    f"{(duration_s or 0.0) + self.config.move_timeout_s:.1f} s "
+                    f"(at {list(reading.counts)})",
+                    self.history,
+                )
+            await asyncio.sleep(_ARRIVAL_POLL_S)
 
     async def abort(self) -> None:
-        """``A``: stop all motion now (queued waypoints are dropped)."""
+        """``A``: stop all motion now (queued waypoints are dropped; a :meth:`move_to` ends)."""
+        self._aborts += 1
         await self._simple(dialect.abort(), retry=True)
 
     async def gripper(self, open: bool) -> None:

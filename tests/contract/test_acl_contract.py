@@ -750,46 +750,23 @@ async def test_driver_gripper_and_abort(make_controller: Callable[..., ContractC
     assert_table_commands_only(controller)
 
 
-async def test_driver_move_to_waits_for_moved(
+async def test_driver_move_to_queues_a_move_and_confirms_arrival(
     make_controller: Callable[..., ContractController],
 ) -> None:
+    # move_to queues a MOVE and polls LISTPV until the arm is there (a MOVED would
+    # hold the line, and an abort with it; abort mid-move: tests/scorbot_acl).
     controller = make_controller()
     q = [0.2, -0.1, 0.05, 0.3, -0.6]
     async with driver_on(controller) as arm:
         await arm.servo(True)
-        loop = asyncio.get_running_loop()
-        t0 = loop.time()
         await arm.move_to(q, 0.5)
-        elapsed = loop.time() - t0
-        assert controller.moves[-1].verb == "MOVED"
+        assert controller.moves[-1].verb == "MOVE"
         assert controller.moves[-1].duration_cs == 50
         assert_counts_of(controller.moves[-1].counts, q)
-        assert elapsed >= 0.45, "move_to returned before MOVED answered"
+        assert controller.commands[-1] == "LISTPV POSITION", "arrival was not confirmed"
         await arm.move_to([0.0] * N_AXES, None)
-        assert controller.moves[-1].duration_cs is None, "no duration: MOVED at SPEED"
+        assert controller.moves[-1].duration_cs is None, "no duration: MOVE at SPEED"
     assert_table_commands_only(controller)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="DEFECT: docs/acl.md:50 says abort() waits at most for the exchange in flight "
-    "(<= one tick), but driver.py:320-328 (move_to) holds the lock for the whole MOVED "
-    "(timeout = duration + move_timeout_s), so abort() (driver.py:330, via _simple's lock) "
-    "sends 'A' only after the arm has arrived; home() (driver.py:205) the same for HOME",
-)
-async def test_driver_abort_is_not_held_behind_a_moved(
-    make_controller: Callable[..., ContractController],
-) -> None:
-    controller = make_controller()
-    async with driver_on(controller) as arm:
-        await arm.servo(True)
-        move = asyncio.create_task(arm.move_to([0.3] * N_AXES, 1.5), name="contract-move-to")
-        try:
-            await eventually(lambda: any(m.verb == "MOVED" for m in controller.moves))
-            await arm.abort()
-        finally:
-            await move
-    assert b"A\r" in controller.heard_while_busy, "A was held until the MOVED had finished"
 
 
 async def test_driver_surfaces_controller_errors_with_their_line(
@@ -942,7 +919,7 @@ def test_cli_acl_read_and_move_against_the_independent_controller(
     assert data["q"] == pytest.approx(expected_q(START_COUNTS), abs=1e-12)
     move = run("move", "10", "20", "-30", "0", "5", "--duration", "0.3")
     assert move.returncode == 0, move.stderr
-    assert controller.moves[-1].verb == "MOVED" and controller.moves[-1].duration_cs == 30
+    assert controller.moves[-1].verb == "MOVE" and controller.moves[-1].duration_cs == 30
     assert_counts_of(controller.moves[-1].counts, [math.radians(d) for d in (10, 20, -30, 0, 5)])
     bad = run("move", "0", "0", "60", "0", "0", "--duration", "0.1")
     assert bad.returncode == 1

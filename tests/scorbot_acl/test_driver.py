@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import serial
 from scorbot_acl import (
+    AclError,
     AclValueError,
     ControllerError,
     DriverConfig,
@@ -118,6 +119,22 @@ async def test_abort_stops_a_long_move(arm: ScorbotDriver, sim: SimController) -
     assert 0 < stopped < 90 * 1219
     reading = await arm.read_joints()
     assert reading.counts[0] == round(stopped)
+
+
+async def test_abort_ends_a_move_to_in_progress(arm: ScorbotDriver, sim: SimController) -> None:
+    """move_to polls for arrival, so an abort reaches the arm mid-move and ends the call."""
+    await arm.servo(True)
+    target = [math.radians(90.0), 0.0, 0.0, 0.0, 0.0]
+    move = asyncio.create_task(arm.move_to(target, 5.0), name="test-move-to")
+    try:
+        assert await asyncio.to_thread(sim.wait_for, lambda s: s.joint_counts()[0] > 100, 5.0)
+        await arm.abort()
+        with pytest.raises(AclError, match="aborted"):
+            await asyncio.wait_for(move, 2.0)
+    finally:
+        move.cancel()
+    assert not sim.state()["moving"]
+    assert 0 < sim.joint_counts()[0] < 90 * 1219
 
 
 async def test_gripper(arm: ScorbotDriver, sim: SimController) -> None:
