@@ -61,41 +61,12 @@ LF = 0x0A
 N_AXES = 5
 
 
-# --- leak checks of this file (threads are checked suite-wide by tests/conftest.py) ---------
-
-
-def _open_ptys() -> set[tuple[int, str]]:
-    found = set()
-    for name in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{name}")
-        except OSError:
-            continue
-        if target.startswith(("/dev/pts/", "/dev/ptmx")):
-            found.add((int(name), target))
-    return found
+# --- leak checks (threads and ptys are checked suite-wide by tests/conftest.py) -----------
 
 
 @pytest.fixture(autouse=True)
-def no_leaked_ptys() -> Iterator[None]:
-    """Fail a test that leaves a pty master or slave open."""
-    before = _open_ptys()
+async def _no_leaked_tasks(no_leaked_tasks: None) -> AsyncIterator[None]:
     yield
-    leaked = _open_ptys() - before
-    assert not leaked, f"test leaked pty file descriptors: {sorted(leaked)}"
-
-
-@pytest.fixture(autouse=True)
-async def no_leaked_tasks() -> AsyncIterator[None]:
-    """Fail a test that leaves an asyncio task running."""
-    before = asyncio.all_tasks()
-    yield
-    await asyncio.sleep(0)
-    me = asyncio.current_task()
-    leaked = [t for t in asyncio.all_tasks() - before - {me} if not t.done()]
-    for task in leaked:
-        task.cancel()
-    assert not leaked, f"test leaked tasks: {sorted(t.get_name() for t in leaked)}"
 
 
 # --- an independent calibration (deliberately not the §7 defaults) -------------------------
