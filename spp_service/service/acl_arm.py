@@ -79,10 +79,12 @@ class AclArm:
             raise ArmFaultError(f"{what}: {fault.kind}: {fault.detail}{line}")
         return result
 
-    async def open(self) -> Array:
+    async def open(self, home: bool) -> Array:
         await self._call(f"connect {self._serial.port}", self._driver.connect())
+        # moves queued before a link loss (or by a killed predecessor) must not run on
+        await self._call("abort", self._driver.abort())
         await self._call("servo on", self._driver.servo(True))
-        if self._serial.home_on_start:
+        if home:
             await self._call("home", self._driver.home())
         return await self.read()
 

@@ -194,10 +194,12 @@ class Service:
 
     # --- resources ------------------------------------------------------------------
 
-    async def _open_arm(self) -> Arm:
+    async def _open_arm(self, first: bool) -> Arm:
+        """Open the arm; it homes (if configured) only at start-up, never on a reconnect:
+        a HOME sweeps every axis with no planner watching."""
         arm = self._arm_factory()
         try:
-            q = await arm.open()
+            q = await arm.open(home=first and self.config.serial.home_on_start)
         except BaseException:
             await arm.close()
             raise
@@ -208,7 +210,7 @@ class Service:
     async def _driver_task(self) -> None:
         """Own the arm: open (first failure is fatal), reconnect after faults, close last."""
         try:
-            self._arm = await self._open_arm()
+            self._arm = await self._open_arm(first=True)
         except ArmFaultError as exc:
             raise ServiceError(f"cannot start: arm driver: {exc}") from exc
         self._arm_ok.set()
@@ -224,7 +226,7 @@ class Service:
                     if old is not None:
                         await old.close()
                 try:
-                    arm = await self._open_arm()
+                    arm = await self._open_arm(first=False)
                 except ArmFaultError as exc:
                     log.warning("driver.reconnect_failed", error=str(exc))
                     with contextlib.suppress(TimeoutError):
@@ -598,7 +600,9 @@ class Service:
                     # the e-stop may have engaged while this tick planned or waited
                     if not self._estopped and self._active is not None:
                         self._q = await arm.move(q_next, self.period_s)
-            elif arm is not None and self._arm_fault is None and not self._estopped:
+            elif arm is not None and self._arm_fault is None:
+                # also while e-stopped: the arm decelerates after the abort, and peers
+                # take our published q as where the obstacle is
                 async with self._arm_lock:
                     self._q = await arm.read()
         except ArmFaultError as exc:

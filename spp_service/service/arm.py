@@ -28,8 +28,9 @@ class ArmFaultError(ServiceError):
 class Arm(Protocol):
     """An arm under the service's control (one controller, one serial line)."""
 
-    async def open(self) -> Array:
-        """Connect, make the controller ready (servo on), return the joints (rad)."""
+    async def open(self, home: bool) -> Array:
+        """Connect, drop moves the controller still has queued, servo on, home if
+        ``home``, and return the joints (rad)."""
         ...
 
     async def close(self) -> None:

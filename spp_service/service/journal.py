@@ -184,8 +184,10 @@ class Journal:
         return [self._record(r) for r in rows]
 
     def position(self, job_id: str) -> int:
-        """Place of an unfinished job among the unfinished ones (0 = active/next); 0 if finished."""
-        for i, record in enumerate(self.unfinished()):
+        """Place of a waiting job in the queue, 0 = runs next (DESIGN.md §8: the active
+        job does not count); 0 for the active job and for finished ones."""
+        waiting = (r for r in self.unfinished() if r.status is JobStatus.QUEUED)
+        for i, record in enumerate(waiting):
             if record.job_id == job_id:
                 return i
         return 0

@@ -10,8 +10,10 @@ Safety rules (DESIGN.md §8):
   envelope of its last ``q`` and ``q_cmd`` (it will not move again until it
   comes back, and it may have stopped anywhere between the two);
 - a peer that is alive but whose latest state is older than the stale limit
-  (or that never sent one within that time after its token appeared) is
-  *stale*: we do not know where it is going, so the robot holds.
+  (or that never sent one within that time after its token appeared, or that
+  came back after being gone and has not sent a state since) is *stale*: we
+  do not know where it is going, so the robot holds; its last known state
+  stays an obstacle meanwhile.
 
 The motion problem (DESIGN.md §5, §9) is read from the peers' modes: the
 robot itself plus the live peers that are ``moving`` or ``holding`` (in a
@@ -98,7 +100,9 @@ class PeerTable:
             log.warning("peer.state_rejected", peer=robot, detail=f"robot={state.robot!r}")
             return False
         peer = self._peer(robot)
-        if peer.state is not None and state.seq <= peer.state.seq:
+        # After a comeback (received is None) the kept state is only an obstacle:
+        # the restarted peer's seq may start anew.
+        if peer.state is not None and peer.received is not None and state.seq <= peer.state.seq:
             self.out_of_order += 1
             return False
         if peer.alive_since is None:
@@ -111,8 +115,8 @@ class PeerTable:
         """A liveliness change of ``robot``'s token."""
         peer = self._peer(robot)
         if alive and not peer.alive:
-            # back after a restart: its seq may have started anew
-            peer.state = None
+            # Back after a restart. Its last state stays an obstacle, and the peer
+            # counts as stale (the robot holds) until its first new state arrives.
             peer.received = None
         if alive and (not peer.alive or peer.alive_since is None):
             peer.alive_since = now
@@ -135,6 +139,9 @@ class PeerTable:
             if not peer.alive:
                 if peer.state is not None:
                     gone.append(robot)
+                continue
+            if peer.received is None and peer.state is not None:
+                stale.append(robot)  # back after being gone, not heard from since
                 continue
             if peer.state is None or peer.received is None:
                 since = peer.alive_since if peer.alive_since is not None else now

@@ -500,13 +500,18 @@ def test_jobs_accepted_retried_and_conflicting(client: Client) -> None:
     # 64 characters is still a job id
     longest = "x" * (64 - len(tag)) + tag
     assert client.job(robot, {"job_id": longest, "pick": a, "place": b}).ok
-    # "queued is the job's place in the queue (0 = runs next)": read as the index in
-    # status.queue, which lists the active job first (positions only shift when a job
-    # ends, which takes seconds)
+    # "queued is the job's place in the queue (0 = runs next)": the index among the
+    # waiting jobs of status.queue (the active job, listed first, does not count;
+    # positions only shift when a job ends, which takes seconds)
     queue = client.status(robot)["queue"]
     ids = [e["job_id"] for e in queue]
-    assert ids.index(f"{tag}-1") == doc["queued"], (doc, ids)
-    assert ids.index(assigned) == anon.doc()["queued"], (anon.doc(), ids)
+    waiting = [e["job_id"] for e in queue if e["status"] == "queued"]
+
+    def place(job_id: str) -> int:
+        return waiting.index(job_id) if job_id in waiting else 0
+
+    assert place(f"{tag}-1") == doc["queued"], (doc, queue)
+    assert place(assigned) == anon.doc()["queued"], (anon.doc(), queue)
     assert ids.count(f"{tag}-1") == 1 and longest in ids, ids
 
 

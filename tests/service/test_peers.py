@@ -48,9 +48,13 @@ def test_problem_stale_and_gone() -> None:
     assert view.problem() is m.Problem.P2
     assert view.obstacle_robots[:2] == ("r2", "r2")
     assert view.obstacles[0].tolist() == list(Q0) and view.obstacles[1].tolist() == list(Q1)
-    # back after a restart: its seq may start lower, it is accepted again
+    # back after a restart: stale (the robot holds) with its last state still an
+    # obstacle until it speaks; its seq may start lower, and is accepted again
     table.set_alive("r2", True, 3.0)
+    view = table.view(3.0, 1.0)
+    assert "r2" in view.stale and view.obstacle_robots[:2] == ("r2", "r2")
     assert table.update("r2", _state("r2", 1), 3.1)
+    assert "r2" not in table.view(3.2, 1.0).stale
     # alive without any state for too long: stale
     table.set_alive("r4", True, 3.0)
     assert "r4" not in table.view(3.5, 1.0).stale
