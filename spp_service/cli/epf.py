@@ -17,10 +17,4 @@ def register(subparsers: Any) -> None:
     )
     epf_subparsers = parser.add_subparsers(dest="epf_command", metavar="EPF_COMMAND", required=True)
     for name in ("epf_stats", "epf_sweep"):
-        try:
-            module = importlib.import_module(f"spp_service.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"spp_service.cli.{name}":
-                raise
-            continue  # not built yet
-        module.register(epf_subparsers)
+        importlib.import_module(f"spp_service.cli.{name}").register(epf_subparsers)

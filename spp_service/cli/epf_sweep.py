@@ -212,12 +212,15 @@ def _print_table(report: dict[str, Any]) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from spp_service.atomic import check_writable
     from spp_service.offline.complete import GridSpec
     from spp_service.offline.executor import open_executor
     from spp_service.offline.problem1 import make_problem1
     from spp_service.offline.sweep import SweepConfig, run_sweep
 
     try:
+        if args.plot:
+            check_writable(args.plot, "the figure")
         problem = make_problem1(args.cell, c_trajectory=args.c_trajectory)
         grid = GridSpec.matching(
             args.no_solution_grid or 0.1, problem.params.delta_rad, args.no_solution_margin

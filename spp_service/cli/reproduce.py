@@ -25,9 +25,11 @@ from typing import Any
 
 import structlog
 
+from spp_service.atomic import check_writable
 from spp_service.cli.common import add_report_flags, fail, print_json
 from spp_service.errors import SppError
 from spp_service.model.cell import load_cell
+from spp_service.offline.executor import batch_seed
 from spp_service.sim.potential_fields import DEFAULT_PF
 from spp_service.sim.simulation import BatchResult, PlannerKind, trace_header
 from spp_service.sim.tables import (
@@ -47,6 +49,10 @@ log = structlog.get_logger(__name__)
 
 DEFAULT_TASKS = 300
 DEFAULT_SWEEP_TASKS = 60
+
+
+#: Seed stream of the potential-field tuning tasks (``batch_seed``).
+PF_TUNING_STREAM = 7
 
 
 def register(subparsers: Any) -> None:
@@ -122,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
         return fail("--pf-sweep applies to table3 only")
     t0 = time.perf_counter()
     try:
+        if args.trace is not None:
+            check_writable(args.trace, "the trace")
         cell = load_cell(args.cell)
         work = WorkloadParams(ball_radius_rad=args.ball_rad, delay_max_s=args.delay_max_s)
         sweep: tuple[SweepPoint, list[SweepPoint]] | None = None
@@ -130,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             pf = DEFAULT_PF
             if args.pf_sweep:
-                sweep = pf_sweep(cell, args.sweep_tasks, args.seed, args.workers, work=work)
+                # tuned on tasks of their own, not on the ones the table reports
+                tuning_seed = batch_seed(args.seed, 0, stream=PF_TUNING_STREAM)
+                sweep = pf_sweep(cell, args.sweep_tasks, tuning_seed, args.workers, work=work)
                 pf = sweep[0].params
                 log.info("pf_sweep_best", eta=pf.eta, rho0_m=pf.rho0_m, k_att=pf.k_att)
             rows = table3_rows(cell, args.tasks, pf, work)

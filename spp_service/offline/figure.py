@@ -10,10 +10,10 @@ interval). Matplotlib with the Agg backend (no display needed); PNG out.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from spp_service.atomic import atomic_path
 
 __all__ = ["plot_sweep"]
 
@@ -103,15 +103,9 @@ def plot_sweep(report: dict[str, Any], path: str | Path, best: int = 8) -> Path:
     fig.tight_layout()
 
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".png", dir=target.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_path(target, "the figure") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
     return target

@@ -23,13 +23,12 @@ import itertools
 import math
 import time
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
-from multiprocessing import get_context
 from typing import Any
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
+from spp_service.offline.executor import open_executor
 from spp_service.planner.subspace import STRATEGIES, Strategy
 from spp_service.sim.potential_fields import DEFAULT_PF, PotentialFieldParams
 from spp_service.sim.simulation import (
@@ -227,27 +226,24 @@ def summarize(row: Row, result: BatchResult, wall_s: float) -> RowSummary:
     )
 
 
-def _timed_run(spec: SimSpec, seed: int) -> tuple[BatchResult, float]:
+def _timed_run(item: tuple[SimSpec, int]) -> tuple[BatchResult, float]:
+    spec, seed = item
     t0 = time.perf_counter()
     result = run_batch(spec, seed)
     return result, time.perf_counter() - t0
 
 
 def run_specs(specs: Sequence[SimSpec], seed: int, workers: int) -> list[tuple[BatchResult, float]]:
-    """Run every spec with one seed, in a process pool of ``workers`` (1: in this process).
+    """Run every spec with one seed, on ``workers`` processes (1: in this process).
 
+    Through the off-line stage's executor (Ctrl-C stops the workers at once).
     Each result comes with its own wall time in seconds. Raises ConfigError
     for ``workers < 1``.
     """
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    if workers == 1 or len(specs) == 1:
-        return [_timed_run(s, seed) for s in specs]
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(specs)), mp_context=get_context("spawn")
-    ) as pool:
-        futures = [pool.submit(_timed_run, s, seed) for s in specs]
-        return [f.result() for f in futures]
+    with open_executor(workers=min(workers, max(1, len(specs)))) as executor:
+        return executor.map(_timed_run, [(spec, seed) for spec in specs])
 
 
 def run_rows(

@@ -220,7 +220,10 @@ class TraceWriter:
         self._ids = header.robot_ids
         self._next_k = 0
         if isinstance(target, str | Path):
-            self._stream: IO[str] = open(target, "w", encoding="utf-8")  # noqa: SIM115
+            try:
+                self._stream: IO[str] = open(target, "w", encoding="utf-8")  # noqa: SIM115
+            except OSError as exc:
+                raise ConfigError(f"cannot write the trace to {str(target)!r}: {exc}") from exc
             self._owns = True
         else:
             self._stream = target
@@ -351,12 +354,15 @@ def read_trace(path: str | Path) -> Trace:
     """Read a whole trace file into memory; raises ConfigError on any malformed line."""
     header: TraceHeader | None = None
     rows: list[NDArray[np.float64]] = []
-    with open(path, encoding="utf-8") as stream:
-        for h, _k, row in iter_trace_lines(stream):
-            if h is not None:
-                header = h
-            elif row is not None:
-                rows.append(row)
+    try:
+        with open(path, encoding="utf-8") as stream:
+            for h, _k, row in iter_trace_lines(stream):
+                if h is not None:
+                    header = h
+                elif row is not None:
+                    rows.append(row)
+    except OSError as exc:
+        raise ConfigError(f"cannot read the trace {str(path)!r}: {exc}") from exc
     assert header is not None  # iter_trace_lines raises on an empty file
     q = np.stack(rows) if rows else np.empty((0, len(header.robots), N_JOINTS))
     return Trace(header=header, q=q)
