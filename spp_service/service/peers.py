@@ -36,6 +36,22 @@ log = structlog.get_logger(__name__)
 _IN_TASK = (Mode.MOVING, Mode.HOLDING)
 
 
+#: Gone peers: joint spacing (rad) of the poses filling in their last q → q_cmd.
+ENVELOPE_STEP_RAD = 0.05
+
+
+def _between(q: tuple[float, ...], q_cmd: tuple[float, ...]) -> list[tuple[float, ...]]:
+    """Poses strictly between ``q`` and ``q_cmd``, at most ENVELOPE_STEP_RAD apart per joint.
+
+    A gone peer may have stopped anywhere on its last move: with these (and the
+    planner's margin h, which covers a step of that size) the obstacle is the
+    envelope of that move, not just its two ends.
+    """
+    a, b = np.asarray(q), np.asarray(q_cmd)
+    n = int(np.ceil(float(np.max(np.abs(b - a))) / ENVELOPE_STEP_RAD))
+    return [tuple(float(v) for v in a + (b - a) * i / n) for i in range(1, n)]
+
+
 @dataclass
 class Peer:
     """One peer as seen from here. Times are loop times (s)."""
@@ -52,8 +68,9 @@ class PeerView:
     """The peers at one tick.
 
     ``obstacles`` are (k, 5) configurations (q and q_cmd of every peer with a
-    known state, alive or gone); ``stale`` lists live peers we must wait
-    for; ``moving`` the live peers in a task; ``gone`` the peers whose token went away.
+    known state, alive or gone, and for a gone one the poses between them);
+    ``stale`` lists live peers we must wait for; ``moving`` the live peers in
+    a task; ``gone`` the peers whose token went away.
     """
 
     obstacles: NDArray[np.float64]
@@ -133,9 +150,11 @@ class PeerTable:
         for robot in sorted(self.peers):
             peer = self.peers[robot]
             if peer.state is not None:
-                obstacles.append(peer.state.q)
-                obstacles.append(peer.state.q_cmd)
-                obstacle_robots.extend((robot, robot))
+                poses: list[tuple[float, ...]] = [peer.state.q, peer.state.q_cmd]
+                if not peer.alive:
+                    poses[1:1] = _between(peer.state.q, peer.state.q_cmd)
+                obstacles.extend(poses)
+                obstacle_robots.extend([robot] * len(poses))
             if not peer.alive:
                 if peer.state is not None:
                     gone.append(robot)

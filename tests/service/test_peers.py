@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from spp_service.service import messages as m
 from spp_service.service.peers import PeerTable
 
@@ -46,13 +48,15 @@ def test_problem_stale_and_gone() -> None:
     view = table.view(2.0, 1.0)
     assert view.stale == () and view.gone == ("r2",)
     assert view.problem() is m.Problem.P2
-    assert view.obstacle_robots[:2] == ("r2", "r2")
-    assert view.obstacles[0].tolist() == list(Q0) and view.obstacles[1].tolist() == list(Q1)
+    # ... and everything between: Q0 -> Q1 moves joint 5 by 0.5 rad, filled every 0.05 rad
+    r2 = view.obstacles[[i for i, r in enumerate(view.obstacle_robots) if r == "r2"]]
+    assert r2[0].tolist() == list(Q0) and r2[-1].tolist() == list(Q1) and len(r2) == 11
+    assert float(np.max(np.abs(np.diff(r2, axis=0)))) <= 0.05 + 1e-12
     # back after a restart: stale (the robot holds) with its last state still an
     # obstacle until it speaks; its seq may start lower, and is accepted again
     table.set_alive("r2", True, 3.0)
     view = table.view(3.0, 1.0)
-    assert "r2" in view.stale and view.obstacle_robots[:2] == ("r2", "r2")
+    assert "r2" in view.stale and view.obstacle_robots.count("r2") == 2  # alive: q, q_cmd
     assert table.update("r2", _state("r2", 1), 3.1)
     assert "r2" not in table.view(3.2, 1.0).stale
     # alive without any state for too long: stale
