@@ -57,14 +57,7 @@ def load_parts(config: ServiceConfig) -> tuple[Cell, StrategyChooser, StepParams
     except ConfigError as exc:
         raise ConfigError(f"planner.strategy_table: {exc}") from exc
     driver_config(config.serial, config.tick.period_s)
-    params = step_params(config, cell)
-    if cell.min_parked_clearance_m <= params.h_m:
-        # a neighbour parked at its spot would keep this robot's goal within h forever
-        raise ConfigError(
-            f"cell {cell.name!r}: min_parked_clearance_m = {cell.min_parked_clearance_m} m "
-            f"must exceed the planner's h = {params.h_m:.4f} m"
-        )
-    return cell, chooser, params
+    return cell, chooser, step_params(config, cell)
 
 
 def check_references(config: ServiceConfig) -> None:

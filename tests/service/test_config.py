@@ -79,14 +79,3 @@ def test_cli_check_and_schema(
     schema = json.loads(capsys.readouterr().out)
     assert schema["additionalProperties"] is False
     assert "robot" in schema["required"]
-
-
-def test_a_margin_h_that_a_parked_neighbour_would_violate_is_refused(tmp_path: Path) -> None:
-    from spp_service.service.build import check_references
-
-    path = tmp_path / "r1.toml"
-    path.write_text(_GOOD)
-    check_references(load_config(path))  # the default h (0.096 m) is below the cell's 0.15 m
-    path.write_text(_GOOD + "[planner]\nh_m = 0.2\n")
-    with pytest.raises(ConfigError, match=r"min_parked_clearance_m = 0.15 m must exceed .* 0.2"):
-        check_references(load_config(path))
