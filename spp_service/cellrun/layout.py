@@ -17,6 +17,7 @@ with the run, so no stale link outlives it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import socket
@@ -31,16 +32,21 @@ from spp_service.service.config import ServiceConfig, load_config, parse_config
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free on ``host`` a moment ago (bind to 0, read, close).
+def free_tcp_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` distinct TCP ports that were free on ``host`` a moment ago.
 
-    There is an unavoidable race with other programs between this call and the
-    real bind; the service then fails to listen and the runner reports it.
+    All sockets stay bound until every port is read, so the kernel cannot hand
+    out one port twice (one at a time, it may). There is an unavoidable race
+    with other programs between this call and the real bind; the service then
+    fails to listen and the runner reports it.
     """
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        port: int = sock.getsockname()[1]
-        return port
+    with contextlib.ExitStack() as stack:
+        ports: list[int] = []
+        for _ in range(count):
+            sock = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_STREAM))
+            sock.bind((host, 0))
+            ports.append(sock.getsockname()[1])
+        return ports
 
 
 def _toml_value(value: Any, where: str) -> str:

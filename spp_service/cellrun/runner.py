@@ -295,7 +295,8 @@ class CellRun:
 
     async def _start_services(self, folder: Path) -> None:
         assert self.supervisor is not None
-        endpoints = {r: f"tcp/127.0.0.1:{lay.free_tcp_port()}" for r in self.robot_ids}
+        ports = lay.free_tcp_ports(len(self.robot_ids))
+        endpoints = {r: f"tcp/127.0.0.1:{p}" for r, p in zip(self.robot_ids, ports, strict=True)}
         for rid in self.robot_ids:
             files = lay.RobotFiles(rid, folder / rid)
             files.state_dir.mkdir(parents=True, exist_ok=True)
