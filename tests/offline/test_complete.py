@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -39,29 +41,6 @@ def problem() -> Problem1:
 @pytest.fixture(scope="module")
 def field(problem: Problem1) -> StaticField:
     return static_field(problem, GridSpec(resolution_rad=RES))
-
-
-def wall(problem: Problem1) -> Capsules:
-    """A wall in the vertical plane of the ray from A's base towards the cell's centre.
-
-    Vertical capsules from the floor to above A's reach, from 0.3 m out along
-    the ray to beyond A's reach, and a horizontal bar over A's waist axis
-    (0.63 m high, clear of A's base by more than h). With the waist at 0
-    every posture of A's arm lies in that plane and meets the wall or the
-    bar, and the waist (±150°) cannot go round the back: no path from one
-    side table to the other.
-    """
-    place = problem.cell.placement(problem.a_id)
-    base = np.asarray(place.base_m, dtype=np.float64)
-    heading = np.array([np.cos(place.yaw_rad), np.sin(place.yaw_rad), 0.0])
-    radii = np.arange(0.30, 1.05, 0.04)
-    starts = base + radii[:, None] * heading
-    ends = starts + np.array([0.0, 0.0, 1.6])
-    bar_z = np.array([0.0, 0.0, 0.63])
-    bar = (base + bar_z - 0.45 * heading, base + bar_z + 0.30 * heading)
-    return Capsules(
-        np.vstack([starts, bar[0]]), np.vstack([ends, bar[1]]), np.full(radii.size + 1, 0.05)
-    )
 
 
 def test_matching_grid_samples_edges_at_the_planner_step() -> None:
@@ -136,7 +115,9 @@ def test_the_grid_goes_round_an_obstacle_on_the_m_line(
     assert (scene.clearance(expand(fine)) > 0.0).all()
 
 
-def test_no_path_through_a_wall(problem: Problem1, field: StaticField) -> None:
+def test_no_path_through_a_wall(
+    problem: Problem1, field: StaticField, wall: Callable[[Problem1], Capsules]
+) -> None:
     obstacles = wall(problem)
     scene = scene_with(problem, obstacles)
     q = expand(np.stack([problem.a_start, problem.a_goal]))
