@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from spp_service.model.robot import RobotParams
 
 __all__ = [
+    "base_clearance",
     "chain",
     "evaluate",
     "evaluate_points",
@@ -51,8 +52,12 @@ __all__ = [
     "kinematics_supported",
     "pack_robot",
     "pack_site",
+    "pack_subspace",
+    "pairwise_clearance",
+    "qualifies",
     "robot_capsules",
     "segment_distances",
+    "step",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -145,7 +150,8 @@ def robot_capsules(
     upper arm, forearm and tool of every (robot, configuration).
 
     ``bases`` (P, 3), ``yaws`` (P,), ``qs`` (P, k, 5), ``robot`` packed
-    (:func:`pack_robot`).
+    (:func:`pack_robot`). Raises ValueError when a capsule is not finite (a NaN
+    or inf in the inputs).
     """
     links = robot[0:18].reshape((3, 6))
     r0 = robot[18:24]
@@ -172,6 +178,12 @@ def robot_capsules(
                     ends[row, d] = pts[3 + i, d]
                 rad[row] = radii[1 + i]
                 row += 1
+    total = 0.0
+    for r in range(m):
+        for d in range(3):
+            total += starts[r, d] + ends[r, d]
+    if not math.isfinite(total):
+        raise ValueError("robot_capsules: the bases, yaws and configurations must be finite")
     return starts, ends, rad
 
 
@@ -403,6 +415,85 @@ def _top_below(
 
 
 @jit
+def _score(
+    p: FloatArray,
+    q: FloatArray,
+    c: int,
+    radii: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    base: float,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    centers: FloatArray,
+    halves: FloatArray,
+    cos_yaw: FloatArray,
+    sin_yaw: FloatArray,
+    tops: FloatArray,
+    table_top: float,
+    raised: bool,
+) -> tuple[float, bool]:
+    """Clearance and validity of one configuration ``q[c]`` whose joint points are ``p``
+    (6, 3); ``base`` is the base capsule's clearance (it never moves), ``raised`` whether
+    some box top stands above ``table_top``. The per-row body of :func:`_evaluate`."""
+    moving = math.inf
+    for i in range(3):
+        moving = _capsule_clearance(
+            p[2 + i, 0],
+            p[2 + i, 1],
+            p[2 + i, 2],
+            p[3 + i, 0],
+            p[3 + i, 1],
+            p[3 + i, 2],
+            radii[1 + i],
+            obs_s,
+            obs_e,
+            obs_r,
+            moving,
+        )
+    best = min(moving, base)
+    for i in range(2):
+        best = _box_clearance(
+            p[2 + i], p[3 + i], radii[1 + i], centers, halves, cos_yaw, sin_yaw, best
+        )
+    ok = True
+    for j in range(q.shape[1]):
+        if not (q[c, j] >= lower[j] and q[c, j] <= upper[j]):
+            ok = False
+    for point in (5, 4):  # tool tip, wrist
+        floor = table_top
+        if raised:
+            floor = max(
+                table_top,
+                _top_below(p[point, 0], p[point, 1], centers, halves, cos_yaw, sin_yaw, tops),
+            )
+        if not p[point, 2] >= floor:
+            ok = False
+    return best, ok
+
+
+@jit
+def _base_clearance(
+    base_seg: FloatArray, radius: float, obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray
+) -> float:
+    """Clearance of the base capsule ``base_seg`` (2, 3) to the obstacle capsules."""
+    return _capsule_clearance(
+        base_seg[0, 0],
+        base_seg[0, 1],
+        base_seg[0, 2],
+        base_seg[1, 0],
+        base_seg[1, 1],
+        base_seg[1, 2],
+        radius,
+        obs_s,
+        obs_e,
+        obs_r,
+        math.inf,
+    )
+
+
+@jit
 def _evaluate(
     pts: FloatArray,
     q: FloatArray,
@@ -431,57 +522,28 @@ def _evaluate(
     k = pts.shape[0]
     clearance = np.empty(k)
     valid = np.empty(k, dtype=np.bool_)
-    base = _capsule_clearance(
-        base_seg[0, 0],
-        base_seg[0, 1],
-        base_seg[0, 2],
-        base_seg[1, 0],
-        base_seg[1, 1],
-        base_seg[1, 2],
-        radii[0],
-        obs_s,
-        obs_e,
-        obs_r,
-        math.inf,
-    )
+    base = _base_clearance(base_seg, radii[0], obs_s, obs_e, obs_r)
     raised = tops.shape[0] > 0 and tops.max() > table_top
     for c in range(k):
-        p = pts[c]
-        moving = math.inf
-        for i in range(3):
-            moving = _capsule_clearance(
-                p[2 + i, 0],
-                p[2 + i, 1],
-                p[2 + i, 2],
-                p[3 + i, 0],
-                p[3 + i, 1],
-                p[3 + i, 2],
-                radii[1 + i],
-                obs_s,
-                obs_e,
-                obs_r,
-                moving,
-            )
-        best = min(moving, base)
-        for i in range(2):
-            best = _box_clearance(
-                p[2 + i], p[3 + i], radii[1 + i], centers, halves, cos_yaw, sin_yaw, best
-            )
-        clearance[c] = best
-        ok = True
-        for j in range(q.shape[1]):
-            if not (q[c, j] >= lower[j] and q[c, j] <= upper[j]):
-                ok = False
-        for point in (5, 4):  # tool tip, wrist
-            floor = table_top
-            if raised:
-                floor = max(
-                    table_top,
-                    _top_below(p[point, 0], p[point, 1], centers, halves, cos_yaw, sin_yaw, tops),
-                )
-            if not p[point, 2] >= floor:
-                ok = False
-        valid[c] = ok
+        clearance[c], valid[c] = _score(
+            pts[c],
+            q,
+            c,
+            radii,
+            lower,
+            upper,
+            base,
+            obs_s,
+            obs_e,
+            obs_r,
+            centers,
+            halves,
+            cos_yaw,
+            sin_yaw,
+            tops,
+            table_top,
+            raised,
+        )
     return clearance, valid
 
 
@@ -563,6 +625,214 @@ def evaluate(
 
 
 @jit
+def pairwise_clearance(starts: FloatArray, ends: FloatArray, radii: FloatArray) -> FloatArray:
+    """Surface distance (n, n) between every two of n robots, m (inf on the diagonal).
+
+    ``starts``, ``ends`` (n, c, 3): each robot's c capsule axes, ``radii`` (c,).
+    The simulator's question after every tick (:mod:`spp_service.sim.simulation`).
+    """
+    n, c = starts.shape[0], starts.shape[1]
+    out = np.full((n, n), math.inf)
+    for i in range(n):
+        for j in range(i + 1, n):
+            best = math.inf
+            for a in range(c):
+                p0 = starts[i, a]
+                p1 = ends[i, a]
+                for b in range(c):
+                    q0 = starts[j, b]
+                    q1 = ends[j, b]
+                    sq = _segment_sq(
+                        p0[0],
+                        p0[1],
+                        p0[2],
+                        p1[0] - p0[0],
+                        p1[1] - p0[1],
+                        p1[2] - p0[2],
+                        q0[0],
+                        q0[1],
+                        q0[2],
+                        q1[0] - q0[0],
+                        q1[1] - q0[1],
+                        q1[2] - q0[2],
+                    )
+                    best = min(best, math.sqrt(sq) - radii[a] - radii[b])
+            out[i, j] = best
+            out[j, i] = best
+    return out
+
+
+# The candidate offsets of one tick in the plane basis (uF, uT), and the evaluated rows of
+# each local direction in order: the layout of spp_service.planner.step (its module
+# docstring), repeated here because the compiled step cannot read a Python table.
+_DIAG = 1.0 / math.sqrt(2.0)
+_STEP_OFFSETS = np.array(
+    [
+        [1.0, 0.0],
+        [_DIAG, _DIAG],
+        [0.0, 1.0],
+        [-_DIAG, _DIAG],
+        [-1.0, 0.0],
+        [_DIAG, -_DIAG],
+        [0.0, -1.0],
+        [-_DIAG, -_DIAG],
+        [-1.0, 0.0],
+    ]
+)
+STEP_GOAL, STEP_AROUND, STEP_DIRECTION_CHANGED, STEP_HOLD = 0, 1, 2, 3
+"""What :func:`step` did: the behaviours of :class:`spp_service.planner.step.Behaviour`."""
+
+
+def pack_subspace(
+    origin: FloatArray, basis: FloatArray, goal: FloatArray, goal_x: FloatArray
+) -> FloatArray:
+    """An R-subspace for :func:`step`: origin (n,), basis rows (2, n), goal (n,), goal_x (2,)."""
+    return np.concatenate([origin, basis.reshape(-1), goal, goal_x])
+
+
+@jit
+def qualifies(
+    cands: FloatArray,
+    idx: int,
+    h: float,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    boxes: FloatArray,
+    base: float,
+    pts: FloatArray,
+    clearance: FloatArray,
+    valid: NDArray[np.bool_],
+    scored: NDArray[np.bool_],
+) -> bool:
+    """Whether candidate ``cands[idx]`` (of (k, 5)) may be moved to: clearance > h and valid.
+
+    The candidate is scored on first asking, into ``clearance[idx]`` and
+    ``valid[idx]`` (``scored`` says which rows are; ``pts`` (6, 3) is room for
+    its joint points, ``base`` the base capsule's clearance,
+    :func:`base_clearance`). A step asks in its order of preference and stops
+    at the first yes, so a tick mostly scores one candidate; every score is
+    the one :func:`evaluate` gives that row.
+    """
+    if not scored[idx]:
+        _fk_one(
+            cands[idx],
+            site[0],
+            site[1],
+            site[2],
+            site[3],
+            robot[0:18].reshape((3, 6)),
+            robot[18:24],
+            robot[24:30],
+            pts,
+        )
+        tops = boxes[:, 8]
+        clearance[idx], valid[idx] = _score(
+            pts,
+            cands,
+            idx,
+            robot[30:34],
+            robot[34:39],
+            robot[39:44],
+            base,
+            obs_s,
+            obs_e,
+            obs_r,
+            boxes[:, 0:3],
+            boxes[:, 3:6],
+            boxes[:, 6],
+            boxes[:, 7],
+            tops,
+            site[4],
+            tops.shape[0] > 0 and tops.max() > site[4],
+        )
+        scored[idx] = True
+    return bool(valid[idx] and clearance[idx] > h)
+
+
+@jit
+def base_clearance(
+    robot: FloatArray, site: FloatArray, obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray
+) -> float:
+    """Clearance of the robot's base capsule (it never moves) to the obstacle capsules."""
+    return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r)
+
+
+@jit
+def step(
+    q: FloatArray,
+    subspace: FloatArray,
+    local_direction: int,
+    delta: float,
+    h: float,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    boxes: FloatArray,
+) -> tuple[int, float, int, bool, FloatArray]:
+    """One reactive step from q (5,) inside ``subspace`` (:func:`pack_subspace`), compiled whole.
+
+    The algorithm of :func:`spp_service.planner.step.plan_step`: the candidates
+    of both local directions and q itself, and the first that qualifies
+    (clearance > h and valid) in the order of the local direction, then of the
+    other one. Candidates are scored as they are asked (:func:`qualifies`): the
+    decision and the scores are those of the batched evaluation. Returns ``(behaviour, clearance,
+    local direction, arrived, q_next)`` with behaviour one of ``STEP_*``.
+    """
+    n = q.shape[0]
+    origin = subspace[0:n]
+    u1 = subspace[n : 2 * n]
+    u2 = subspace[2 * n : 3 * n]
+    goal = subspace[3 * n : 4 * n]
+    gx0, gx1 = subspace[4 * n], subspace[4 * n + 1]
+    x0 = 0.0
+    x1 = 0.0
+    for j in range(n):
+        d = q[j] - origin[j]
+        x0 += d * u1[j]
+        x1 += d * u2[j]
+    t0, t1 = gx0 - x0, gx1 - x1
+    dist = math.sqrt(t0 * t0 + t1 * t1)
+    f0, f1 = (t0 / dist, t1 / dist) if dist > 1e-12 else (1.0, 0.0)
+    rows = _STEP_OFFSETS.shape[0]
+    cands = np.empty((rows + 1, n))
+    gap2 = 0.0
+    for j in range(n):
+        uf = f0 * u1[j] + f1 * u2[j]  # towards the goal, in joint space
+        ut = -f1 * u1[j] + f0 * u2[j]  # its normal in the plane
+        for r in range(rows):
+            cands[r, j] = q[j] + delta * (_STEP_OFFSETS[r, 0] * uf + _STEP_OFFSETS[r, 1] * ut)
+        cands[rows, j] = q[j]
+        gap2 += (goal[j] - q[j]) * (goal[j] - q[j])
+    within = gap2 <= delta * delta
+    if within:
+        for j in range(n):
+            cands[0, j] = goal[j]
+    clearance = np.empty(rows + 1)
+    valid = np.empty(rows + 1, dtype=np.bool_)
+    scored = np.zeros(rows + 1, dtype=np.bool_)
+    pts = np.empty((6, 3))
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r)
+    args = (robot, site, obs_s, obs_e, obs_r, boxes, base, pts, clearance, valid, scored)
+    for attempt in range(2):
+        direction = local_direction if attempt == 0 else -local_direction
+        for rank in range(5):
+            idx = 0 if rank == 0 else (rank if direction == 1 else rank + 4)
+            if qualifies(cands, idx, h, *args):
+                if attempt == 1:
+                    behaviour = STEP_DIRECTION_CHANGED
+                else:
+                    behaviour = STEP_GOAL if rank == 0 else STEP_AROUND
+                return behaviour, clearance[idx], direction, within and idx == 0, cands[idx].copy()
+    qualifies(cands, rows, h, *args)
+    return STEP_HOLD, clearance[rows], local_direction, False, q.copy()
+
+
+@jit
 def forearm_field(
     starts: FloatArray,
     ends: FloatArray,
@@ -634,8 +904,11 @@ def warm_up() -> None:
     site = pack_site(np.zeros(3), 0.0, 0.0, seg)
     evaluate(q, robot, site, obs, obs, np.zeros(1), boxes)
     evaluate_points(np.zeros((2, 6, 3)), q, robot, site, obs, obs, np.zeros(1), boxes)
+    subspace = pack_subspace(np.zeros(5), np.eye(2, 5), np.zeros(5), np.zeros(2))
+    step(np.zeros(5), subspace, 1, 0.1, 0.1, robot, site, obs, obs, np.zeros(1), boxes)
     robot_capsules(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2, 5)), robot)
     segment_distances(seg, seg, seg, seg)
+    pairwise_clearance(np.zeros((2, 4, 3)), np.ones((2, 4, 3)), np.zeros(4))
     forearm_field(
         np.zeros((1, 1, 2, 3)), np.zeros((1, 1, 2, 3)), np.zeros(2), obs, obs, np.zeros(1), 1.0
     )

@@ -189,6 +189,17 @@ class Capsules:
         object.__setattr__(self, "ends", ends)
         object.__setattr__(self, "radii", radii)
 
+    @classmethod
+    def of_kernel(cls, starts: FloatArray, ends: FloatArray, radii: FloatArray) -> Capsules:
+        """Capsules as the compiled kinematics returns them, taken as they are: fresh
+        float64 arrays (m, 3), (m, 3), (m,), the robot's radii, finite where their
+        configurations were (the caller checks those). The per-tick constructor."""
+        caps = object.__new__(cls)
+        object.__setattr__(caps, "starts", starts)
+        object.__setattr__(caps, "ends", ends)
+        object.__setattr__(caps, "radii", radii)
+        return caps
+
     @functools.cached_property
     def _prepared(self) -> _Prepared:
         """The obstacle side of the batched numpy distance, on first use only (the compiled

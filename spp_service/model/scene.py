@@ -29,7 +29,8 @@ Three backends answer the same questions on the same scene:
   tolerances; slower), a cross-check.
 
 A robot's scene in a cell is built with :meth:`Scene.in_cell`: the one
-constructor the planner, the simulator, the service and the tests use.
+constructor the planner, the simulator, the service and the tests use. A tick
+that only has new obstacles takes :meth:`Scene.with_obstacles` of that scene.
 """
 
 from __future__ import annotations
@@ -118,6 +119,7 @@ class Scene:
     _box_set: BoxSet = field(init=False, repr=False, compare=False)
     _fcl: FclScene | None = field(init=False, repr=False, compare=False)
     _site: FloatArray = field(init=False, repr=False, compare=False)
+    _packed: FloatArray | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         base = np.asarray(self.base_m, dtype=np.float64)
@@ -143,6 +145,11 @@ class Scene:
                 base, float(self.yaw_rad), float(self.table_top_z_m), base_seg
             )
             object.__setattr__(self, "_site", site)
+        # the robot's constants for the compiled entry points; None: the numpy kinematics
+        packed, compiled_kinematics = _packed_robot(self.robot)
+        object.__setattr__(
+            self, "_packed", packed if self.backend == "numba" and compiled_kinematics else None
+        )
 
     @classmethod
     def in_cell(
@@ -168,12 +175,27 @@ class Scene:
             backend=backend,
         )
 
+    def with_obstacles(self, obstacles: Capsules) -> Scene:
+        """This scene with other ``obstacles``: the per-tick scene of a robot whose place and
+        boxes stay (the constants are shared with this one, not built and checked again)."""
+        scene = object.__new__(Scene)
+        scene.__dict__.update(self.__dict__)
+        object.__setattr__(scene, "obstacles", obstacles)
+        if self.backend == "fcl":
+            object.__setattr__(scene, "_fcl", FclScene(obstacles, self.boxes))
+        return scene
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the compiled entry points take this scene (:meth:`kernel_inputs`)."""
+        return self._packed is not None
+
     def kernel_inputs(self) -> tuple[FloatArray, ...]:
         """The scene as the compiled entry points take it (:func:`compiled.evaluate`):
         ``(robot, site, obstacle starts, ends, radii, boxes)``, packed. Raises ConfigError
         unless the backend is numba and the compiled kinematics covers the robot."""
-        robot, compiled_kinematics = _packed_robot(self.robot)
-        if self.backend != "numba" or not compiled_kinematics:
+        robot = self._packed
+        if robot is None:
             raise ConfigError(
                 f"Scene.kernel_inputs needs the numba backend and relative joint angles, "
                 f"got backend {self.backend!r}"
@@ -306,10 +328,16 @@ def robot_obstacles(
     n_robots, k = q.shape[0], q.shape[1]
     packed, compiled_kinematics = _packed_robot(robot) if backend == "numba" else (None, False)
     if packed is not None and compiled_kinematics:
-        starts_c, ends_c, rad_c = compiled.robot_capsules(
-            np.ascontiguousarray(bases), np.ascontiguousarray(yaws), np.ascontiguousarray(q), packed
-        )
-        return Capsules(starts_c, ends_c, rad_c)
+        try:
+            starts_c, ends_c, rad_c = compiled.robot_capsules(
+                np.ascontiguousarray(bases),
+                np.ascontiguousarray(yaws),
+                np.ascontiguousarray(q),
+                packed,
+            )
+        except ValueError as exc:  # a NaN or inf in the inputs
+            raise ConfigError(str(exc)) from None
+        return Capsules.of_kernel(starts_c, ends_c, rad_c)
     pts = joint_points(robot, bases[:, None, :], yaws[:, None], q)  # (P, k, 6, 3)
     radii = np.asarray(robot.radii_m, dtype=np.float64)
     starts = np.concatenate([pts[:, 0, 0], pts[:, :, 2:5].reshape(-1, 3)])

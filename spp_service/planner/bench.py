@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,7 @@ class TickSetup:
     peer_yaws_rad: FloatArray
     boxes: tuple[Box, ...]
     table_top_z_m: float
+    scenes: dict[Backend, Scene] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def of(cls, cell: Cell, robot_id: str) -> TickSetup:
@@ -82,6 +83,13 @@ class TickSetup:
             boxes=tuple(cell.boxes()),
             table_top_z_m=cell.table_top_z_m(robot_id),
         )
+
+    def scene(self, backend: Backend) -> Scene:
+        """The robot's scene with no peers (its place and the tables), built once per backend;
+        a tick puts the peers in (:meth:`Scene.with_obstacles`), as the live service does."""
+        if backend not in self.scenes:
+            self.scenes[backend] = Scene.in_cell(self.cell, self.robot_id, backend=backend)
+        return self.scenes[backend]
 
 
 def _task_subspace(cell: Cell, robot_id: str, strategy: str) -> Subspace:
@@ -125,7 +133,7 @@ def tick(
     obstacles = robot_obstacles(
         setup.cell.robot, setup.peer_bases_m, setup.peer_yaws_rad, situation.peers_q, backend
     )
-    scene = Scene.in_cell(setup.cell, setup.robot_id, obstacles, backend=backend)
+    scene = setup.scene(backend).with_obstacles(obstacles)
     return plan_step(situation.q, subspace, situation.local_direction, scene, params).behaviour
 
 

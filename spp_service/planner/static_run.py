@@ -6,7 +6,9 @@ robot arrives or a fault ends the task. In Python every tick pays the
 interpreter (candidates, the scene call, the choice); here the loop, the
 candidates, the scene's kinematics, distances and validity and the choice
 all run in one compiled function (numba), so a task costs about as much as
-its distance computations.
+its distance computations. A tick scores its candidates in the order of
+preference and stops at the first that qualifies
+(:func:`spp_service.model.compiled.qualifies`): mostly one candidate a tick.
 
 It is the same algorithm as :func:`spp_service.planner.step.plan_step` and
 the loop of :func:`spp_service.offline.problem1.evaluate`, step for step:
@@ -26,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from spp_service.model.compiled import evaluate, jit
+from spp_service.model.compiled import base_clearance, jit, qualifies
 from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
 from spp_service.planner.subspace import Subspace
@@ -99,6 +101,12 @@ def _run(
     n_cand = offsets.shape[0] + 1  # and q itself (HOLD)
     cands = np.empty((n_cand, n))
     q5 = np.zeros((n_cand, 5))
+    clearance = np.empty(n_cand)
+    valid = np.empty(n_cand, dtype=np.bool_)
+    scored = np.zeros(n_cand, dtype=np.bool_)
+    pts = np.empty((6, 3))
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r)
+    args = (robot, site, obs_s, obs_e, obs_r, boxes, base, pts, clearance, valid, scored)
     key = np.empty(n + 1, dtype=np.int64)
     while steps < budget:
         key[0] = direction
@@ -136,7 +144,7 @@ def _run(
         if within:
             cands[0] = goal
         q5[:, :n] = cands
-        clearance, valid = evaluate(q5, robot, site, obs_s, obs_e, obs_r, boxes)
+        scored[:] = False
         steps += 1
         chosen = -1
         for attempt in range(2):
@@ -144,7 +152,7 @@ def _run(
             row = 0 if d == 1 else 1
             for rank in range(order.shape[1]):
                 idx = order[row, rank]
-                if valid[idx] and clearance[idx] > h:
+                if qualifies(q5, idx, h, *args):
                     chosen = idx
                     break
             if chosen >= 0:

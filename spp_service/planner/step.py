@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from spp_service.errors import ConfigError
+from spp_service.model import compiled
 from spp_service.model.scene import Scene
 from spp_service.planner.subspace import Subspace
 
@@ -74,6 +75,15 @@ class Behaviour(StrEnum):
     AROUND = "around"
     DIRECTION_CHANGED = "direction-changed"
     HOLD = "hold"
+
+
+# The compiled step's answer (compiled.STEP_*) as a behaviour.
+_COMPILED_BEHAVIOUR = {
+    compiled.STEP_GOAL: Behaviour.GOAL,
+    compiled.STEP_AROUND: Behaviour.AROUND,
+    compiled.STEP_DIRECTION_CHANGED: Behaviour.DIRECTION_CHANGED,
+    compiled.STEP_HOLD: Behaviour.HOLD,
+}
 
 
 @dataclass(frozen=True)
@@ -135,19 +145,33 @@ def plan_step(
             f"q must have the subspace's shape {subspace.origin.shape}, got {qa.shape}"
         )
     delta = params.delta_rad
-    goal = subspace.goal
-    to_goal = subspace.goal_x - subspace.to_x(qa)
-    dist_x = math.hypot(float(to_goal[0]), float(to_goal[1]))
+    if scene.compiled and qa.shape[0] == 5:
+        code, clearance_m, direction, arrived, q_next = compiled.step(
+            qa, subspace.packed, local_direction, delta, params.h_m, *scene.kernel_inputs()
+        )
+        return StepResult(q_next, _COMPILED_BEHAVIOUR[code], clearance_m, direction, arrived)
+    # Scalar by scalar, in the order of the compiled step, so both give the very same
+    # candidates (a small matrix product may go through BLAS and fuse its rounding).
+    x0 = x1 = 0.0
+    for d, a, b in zip(
+        (qa - subspace.origin).tolist(), subspace.u1.tolist(), subspace.u2.tolist(), strict=True
+    ):
+        x0 += d * a
+        x1 += d * b
+    t0, t1 = float(subspace.goal_x[0]) - x0, float(subspace.goal_x[1]) - x1
+    dist_x = math.sqrt(t0 * t0 + t1 * t1)
     # At the goal itself any heading will do (the goal candidate is q itself).
-    uf = to_goal / dist_x if dist_x > 1e-12 else np.array([1.0, 0.0])
-    # Plane-frame offsets -> joint space: rows (uF, uT) mapped through (u1, u2).
-    frame = np.array([[uf[0], uf[1]], [-uf[1], uf[0]]])
-    plane = frame @ subspace.basis  # (2, n): uF and uT in joint space
+    f0, f1 = (t0 / dist_x, t1 / dist_x) if dist_x > 1e-12 else (1.0, 0.0)
+    uf = f0 * subspace.u1 + f1 * subspace.u2  # towards the goal, in joint space
+    ut = -f1 * subspace.u1 + f0 * subspace.u2  # its normal in the plane
     cands = np.empty((_CURRENT + 1, qa.shape[0]))
-    cands[:_CURRENT] = qa + delta * (_OFFSETS @ plane)
+    cands[:_CURRENT] = qa + delta * (_OFFSETS[:, :1] * uf + _OFFSETS[:, 1:] * ut)
     cands[_CURRENT] = qa
-    gap = goal - qa
-    within = float(gap @ gap) <= delta * delta
+    goal = subspace.goal
+    gap2 = 0.0
+    for g in (goal - qa).tolist():
+        gap2 += g * g
+    within = gap2 <= delta * delta
     if within:
         cands[0] = goal
     clearance, valid = scene.evaluate(cands)

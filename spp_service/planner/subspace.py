@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from spp_service.errors import ConfigError, PlanningError
+from spp_service.model import compiled
 
 __all__ = ["STRATEGIES", "Strategy", "Subspace", "alpha_subspace", "make_subspace"]
 
@@ -98,6 +99,7 @@ class Subspace:
     goal_x: FloatArray
     _basis: FloatArray = field(init=False, repr=False, compare=False)
     _goal: FloatArray = field(init=False, repr=False, compare=False)
+    _packed: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("origin", "u1", "u2", "goal_x"):
@@ -110,6 +112,9 @@ class Subspace:
         goal = self.origin + self.goal_x @ basis
         goal.setflags(write=False)
         object.__setattr__(self, "_goal", goal)
+        packed = compiled.pack_subspace(self.origin, basis, goal, self.goal_x)
+        packed.setflags(write=False)
+        object.__setattr__(self, "_packed", packed)
 
     @property
     def basis(self) -> FloatArray:
@@ -120,6 +125,11 @@ class Subspace:
     def goal(self) -> FloatArray:
         """The goal configuration ``qf`` (n,), read-only."""
         return self._goal
+
+    @property
+    def packed(self) -> FloatArray:
+        """The subspace as the compiled step takes it (:func:`compiled.pack_subspace`)."""
+        return self._packed
 
     def to_q(self, x: ArrayLike) -> FloatArray:
         """Configurations (..., n) of plane coordinates x (..., 2)."""

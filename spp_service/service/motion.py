@@ -112,11 +112,8 @@ class MotionPlanner:
         self.lookup = lookup
         self.rule = rule
         self.certificate = LiveCertificate.for_lookup(lookup)
-        placement = cell.placement(robot)
-        self._base = np.asarray(placement.base_m, dtype=np.float64)
-        self._yaw = float(placement.yaw_rad)
-        self._boxes = tuple(cell.boxes())
-        self._table_top = cell.table_top_z_m(robot)
+        # the scene's constants, built once: a tick only puts in the peers
+        self._scene = Scene.in_cell(cell, robot)
         self._peer_geometry: dict[str, tuple[Array, float]] = {}
         for other in cell.robots:
             if other.id != robot:
@@ -150,7 +147,7 @@ class MotionPlanner:
 
     def scene(self, view: PeerView) -> Scene:
         """What this robot must keep clear of this tick."""
-        return Scene.in_cell(self.cell, self.robot, self.obstacles(view), boxes=self._boxes)
+        return self._scene.with_obstacles(self.obstacles(view))
 
     def clearance(self, q: Array, view: PeerView) -> float:
         """Smallest distance (m) from the robot at ``q`` to the peers; inf if none."""

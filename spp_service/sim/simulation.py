@@ -46,6 +46,7 @@ that a process pool or a Dask cluster can run it (the EPF optimiser does).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -54,10 +55,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
+from spp_service.model import compiled
 from spp_service.model.cell import Cell
 from spp_service.model.geometry import Box, Capsules, segment_box_distance, segment_distance
 from spp_service.model.robot import capsules, max_point_speed_m_per_rad
-from spp_service.model.scene import Scene
+from spp_service.model.scene import DEFAULT_BACKEND, Scene
 from spp_service.planner.params import TICK_S, default_step_params
 from spp_service.planner.step import Behaviour, StepParams, plan_step
 from spp_service.planner.subspace import Strategy, Subspace, make_subspace
@@ -307,6 +309,8 @@ class _Placed:
     table_top_z_m: float
     margin_m: float
     all_boxes: tuple[Box, ...] = ()
+    # the scene of each choice of arm boxes, without obstacles: a tick puts its peers in
+    _scenes: dict[tuple[bool, ...], Scene] = field(default_factory=dict, compare=False)
 
     @staticmethod
     def of(cell: Cell, robot_id: str, h_m: float, delta_rad: float, prune: bool = True) -> _Placed:
@@ -343,19 +347,43 @@ class _Placed:
 
     def scene(self, obstacles: Capsules, caps: tuple[Array, Array] | None = None) -> Scene:
         """The scene with ``obstacles``; ``caps`` (the robot's capsules now) prunes far boxes."""
-        boxes = self.valid_boxes + self.arm_boxes
+        near = (True,) * len(self.arm_boxes)
         if caps is not None and self.arm_boxes:
             # lowest point of the upper arm and forearm axes (capsules 1 and 2)
             low = min(float(caps[0][1:3, 2].min()), float(caps[1][1:3, 2].min()))
-            near = low - self.arm_box_tops_m <= self.margin_m
+            near = tuple((low - self.arm_box_tops_m <= self.margin_m).tolist())
+        empty = self._scenes.get(near)
+        if empty is None:
             boxes = self.valid_boxes + tuple(
                 b for b, m in zip(self.arm_boxes, near, strict=True) if m
             )
-        return Scene.in_cell(self.cell, self.robot_id, obstacles, boxes=boxes)
+            empty = Scene.in_cell(self.cell, self.robot_id, boxes=boxes)
+            self._scenes[near] = empty
+        return empty.with_obstacles(obstacles)
 
     def capsules(self, q: Array) -> tuple[Array, Array]:
-        """The robot's four capsule axes at q (5,): starts (4, 3), ends (4, 3)."""
-        return capsules(self.cell.robot, self.base_m, self.yaw_rad, q)
+        """The robot's four capsule axes at q (5,): starts (4, 3), ends (4, 3) (compiled
+        kinematics unless the scenes run on the numpy reference)."""
+        if self._packed is None:
+            return capsules(self.cell.robot, self.base_m, self.yaw_rad, q)
+        starts, ends, _radii = compiled.robot_capsules(
+            self._base_row, self._yaw_row, q.reshape(1, 1, -1), self._packed
+        )
+        return starts, ends
+
+    @functools.cached_property
+    def _packed(self) -> Array | None:
+        """The robot for the compiled kinematics; None: the numpy reference's."""
+        scene = Scene.in_cell(self.cell, self.robot_id)
+        return scene.kernel_inputs()[0] if scene.compiled else None
+
+    @functools.cached_property
+    def _base_row(self) -> Array:
+        return self.base_m.reshape(1, 3)
+
+    @functools.cached_property
+    def _yaw_row(self) -> Array:
+        return np.array([self.yaw_rad])
 
 
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
@@ -478,10 +506,8 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
         caps_now = [c if c is not None else caps_now[i] for i, c in enumerate(caps_next)]
         gaps = _pairwise_clearance(caps_now, radii)
         for i, rob in enumerate(robots):
-            if rob.moving or rob.arrived:
-                row = np.delete(gaps[i], i)
-                if row.size:
-                    rob.min_clearance = min(rob.min_clearance, float(row.min()))
+            if rob.moving or rob.arrived:  # the diagonal is inf: the peers' minimum
+                rob.min_clearance = min(rob.min_clearance, float(gaps[i].min()))
             if rob.arrived:
                 _finish_task(spec, rob, k + 1, arrived=True, records=records)
         trajectory.append(np.stack(q_next))
@@ -505,6 +531,9 @@ def _pairwise_clearance(caps: list[tuple[Array, Array]], radii: Array) -> Array:
     n = len(caps)
     starts = np.stack([c[0] for c in caps])  # (n, 4, 3)
     ends = np.stack([c[1] for c in caps])
+    if DEFAULT_BACKEND == "numba":
+        result: Array = compiled.pairwise_clearance(starts, ends, radii)
+        return result
     d = segment_distance(
         starts[:, None, :, None, :],
         ends[:, None, :, None, :],

@@ -476,10 +476,11 @@ async def test_a_paused_service_resynchronises_without_a_false_fault(
             end = await op.event(
                 lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED, m.EventKind.FAULT)
             )
-            assert (end.event, end.job_id) == (m.EventKind.DONE, "z-1"), end.detail
         finally:
             proc.send_signal(signal.SIGCONT)
             proc.terminate()
             async with asyncio.timeout(30):
                 _, stderr = await proc.communicate()
-        assert proc.returncode == 0, stderr.decode()[-2000:]
+        log = stderr.decode()[-4000:]
+        assert (end.event, end.job_id) == (m.EventKind.DONE, "z-1"), f"{end.detail}\n{log}"
+        assert proc.returncode == 0, log
