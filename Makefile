@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c $(LOCK) -e '.[all,test,dev]'
 	# compile the planner's hot path once, into numba's on-disk cache (docs/performance.md)
-	$(BIN)/python -m spp_service.model.compiled
+	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
 	touch $(STAMP)
 
 # The layer check (import-linter) in a venv of its own; it reads the sources.

@@ -43,6 +43,7 @@ from spp_service.model.robot import RobotParams
 
 __all__ = [
     "base_clearance",
+    "central_gradient",
     "chain",
     "evaluate",
     "evaluate_points",
@@ -833,6 +834,160 @@ def step(
 
 
 @jit
+def _closest_parameters(
+    a0: FloatArray, a1: FloatArray, b0: FloatArray, b1: FloatArray
+) -> tuple[float, float]:
+    """Parameters (s, t) in [0, 1] of the closest points of segments a0-a1 and b0-b1, with
+    the degenerate cases of :func:`spp_service.sim.potential_fields._closest_parameters`."""
+    a = e = f = c = b = 0.0
+    for i in range(3):
+        d1 = a1[i] - a0[i]
+        d2 = b1[i] - b0[i]
+        r = a0[i] - b0[i]
+        a += d1 * d1
+        e += d2 * d2
+        f += d2 * r
+        c += d1 * r
+        b += d1 * d2
+    point_a = a <= 1e-12
+    point_b = e <= 1e-12
+    safe_a = 1.0 if point_a else a
+    safe_e = 1.0 if point_b else e
+    denom = a * e - b * b
+    s_gen = _clamp01((b * f - c * e) / denom) if denom > 1e-12 else 0.0
+    t_gen = (b * s_gen + f) / safe_e
+    if t_gen < 0.0:
+        s_gen = _clamp01(-c / safe_a)
+    elif t_gen > 1.0:
+        s_gen = _clamp01((b - c) / safe_a)
+    t_gen = _clamp01(t_gen)
+    if point_a:
+        return 0.0, (0.0 if point_b else _clamp01(f / safe_e))
+    if point_b:
+        return _clamp01(-c / safe_a), 0.0
+    return s_gen, t_gen
+
+
+@jit
+def _firas(rho: float, eta: float, rho0: float, rho_min: float) -> tuple[float, float]:
+    """Khatib's FIRAS potential and force magnitude at surface distance rho (0 beyond rho0)."""
+    if not rho < rho0:
+        return 0.0, 0.0
+    rho_c = max(rho, rho_min)
+    gap = 1.0 / rho_c - 1.0 / rho0
+    return 0.5 * eta * gap * gap, eta * gap / (rho_c * rho_c)
+
+
+@jit
+def _segment_box_distance(p0: FloatArray, p1: FloatArray, box: FloatArray) -> float:
+    """Exact distance from the segment p0-p1 to one packed box (centre, half size, yaw)."""
+    c, s = box[6], box[7]
+    x0, y0 = p0[0] - box[0], p0[1] - box[1]
+    dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+    a = np.array([c * x0 + s * y0, c * y0 - s * x0, p0[2] - box[2]])
+    b = np.array([c * dx + s * dy, c * dy - s * dx, p1[2] - p0[2]])
+    return _segment_box(a, b, box[3:6])
+
+
+@jit
+def central_gradient(
+    q: FloatArray,
+    goal: FloatArray,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    tables: FloatArray,
+    field: FloatArray,
+    operational: bool,
+) -> FloatArray:
+    """dU/dq (5,) of one robot's terms of the centralised potential field, compiled.
+
+    The computation of :func:`spp_service.sim.potential_fields._central_gradient`
+    (its reference; the formulas are in that module's docstring): Jacobians by
+    forward differences of the kinematics, the operational (or joint) well,
+    FIRAS repulsion between the robot's moving capsules and the obstacle
+    capsules at their closest points, and the tables' potential on the upper
+    arm and forearm, differentiated numerically where a table is near.
+    ``tables`` (nb, 9) packed boxes; ``field`` = (eta, rho0, k_att, k_op,
+    jac_eps, rho_min, table_skip_margin).
+    """
+    eta, rho0, k_att, k_op = field[0], field[1], field[2], field[3]
+    eps, rho_min, skip_margin = field[4], field[5], field[6]
+    n = q.shape[0]
+    links = robot[0:18].reshape((3, 6))
+    r0 = robot[18:24]
+    z0 = robot[24:30]
+    radii = robot[30:34]
+    pts = np.empty((n + 2, 6, 3))
+    config = np.empty(n)
+    for c in range(n + 2):
+        for j in range(n):
+            config[j] = goal[j] if c == n + 1 else q[j]
+        if 1 <= c <= n:
+            config[c - 1] += eps
+        _fk_one(config, site[0], site[1], site[2], site[3], links, r0, z0, pts[c])
+    p0 = pts[0]
+    jac = np.empty((n, 6, 3))
+    for j in range(n):
+        for k in range(6):
+            for i in range(3):
+                jac[j, k, i] = (pts[1 + j, k, i] - p0[k, i]) / eps
+    grad = np.zeros(n)
+    if operational:
+        for k in (4, 5):
+            for j in range(n):
+                acc = 0.0
+                for i in range(3):
+                    acc += jac[j, k, i] * (p0[k, i] - pts[n + 1, k, i])
+                grad[j] += k_op * acc
+        grad[4] += k_att * (q[4] - goal[4])
+    else:
+        for j in range(n):
+            grad[j] += k_att * (q[j] - goal[j])
+    for c in range(3):  # upper arm, forearm, tool: joint points (2, 3), (3, 4), (4, 5)
+        i0, i1 = 2 + c, 3 + c
+        for m in range(obs_s.shape[0]):
+            s, t = _closest_parameters(p0[i0], p0[i1], obs_s[m], obs_e[m])
+            diff = np.empty(3)
+            dist2 = 0.0
+            for i in range(3):
+                on_a = p0[i0, i] + s * (p0[i1, i] - p0[i0, i])
+                on_b = obs_s[m, i] + t * (obs_e[m, i] - obs_s[m, i])
+                diff[i] = on_a - on_b
+                dist2 += diff[i] * diff[i]
+            dist = math.sqrt(dist2)
+            force = _firas(dist - obs_r[m] - radii[c + 1], eta, rho0, rho_min)[1]
+            if force == 0.0:
+                continue
+            scale = dist if dist > 0.0 else 1.0
+            for j in range(n):
+                acc = 0.0
+                for i in range(3):
+                    point = (1.0 - s) * jac[j, i0, i] + s * jac[j, i1, i]
+                    acc += point * (diff[i] / scale)
+                grad[j] -= force * acc
+    nb = tables.shape[0]
+    if nb:
+        near = math.inf
+        for c in range(2):  # upper arm, forearm
+            for b in range(nb):
+                d = _segment_box_distance(p0[2 + c], p0[3 + c], tables[b]) - radii[1 + c]
+                near = min(near, d)
+        if near < rho0 + skip_margin:
+            total = np.zeros(n + 1)
+            for k in range(n + 1):
+                for c in range(2):
+                    for b in range(nb):
+                        d = _segment_box_distance(pts[k, 2 + c], pts[k, 3 + c], tables[b])
+                        total[k] += _firas(d - radii[1 + c], eta, rho0, rho_min)[0]
+            for j in range(n):
+                grad[j] += (total[1 + j] - total[0]) / eps
+    return grad
+
+
+@jit
 def forearm_field(
     starts: FloatArray,
     ends: FloatArray,
@@ -891,12 +1046,21 @@ def forearm_field(
 def warm_up() -> None:
     """Compile (or load from the cache) every entry point, with inputs of the real types.
 
-    ``make .venv/.installed`` runs this once (``python -m spp_service.model.compiled``)
-    so that no service start and no test pays the compilation.
+    numba compiles one specialisation per combination of argument types, a
+    read-only array being another type than a writable one: the inputs here
+    are flagged as the callers' are (the packed robot, the packed subspace
+    and the field's constants are read-only, everything else is writable).
+    ``make .venv/.installed`` runs this once (``python -m
+    spp_service.model.compiled``) so that no service start and no test pays
+    the compilation.
     """
     from spp_service.model.geometry import BoxSet
 
-    robot = pack_robot(RobotParams())
+    def frozen(arr: FloatArray) -> FloatArray:
+        arr.setflags(write=False)
+        return arr
+
+    robot = frozen(pack_robot(RobotParams()))
     q = np.zeros((2, 5))
     obs = np.zeros((1, 3))
     seg = np.zeros((2, 3))
@@ -904,15 +1068,24 @@ def warm_up() -> None:
     site = pack_site(np.zeros(3), 0.0, 0.0, seg)
     evaluate(q, robot, site, obs, obs, np.zeros(1), boxes)
     evaluate_points(np.zeros((2, 6, 3)), q, robot, site, obs, obs, np.zeros(1), boxes)
-    subspace = pack_subspace(np.zeros(5), np.eye(2, 5), np.zeros(5), np.zeros(2))
+    subspace = frozen(pack_subspace(np.zeros(5), np.eye(2, 5), np.zeros(5), np.zeros(2)))
     step(np.zeros(5), subspace, 1, 0.1, 0.1, robot, site, obs, obs, np.zeros(1), boxes)
     robot_capsules(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2, 5)), robot)
     segment_distances(seg, seg, seg, seg)
     pairwise_clearance(np.zeros((2, 4, 3)), np.ones((2, 4, 3)), np.zeros(4))
+    field = frozen(np.array([1e-4, 0.2, 0.3, 1.0, 1e-6, 1e-3, 1e-3]))
+    for operational in (True, False):
+        central_gradient(
+            np.zeros(5), np.ones(5), robot, site, obs, obs, np.zeros(1), boxes, field, operational
+        )
     forearm_field(
         np.zeros((1, 1, 2, 3)), np.zeros((1, 1, 2, 3)), np.zeros(2), obs, obs, np.zeros(1), 1.0
     )
 
 
 if __name__ == "__main__":
-    warm_up()
+    # Compile the package's module, not this script's copy of it (``python -m`` runs a
+    # second module named __main__): numba's cache records the module of each entry.
+    from spp_service.model import compiled as _package_module
+
+    _package_module.warm_up()

@@ -242,10 +242,9 @@ class Capsules:
 
 
 def _empty_capsules() -> Capsules:
-    empty = Capsules(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    for arr in (empty.starts, empty.ends, empty.radii):
-        arr.setflags(write=False)
-    return empty
+    # Its arrays have no element to change, so they stay writable like every other
+    # obstacle array: the compiled kernels then need one specialisation, not two.
+    return Capsules(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
 
 
 _EMPTY = _empty_capsules()

@@ -33,7 +33,7 @@ from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
 from spp_service.planner.subspace import Subspace
 
-__all__ = ["REASONS", "StaticRun", "run_static"]
+__all__ = ["REASONS", "StaticRun", "run_static", "warm_up"]
 
 FloatArray = NDArray[np.float64]
 
@@ -206,3 +206,18 @@ def run_static(
         boxes,
     )
     return StaticRun(bool(success), REASONS[int(code)], int(steps), float(min_clear))
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the compiled kernels, this module's included, with
+    inputs of the real types (:func:`spp_service.model.compiled.warm_up`)."""
+    from spp_service.model import compiled
+    from spp_service.model.cell import load_cell
+    from spp_service.planner.params import default_step_params
+    from spp_service.planner.subspace import alpha_subspace
+
+    compiled.warm_up()
+    cell = load_cell("paper-0.8")
+    scene = Scene.in_cell(cell, cell.robots[0].id)
+    qi = np.zeros(3)
+    run_static(qi, alpha_subspace(qi, qi + 0.3, 1.0), scene, default_step_params(), budget=2)

@@ -56,6 +56,7 @@ their current configurations (no commanded ones: the step is synchronous).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -64,6 +65,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
+from spp_service.model import compiled
 from spp_service.model.geometry import Box, box_set
 from spp_service.model.robot import joint_points
 from spp_service.model.scene import Scene
@@ -342,15 +344,49 @@ def central_step(
     tables = scene.boxes if boxes is None else boxes
 
     def gradient() -> Array:
+        if scene.compiled:
+            robot, site, obs_s, obs_e, obs_r, _ = scene.kernel_inputs()
+            grad: Array = compiled.central_gradient(
+                np.ascontiguousarray(q, dtype=np.float64),
+                np.ascontiguousarray(goal, dtype=np.float64),
+                robot,
+                site,
+                obs_s,
+                obs_e,
+                obs_r,
+                box_set(tuple(tables)).packed,
+                _field_constants(params),
+                params.attraction == "operational",
+            )
+            return -grad
         return -_central_gradient(scene, q, goal, params, tables)
 
     return _bounded_step(scene, q, goal, gradient, delta_rad, h_m)
 
 
+@functools.lru_cache(maxsize=16)
+def _field_constants(params: PotentialFieldParams) -> Array:
+    """The field's constants as :func:`compiled.central_gradient` takes them."""
+    constants = np.array(
+        [
+            params.eta,
+            params.rho0_m,
+            params.k_att,
+            params.k_op,
+            _JAC_EPS,
+            _RHO_MIN_M,
+            _TABLE_SKIP_MARGIN_M,
+        ]
+    )
+    constants.setflags(write=False)
+    return constants
+
+
 def _central_gradient(
     scene: Scene, q: Array, goal: Array, params: PotentialFieldParams, tables: tuple[Box, ...]
 ) -> Array:
-    """dU/dq (5,) of one robot's terms of the centralised potential."""
+    """dU/dq (5,) of one robot's terms of the centralised potential (the numpy reference of
+    :func:`spp_service.model.compiled.central_gradient`, which a compiled scene uses)."""
     n = q.shape[0]
     configs = np.repeat(q[None, :], n + 2, axis=0)
     configs[1 : n + 1] += _JAC_EPS * np.eye(n)

@@ -1,12 +1,17 @@
 """A whole simulation on the compiled scene is the simulation on the numpy reference.
 
-The strategy planner's tasks of Table III's cell (r1, r2, r3 with fold /
-fold-r2), run once in this process (numba, the default scene backend) and
-once in a fresh process on the reference (``SPP_SCENE_BACKEND=numpy``): the
-same trajectory bit for bit, hence the same tasks, ticks, faults and
-clearances. (The candidates and the chosen configurations are computed by
-the same numpy code in both; only their scoring differs, and it takes the
-same decisions.)
+Table III's cell (r1, r2, r3), run in a fresh process on the compiled hot
+path (numba, the default scene backend) and in another on the reference
+(``SPP_SCENE_BACKEND=numpy``):
+
+- the strategy planner (fold / fold-r2): the same trajectory bit for bit,
+  hence the same tasks, ticks, faults and clearances. The compiled step
+  builds its candidates with the reference's scalar operations in the same
+  order, and its scoring takes the same decisions;
+- the centralised potential field: the same ticks, and configurations equal
+  to 1e-6 rad, not bit for bit. Its Jacobians are forward differences
+  (1e-6 rad), which turn the kinematics' rounding (1e-16 m) into 1e-10 in
+  the gradient, and a field's step follows the gradient continuously.
 """
 
 from __future__ import annotations
@@ -23,24 +28,36 @@ import sys
 import numpy as np
 from spp_service.model.cell import load_cell
 from spp_service.planner.subspace import STRATEGIES
-from spp_service.sim.simulation import RobotSpec, SimSpec, run_batch
+from spp_service.sim.simulation import PlannerKind, RobotSpec, SimSpec, run_batch
 
 cell = load_cell("paper-1.1")
-robots = tuple(
-    RobotSpec(r, STRATEGIES["fold" if r == "r1" else "fold-r2"]) for r in ("r1", "r2", "r3")
+if sys.argv[2] == "strategy":
+    robots = tuple(
+        RobotSpec(r, STRATEGIES["fold" if r == "r1" else "fold-r2"]) for r in ("r1", "r2", "r3")
+    )
+    planner = PlannerKind.STRATEGY
+else:
+    robots = tuple(RobotSpec(r) for r in ("r1", "r2", "r3"))
+    planner = PlannerKind.POTENTIAL_FIELDS_CENTRAL
+spec = SimSpec(
+    cell=cell,
+    robots=robots,
+    tasks_per_robot=3,
+    audit=False,
+    keep_trajectory=True,
+    planner=planner,
 )
-spec = SimSpec(cell=cell, robots=robots, tasks_per_robot=3, audit=False, keep_trajectory=True)
 result = run_batch(spec, 11)
 np.save(sys.argv[1], result.trajectory)
 """
 
 
-def test_numba_and_numpy_scenes_give_the_same_simulation(tmp_path: Path) -> None:
+def _trajectories(tmp_path: Path, planner: str) -> dict[str, np.ndarray]:
     out = {}
     for backend in ("numpy", "numba"):
         path = str(tmp_path / f"{backend}.npy")
         subprocess.run(
-            [sys.executable, "-c", _RUN, path],
+            [sys.executable, "-c", _RUN, path, planner],
             env=dict(os.environ, SPP_SCENE_BACKEND=backend),
             check=True,
             timeout=600,
@@ -48,4 +65,14 @@ def test_numba_and_numpy_scenes_give_the_same_simulation(tmp_path: Path) -> None
         out[backend] = np.load(path)
     assert out["numpy"].shape == out["numba"].shape
     assert out["numpy"].shape[0] > 50  # the robots did move for a while
+    return out
+
+
+def test_numba_and_numpy_scenes_give_the_same_simulation(tmp_path: Path) -> None:
+    out = _trajectories(tmp_path, "strategy")
     np.testing.assert_array_equal(out["numba"], out["numpy"])
+
+
+def test_the_centralised_field_follows_the_reference_to_rounding(tmp_path: Path) -> None:
+    out = _trajectories(tmp_path, "central")
+    np.testing.assert_allclose(out["numba"], out["numpy"], rtol=0, atol=1e-6)

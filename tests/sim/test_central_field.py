@@ -6,10 +6,11 @@ import dataclasses
 
 import numpy as np
 
+from spp_service.model import compiled
 from spp_service.model.cell import load_cell
-from spp_service.model.geometry import Capsules
+from spp_service.model.geometry import Capsules, box_set
 from spp_service.model.robot import capsules, joint_points
-from spp_service.model.scene import Scene
+from spp_service.model.scene import Scene, robot_obstacles
 from spp_service.sim import potential_fields as pfm
 
 
@@ -78,3 +79,40 @@ def test_free_motion_arrives_with_steps_bounded_by_delta() -> None:
             if fs.arrived:
                 break
         assert fs.arrived and np.array_equal(x, goal)
+
+
+def test_compiled_gradient_is_the_reference_to_rounding() -> None:
+    """The compiled gradient (a compiled scene's) against the numpy reference, both wells.
+
+    Not bit for bit: the Jacobians are forward differences (step 1e-6 rad), which
+    turn the kinematics' rounding (1e-16 m, summed in another order) into 1e-10.
+    """
+    cell = load_cell("paper-1.1")
+    peers = [r for r in cell.robots if r.id != "r1"]
+    bases = np.array([r.base_m for r in peers])
+    yaws = np.array([r.yaw_rad for r in peers])
+    tables = tuple(cell.boxes())
+    rng = np.random.default_rng(5)
+    wells = (pfm.DEFAULT_CENTRAL_PF, dataclasses.replace(pfm.DEFAULT_PF, attraction="joint"))
+    for i in range(300):
+        q = rng.uniform(-1.0, 1.0, 5) * np.array([1.5, 0.8, 1.2, 1.2, 2.0])
+        goal = q + 0.3 * rng.normal(size=5)
+        obstacles = robot_obstacles(cell.robot, bases, yaws, rng.uniform(-0.8, 0.8, (2, 1, 5)))
+        params = wells[i % 2]
+        reference = Scene.in_cell(cell, "r1", obstacles, backend="numpy")
+        fast = Scene.in_cell(cell, "r1", obstacles, backend="numba")
+        ref = pfm._central_gradient(reference, q, goal, params, tables)
+        robot, site, obs_s, obs_e, obs_r, _ = fast.kernel_inputs()
+        got = compiled.central_gradient(
+            q,
+            goal,
+            robot,
+            site,
+            obs_s,
+            obs_e,
+            obs_r,
+            box_set(tables).packed,
+            pfm._field_constants(params),
+            params.attraction == "operational",
+        )
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6 * float(np.abs(ref).max()))
