@@ -828,9 +828,15 @@ def step(
                     behaviour = STEP_DIRECTION_CHANGED
                 else:
                     behaviour = STEP_GOAL if rank == 0 else STEP_AROUND
-                return behaviour, clearance[idx], direction, within and idx == 0, cands[idx].copy()
+                return (
+                    behaviour,
+                    float(clearance[idx]),
+                    direction,
+                    within and idx == 0,
+                    cands[idx].copy(),
+                )
     qualifies(cands, rows, h, *args)
-    return STEP_HOLD, clearance[rows], local_direction, False, q.copy()
+    return STEP_HOLD, float(clearance[rows]), local_direction, False, q.copy()
 
 
 @jit
