@@ -44,6 +44,8 @@ from spp_service.sim.fault_rule import CAUSE_DIRECTION, CAUSE_SLOW, DEFAULT_RULE
 
 Array = NDArray[np.float64]
 
+_PLACES_KEPT = 64  # distinct obstacle-robot tuples kept stacked (a cell has a few)
+
 #: Picks the strategy for (problem, robot, task); task is "L1->L2" (from->to table).
 StrategyLookup = Callable[[Problem, str, str], Strategy]
 
@@ -115,6 +117,7 @@ class MotionPlanner:
         # the scene's constants, built once: a tick only puts in the peers
         self._scene = Scene.in_cell(cell, robot)
         self._peer_geometry: dict[str, tuple[Array, float]] = {}
+        self._places: dict[tuple[str, ...], tuple[NDArray[np.intp], Array, Array]] = {}
         for other in cell.robots:
             if other.id != robot:
                 self._peer_geometry[other.id] = (
@@ -133,17 +136,31 @@ class MotionPlanner:
 
         Peers that are not in the cell are skipped (the tick loop logs them).
         """
-        rows = [i for i, r in enumerate(view.obstacle_robots) if r in self._peer_geometry]
-        if not rows:
+        rows, bases, yaws = self._obstacle_places(view.obstacle_robots)
+        if not rows.size:
             return Capsules.empty()
-        placed = [self._peer_geometry[view.obstacle_robots[i]] for i in rows]
+        q = np.asarray(view.obstacles, dtype=np.float64)
+        if rows.size != q.shape[0]:
+            q = q[rows]
         # one kinematics call for all of them (compiled; the tick's only obstacle work)
-        return robot_obstacles(
-            self.cell.robot,
-            np.array([base for base, _ in placed]),
-            np.array([yaw for _, yaw in placed]),
-            np.asarray(view.obstacles, dtype=np.float64)[rows][:, None, :],
-        )
+        return robot_obstacles(self.cell.robot, bases, yaws, q[:, None, :])
+
+    def _obstacle_places(self, robots: tuple[str, ...]) -> tuple[NDArray[np.intp], Array, Array]:
+        """Which rows of a view with obstacle ``robots`` are the cell's, and their bases (P, 3)
+        and yaws (P,): the same few tuples come every tick, so each is stacked once."""
+        places = self._places.get(robots)
+        if places is None:
+            rows = [i for i, r in enumerate(robots) if r in self._peer_geometry]
+            placed = [self._peer_geometry[robots[i]] for i in rows]
+            places = (
+                np.array(rows, dtype=np.intp),
+                np.array([base for base, _ in placed], dtype=np.float64).reshape(-1, 3),
+                np.array([yaw for _, yaw in placed], dtype=np.float64),
+            )
+            if len(self._places) >= _PLACES_KEPT:  # e.g. a stream of unknown peer ids
+                self._places.clear()
+            self._places[robots] = places
+        return places
 
     def scene(self, view: PeerView) -> Scene:
         """What this robot must keep clear of this tick."""
