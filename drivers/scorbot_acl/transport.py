@@ -18,12 +18,22 @@ thread: it runs on a thread of its own (``scorbot-acl-urgent``), drops the
 ordinary writes not yet made, discards what the OS has not sent yet
 (``reset_output_buffer``, i.e. ``tcflush``), and writes at once; it waits
 for an ordinary write in progress at most ``_URGENT_LOCK_S``.
+
+A write times out when the line takes nothing for ``write_timeout_s`` (held
+by XOFF, say), not counting a time the process stood still: pyserial's own
+write timeout counts the wall clock, so a write the OS took whole in a
+process stopped (SIGSTOP) for longer than the timeout is reported as timed
+out although its bytes went out. A plain device or pty is therefore written
+here, non-blocking on its file descriptor (:meth:`SerialTransport._send`);
+other ports (``socket://``, ``spy://``) keep pyserial's write.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +51,11 @@ _READ_POLL_S = 0.05
 _URGENT_LOCK_S = 0.02
 #: A paced write waits until this many bytes have room on the line (fewer wake-ups).
 _PACED_CHUNK = 8
+#: A write with no room on the line looks again after this long (s).
+_WRITE_WAIT_S = 0.05
+#: A stretch this long between two looks of one write is the process standing still
+#: (SIGSTOP, a stall), not the line's time: it is not counted against the timeout (s).
+_PAUSE_GAP_S = 0.5
 
 
 class SerialTransport:
@@ -55,8 +70,10 @@ class SerialTransport:
         on_error: Callable[[BaseException], None],
         byte_s: float,
         write_ahead_bytes: int,
+        write_timeout_s: float,
     ) -> None:
         self._port = port
+        self._write_timeout_s = write_timeout_s
         self._loop = loop
         self._executor = executor
         self._on_data = on_data
@@ -116,7 +133,9 @@ class SerialTransport:
         except BaseException:
             executor.shutdown(wait=False)
             raise
-        transport = cls(port, loop, executor, on_data, on_error, 10.0 / baud, write_ahead_bytes)
+        transport = cls(
+            port, loop, executor, on_data, on_error, 10.0 / baud, write_ahead_bytes, write_timeout_s
+        )
         transport._thread.start()
         return transport
 
@@ -132,6 +151,37 @@ class SerialTransport:
             if data:
                 self.bytes_read += len(data)
                 self._post(self._on_data, bytes(data))
+
+    def _send(self, data: bytes) -> None:
+        """Hand all of ``data`` to the OS, on the calling (I/O) thread.
+
+        Raises serial.SerialTimeoutException when the line takes nothing for
+        the write timeout, a pause of the process not counted (module
+        docstring), and serial.SerialException when the write fails.
+        """
+        if type(self._port) is not serial.Serial:  # socket://, spy://, ...: pyserial's own
+            self._port.write(data)
+            return
+        fd = self._port.fd
+        rest = memoryview(data)
+        last = time.monotonic()
+        deadline = last + self._write_timeout_s
+        while True:
+            try:
+                rest = rest[os.write(fd, rest) :]
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise serial.SerialException(f"write failed: {exc}") from exc
+            if not rest:
+                return
+            select.select([], [fd], [], _WRITE_WAIT_S)
+            now = time.monotonic()
+            if now - last > _PAUSE_GAP_S:
+                deadline += now - last
+            last = now
+            if now > deadline:
+                raise serial.SerialTimeoutException("Write timeout")
 
     def _post(self, callback: Callable[[Any], None], arg: Any) -> None:
         with contextlib.suppress(RuntimeError):  # the loop is closed: nobody listens
@@ -158,7 +208,7 @@ class SerialTransport:
                     room = int(self._ahead - queued)
                     if room >= 1:
                         piece = data[sent : sent + room]
-                        self._port.write(piece)
+                        self._send(piece)
                         sent += len(piece)
                         start = max(self._line_free_at, now)
                         self._line_free_at = start + len(piece) * self._byte_s
@@ -209,7 +259,7 @@ class SerialTransport:
                     self._port.reset_output_buffer()
                 except Exception as exc:  # e.g. termios.error; reported to the caller
                     flush_error = f"{type(exc).__name__}: {exc}"
-                self._port.write(data)
+                self._send(data)
                 now = time.monotonic()
                 self._line_free_at = now + len(data) * self._byte_s  # what was queued is gone
                 return now, flush_error
