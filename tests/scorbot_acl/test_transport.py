@@ -18,7 +18,6 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-
 from scorbot_acl import transport as transport_module
 from scorbot_acl.errors import AclIOError
 from scorbot_acl.transport import SerialTransport
