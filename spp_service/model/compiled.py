@@ -51,6 +51,7 @@ __all__ = [
     "forearm_field",
     "jit",
     "kinematics_supported",
+    "obstacle_spheres",
     "pack_robot",
     "pack_site",
     "pack_subspace",
@@ -319,6 +320,26 @@ def _segment_box(a: FloatArray, b: FloatArray, h: FloatArray) -> float:
     return math.sqrt(_gap_along(a, b, h, t)[0])
 
 
+# A pair is skipped only when its lower bound beats the best by this much (m): the
+# bound's own rounding (1e-15 m) can then never skip a pair that would lower the minimum.
+_CULL_MARGIN_M = 1e-9
+
+
+@jit
+def obstacle_spheres(obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray) -> FloatArray:
+    """A bounding sphere (m, 4) of each obstacle capsule: its axis' midpoint and the half
+    length plus the radius (:func:`_capsule_clearance` culls with them)."""
+    m = obs_s.shape[0]
+    out = np.empty((m, 4))
+    for j in range(m):
+        sq = 0.0
+        for d in range(3):
+            out[j, d] = 0.5 * (obs_s[j, d] + obs_e[j, d])
+            sq += (obs_e[j, d] - obs_s[j, d]) ** 2
+        out[j, 3] = 0.5 * math.sqrt(sq) + obs_r[j]
+    return out
+
+
 @jit
 def _capsule_clearance(
     sx: float,
@@ -331,11 +352,24 @@ def _capsule_clearance(
     obs_s: FloatArray,
     obs_e: FloatArray,
     obs_r: FloatArray,
+    spheres: FloatArray,
     best: float,
 ) -> float:
-    """``min(best, surface distance of one capsule to every obstacle capsule)``."""
+    """``min(best, surface distance of one capsule to every obstacle capsule)``, exactly.
+
+    A pair whose bounding spheres (``spheres``, :func:`obstacle_spheres`) are
+    already farther apart than ``best`` is not solved: it cannot lower the
+    minimum.
+    """
     dx, dy, dz = ex - sx, ey - sy, ez - sz
+    mx, my, mz = sx + 0.5 * dx, sy + 0.5 * dy, sz + 0.5 * dz
+    reach = 0.5 * math.sqrt(dx * dx + dy * dy + dz * dz) + radius + _CULL_MARGIN_M
     for j in range(obs_s.shape[0]):
+        gap = best + reach + spheres[j, 3]
+        if gap > 0.0:
+            gx, gy, gz = mx - spheres[j, 0], my - spheres[j, 1], mz - spheres[j, 2]
+            if gx * gx + gy * gy + gz * gz >= gap * gap:
+                continue
         sq = _segment_sq(
             sx,
             sy,
@@ -427,6 +461,7 @@ def _score(
     obs_s: FloatArray,
     obs_e: FloatArray,
     obs_r: FloatArray,
+    spheres: FloatArray,
     centers: FloatArray,
     halves: FloatArray,
     cos_yaw: FloatArray,
@@ -451,6 +486,7 @@ def _score(
             obs_s,
             obs_e,
             obs_r,
+            spheres,
             moving,
         )
     best = min(moving, base)
@@ -476,7 +512,12 @@ def _score(
 
 @jit
 def _base_clearance(
-    base_seg: FloatArray, radius: float, obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray
+    base_seg: FloatArray,
+    radius: float,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    spheres: FloatArray,
 ) -> float:
     """Clearance of the base capsule ``base_seg`` (2, 3) to the obstacle capsules."""
     return _capsule_clearance(
@@ -490,6 +531,7 @@ def _base_clearance(
         obs_s,
         obs_e,
         obs_r,
+        spheres,
         math.inf,
     )
 
@@ -523,7 +565,8 @@ def _evaluate(
     k = pts.shape[0]
     clearance = np.empty(k)
     valid = np.empty(k, dtype=np.bool_)
-    base = _base_clearance(base_seg, radii[0], obs_s, obs_e, obs_r)
+    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
+    base = _base_clearance(base_seg, radii[0], obs_s, obs_e, obs_r, spheres)
     raised = tops.shape[0] > 0 and tops.max() > table_top
     for c in range(k):
         clearance[c], valid[c] = _score(
@@ -537,6 +580,7 @@ def _evaluate(
             obs_s,
             obs_e,
             obs_r,
+            spheres,
             centers,
             halves,
             cos_yaw,
@@ -702,6 +746,7 @@ def qualifies(
     obs_e: FloatArray,
     obs_r: FloatArray,
     boxes: FloatArray,
+    spheres: FloatArray,
     base: float,
     pts: FloatArray,
     clearance: FloatArray,
@@ -712,7 +757,8 @@ def qualifies(
 
     The candidate is scored on first asking, into ``clearance[idx]`` and
     ``valid[idx]`` (``scored`` says which rows are; ``pts`` (6, 3) is room for
-    its joint points, ``base`` the base capsule's clearance,
+    its joint points, ``spheres`` the obstacles' bounding spheres,
+    :func:`obstacle_spheres`, and ``base`` the base capsule's clearance,
     :func:`base_clearance`). A step asks in its order of preference and stops
     at the first yes, so a tick mostly scores one candidate; every score is
     the one :func:`evaluate` gives that row.
@@ -741,6 +787,7 @@ def qualifies(
             obs_s,
             obs_e,
             obs_r,
+            spheres,
             boxes[:, 0:3],
             boxes[:, 3:6],
             boxes[:, 6],
@@ -755,10 +802,15 @@ def qualifies(
 
 @jit
 def base_clearance(
-    robot: FloatArray, site: FloatArray, obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    spheres: FloatArray,
 ) -> float:
     """Clearance of the robot's base capsule (it never moves) to the obstacle capsules."""
-    return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r)
+    return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r, spheres)
 
 
 @jit
@@ -817,8 +869,9 @@ def step(
     valid = np.empty(rows + 1, dtype=np.bool_)
     scored = np.zeros(rows + 1, dtype=np.bool_)
     pts = np.empty((6, 3))
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r)
-    args = (robot, site, obs_s, obs_e, obs_r, boxes, base, pts, clearance, valid, scored)
+    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
+    args = (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
     for attempt in range(2):
         direction = local_direction if attempt == 0 else -local_direction
         for rank in range(5):

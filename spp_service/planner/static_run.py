@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from spp_service.model.compiled import base_clearance, jit, qualifies
+from spp_service.model.compiled import base_clearance, jit, obstacle_spheres, qualifies
 from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
 from spp_service.planner.subspace import Subspace
@@ -105,8 +105,9 @@ def _run(
     valid = np.empty(n_cand, dtype=np.bool_)
     scored = np.zeros(n_cand, dtype=np.bool_)
     pts = np.empty((6, 3))
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r)
-    args = (robot, site, obs_s, obs_e, obs_r, boxes, base, pts, clearance, valid, scored)
+    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
+    args = (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
     key = np.empty(n + 1, dtype=np.int64)
     while steps < budget:
         key[0] = direction
