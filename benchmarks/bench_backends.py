@@ -13,7 +13,12 @@ time and the numpy/numba ratio, all measured in this one run:
   no-solution band at the paper's size, 30 strategies x 157 situations).
 
 It also says whether both backends gave the same Table III and the same
-sweep results (the JSON documents minus their timings).
+sweep results (the JSON documents minus their timings): bit for bit
+(``same_results``), and with numbers equal to 1e-6 (``same_to_rounding``).
+The strategy rows and the sweep agree bit for bit; the centralised potential
+field's row agrees to rounding only, its compiled gradient's forward-difference
+Jacobians turning the kinematics' last digits into 1e-10
+(tests/planner/test_backends_simulation.py).
 
 Usage::
 
@@ -80,6 +85,17 @@ def _strip(doc: Any) -> Any:
     return doc
 
 
+def _close(a: Any, b: Any, tol: float = 1e-6) -> bool:
+    """Whether two documents agree, numbers to ``tol`` (absolute or relative)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], tol) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, tol) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(a - b) <= tol * max(1.0, abs(a), abs(b))
+    return bool(a == b)
+
+
 def _median(values: list[float]) -> float:
     return round(statistics.median(values), 3)
 
@@ -134,6 +150,7 @@ def main() -> None:
             "wall_s": med,
             "numpy_over_numba": round(med["numpy"] / med["numba"], 2),
             "same_results": _strip(docs["numpy"]) == _strip(docs["numba"]),
+            "same_to_rounding": _close(_strip(docs["numpy"]), _strip(docs["numba"])),
         }
         if name == "sweep":
             out[name]["numba_report"] = docs["numba"]
