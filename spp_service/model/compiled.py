@@ -42,9 +42,12 @@ from numpy.typing import NDArray
 from spp_service.model.robot import RobotParams
 
 __all__ = [
+    "CANDIDATES",
     "base_clearance",
+    "candidates",
     "central_gradient",
     "chain",
+    "choose",
     "evaluate",
     "evaluate_points",
     "fk_points",
@@ -63,6 +66,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+Point = tuple[float, float, float]  # a point or direction in a box's frame
 
 # The same thresholds as the numpy hot path (spp_service.model.geometry).
 _PARALLEL_SIN2_FAST = 1e-16
@@ -268,7 +272,7 @@ def segment_distances(p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatA
 
 
 @jit
-def _gap_along(a: FloatArray, b: FloatArray, h: FloatArray, t: float) -> tuple[float, float]:
+def _gap_along(a: Point, b: Point, h: FloatArray, t: float) -> tuple[float, float]:
     """Squared distance to the box and half its derivative at ``a + t b`` (box frame)."""
     sq = 0.0
     g = 0.0
@@ -281,7 +285,7 @@ def _gap_along(a: FloatArray, b: FloatArray, h: FloatArray, t: float) -> tuple[f
 
 
 @jit
-def _segment_box(a: FloatArray, b: FloatArray, h: FloatArray) -> float:
+def _segment_box(a: Point, b: Point, h: FloatArray) -> float:
     """Exact distance from the segment ``a + t b`` (box frame) to the box ``|x_i| <= h_i``.
 
     The knot walk of :func:`spp_service.model.geometry._segment_box_distance_local`:
@@ -404,18 +408,12 @@ def _box_clearance(
     A pair whose bounding-box gap (a lower bound) is already ``>= best`` is
     not solved exactly: it cannot lower the minimum.
     """
-    a = np.empty(3)
-    b = np.empty(3)
     for j in range(centers.shape[0]):
         c, s = cos_yaw[j], sin_yaw[j]
         x0, y0 = p0[0] - centers[j, 0], p0[1] - centers[j, 1]
         dx, dy = p1[0] - p0[0], p1[1] - p0[1]
-        a[0] = c * x0 + s * y0
-        a[1] = c * y0 - s * x0
-        a[2] = p0[2] - centers[j, 2]
-        b[0] = c * dx + s * dy
-        b[1] = c * dy - s * dx
-        b[2] = p1[2] - p0[2]
+        a = (c * x0 + s * y0, c * y0 - s * x0, p0[2] - centers[j, 2])
+        b = (c * dx + s * dy, c * dy - s * dx, p1[2] - p0[2])
         lower = 0.0
         for i in range(3):
             lo = min(a[i], a[i] + b[i])
@@ -813,28 +811,21 @@ def base_clearance(
     return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r, spheres)
 
 
-@jit
-def step(
-    q: FloatArray,
-    subspace: FloatArray,
-    local_direction: int,
-    delta: float,
-    h: float,
-    robot: FloatArray,
-    site: FloatArray,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
-    boxes: FloatArray,
-) -> tuple[int, float, int, bool, FloatArray]:
-    """One reactive step from q (5,) inside ``subspace`` (:func:`pack_subspace`), compiled whole.
+CANDIDATES = _STEP_OFFSETS.shape[0] + 1
+"""Rows a step evaluates: the moves of both local directions, then q itself (HOLD)."""
 
-    The algorithm of :func:`spp_service.planner.step.plan_step`: the candidates
-    of both local directions and q itself, and the first that qualifies
-    (clearance > h and valid) in the order of the local direction, then of the
-    other one. Candidates are scored as they are asked (:func:`qualifies`): the
-    decision and the scores are those of the batched evaluation. Returns ``(behaviour, clearance,
-    local direction, arrived, q_next)`` with behaviour one of ``STEP_*``.
+
+@jit
+def candidates(q: FloatArray, subspace: FloatArray, delta: float, cands: FloatArray) -> bool:
+    """A step's candidates from q (n,) inside ``subspace`` (:func:`pack_subspace`).
+
+    Fills ``cands`` (:data:`CANDIDATES`, n) with the moves of
+    :mod:`spp_service.planner.step` (``ΔuF``, the diagonals scaled to Δ,
+    ``Δ s uT``, ``−ΔuF``, for s = +1 in rows 1-4 and s = −1 in rows 5-8),
+    the goal itself in row 0 when it is within Δ, and q in the last row.
+    The arithmetic is the numpy reference's, scalar by scalar in its order,
+    so the candidates are the same bit for bit. Returns whether the goal is
+    within Δ.
     """
     n = q.shape[0]
     origin = subspace[0:n]
@@ -852,7 +843,6 @@ def step(
     dist = math.sqrt(t0 * t0 + t1 * t1)
     f0, f1 = (t0 / dist, t1 / dist) if dist > 1e-12 else (1.0, 0.0)
     rows = _STEP_OFFSETS.shape[0]
-    cands = np.empty((rows + 1, n))
     gap2 = 0.0
     for j in range(n):
         uf = f0 * u1[j] + f1 * u2[j]  # towards the goal, in joint space
@@ -865,31 +855,80 @@ def step(
     if within:
         for j in range(n):
             cands[0, j] = goal[j]
-    clearance = np.empty(rows + 1)
-    valid = np.empty(rows + 1, dtype=np.bool_)
-    scored = np.zeros(rows + 1, dtype=np.bool_)
-    pts = np.empty((6, 3))
-    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
-    args = (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
+    return within
+
+
+@jit
+def choose(cands: FloatArray, local_direction: int, h: float, scoring: Any) -> tuple[int, int, int]:
+    """The behaviour of a step over its ``cands`` (5-DoF rows, :func:`candidates`).
+
+    The first candidate that qualifies (:func:`qualifies`, with ``scoring``
+    its arguments after ``h``) in the order of the local direction, then of
+    the other one; none: HOLD at q, the last row. Returns ``(behaviour,
+    row, local direction)``, behaviour one of ``STEP_*``; the row is scored.
+    """
     for attempt in range(2):
         direction = local_direction if attempt == 0 else -local_direction
         for rank in range(5):
             idx = 0 if rank == 0 else (rank if direction == 1 else rank + 4)
-            if qualifies(cands, idx, h, *args):
+            if qualifies(cands, idx, h, *scoring):
                 if attempt == 1:
-                    behaviour = STEP_DIRECTION_CHANGED
-                else:
-                    behaviour = STEP_GOAL if rank == 0 else STEP_AROUND
-                return (
-                    behaviour,
-                    float(clearance[idx]),
-                    direction,
-                    within and idx == 0,
-                    cands[idx].copy(),
-                )
-    qualifies(cands, rows, h, *args)
-    return STEP_HOLD, float(clearance[rows]), local_direction, False, q.copy()
+                    return STEP_DIRECTION_CHANGED, idx, direction
+                return (STEP_GOAL if rank == 0 else STEP_AROUND), idx, direction
+    hold = cands.shape[0] - 1
+    qualifies(cands, hold, h, *scoring)
+    return STEP_HOLD, hold, local_direction
+
+
+@jit
+def step(
+    q: FloatArray,
+    subspace: FloatArray,
+    local_direction: int,
+    delta: float,
+    h: float,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    boxes: FloatArray,
+) -> tuple[int, float, int, bool, FloatArray]:
+    """One reactive step from q (5,) inside ``subspace`` (:func:`pack_subspace`), compiled whole.
+
+    The algorithm of :func:`spp_service.planner.step.plan_step`: the
+    :func:`candidates` of both local directions and q itself, and the first
+    that qualifies (clearance > h and valid) in the order of the local
+    direction, then of the other one (:func:`choose`). Candidates are scored
+    as they are asked: the decision and the scores are those of the batched
+    evaluation. Returns ``(behaviour, clearance, local direction, arrived,
+    q_next)`` with behaviour one of ``STEP_*``.
+    """
+    cands = np.empty((CANDIDATES, q.shape[0]))
+    within = candidates(q, subspace, delta, cands)
+    clearance = np.empty(CANDIDATES)
+    valid = np.empty(CANDIDATES, dtype=np.bool_)
+    scored = np.zeros(CANDIDATES, dtype=np.bool_)
+    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
+    pts = np.empty((6, 3))
+    scoring = (
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        boxes,
+        spheres,
+        base,
+        pts,
+        clearance,
+        valid,
+        scored,
+    )
+    behaviour, idx, direction = choose(cands, local_direction, h, scoring)
+    arrived = within and idx == 0
+    return behaviour, float(clearance[idx]), direction, arrived, cands[idx].copy()
 
 
 @jit
@@ -943,8 +982,8 @@ def _segment_box_distance(p0: FloatArray, p1: FloatArray, box: FloatArray) -> fl
     c, s = box[6], box[7]
     x0, y0 = p0[0] - box[0], p0[1] - box[1]
     dx, dy = p1[0] - p0[0], p1[1] - p0[1]
-    a = np.array([c * x0 + s * y0, c * y0 - s * x0, p0[2] - box[2]])
-    b = np.array([c * dx + s * dy, c * dy - s * dx, p1[2] - p0[2]])
+    a = (c * x0 + s * y0, c * y0 - s * x0, p0[2] - box[2])
+    b = (c * dx + s * dy, c * dy - s * dx, p1[2] - p0[2])
     return _segment_box(a, b, box[3:6])
 
 

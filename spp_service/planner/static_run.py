@@ -10,13 +10,13 @@ its distance computations. A tick scores its candidates in the order of
 preference and stops at the first that qualifies
 (:func:`spp_service.model.compiled.qualifies`): mostly one candidate a tick.
 
-It is the same algorithm as :func:`spp_service.planner.step.plan_step` and
-the loop of :func:`spp_service.offline.problem1.evaluate`, step for step:
-the candidates (eq. 12, diagonals scaled to Δ, the goal itself within Δ),
-the order of the behaviours, the faults (direction change, hold, budget)
-and the cycle test (a state seen before, to 1e-8 rad, repeats for ever).
-Candidate coordinates are summed in another order than numpy's matrix
-products, so configurations agree to rounding, not bit for bit; the
+It is the compiled step of :func:`spp_service.planner.step.plan_step`
+(:func:`spp_service.model.compiled.candidates` and
+:func:`~spp_service.model.compiled.choose`) in the loop of
+:func:`spp_service.offline.problem1.evaluate`, step for step: the
+candidates (eq. 12, diagonals scaled to Δ, the goal itself within Δ), the
+order of the behaviours, the faults (direction change, hold, budget) and the
+cycle test (a state seen before, to 1e-8 rad, repeats for ever). The
 outcomes are compared with the Python loop in tests/planner/test_static_run.py.
 """
 
@@ -28,7 +28,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from spp_service.model.compiled import base_clearance, jit, obstacle_spheres, qualifies
+from spp_service.model.compiled import (
+    CANDIDATES,
+    STEP_DIRECTION_CHANGED,
+    STEP_HOLD,
+    base_clearance,
+    candidates,
+    choose,
+    jit,
+    obstacle_spheres,
+)
 from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
 from spp_service.planner.subspace import Subspace
@@ -39,23 +48,6 @@ FloatArray = NDArray[np.float64]
 
 REASONS = ("none", "direction-changed", "time-over", "cycle", "hold")
 """The end of a run, by code: arrived, or the fault that ended it (Sections 2.2, 2.3)."""
-
-_DIAG = 1.0 / math.sqrt(2.0)
-# The plan_step candidates in the plane basis (uF, uT), rows 1-4 for s = +1, 5-8 for s = -1.
-_OFFSETS = np.array(
-    [
-        [1.0, 0.0],
-        [_DIAG, _DIAG],
-        [0.0, 1.0],
-        [-_DIAG, _DIAG],
-        [-1.0, 0.0],
-        [_DIAG, -_DIAG],
-        [0.0, -1.0],
-        [-_DIAG, -_DIAG],
-        [-1.0, 0.0],
-    ]
-)
-_ORDER = np.array([[0, 1, 2, 3, 4], [0, 5, 6, 7, 8]])  # rows for s = +1, s = -1
 
 
 @dataclass(frozen=True)
@@ -73,17 +65,12 @@ class StaticRun:
 @jit
 def _run(
     q0: FloatArray,
-    origin: FloatArray,
-    basis: FloatArray,
-    goal_x: FloatArray,
-    goal: FloatArray,
+    subspace: FloatArray,
     delta: float,
     h: float,
     budget: int,
-    direction0: int,
+    direction: int,
     cycle_scale: float,
-    offsets: FloatArray,
-    order: NDArray[np.int64],
     robot: FloatArray,
     site: FloatArray,
     obs_s: FloatArray,
@@ -93,21 +80,32 @@ def _run(
 ) -> tuple[bool, int, int, float]:
     n = q0.shape[0]
     q = q0.copy()
-    direction = direction0
     min_clear = math.inf
     steps = 0
     keys = np.empty((budget + 1, n + 1), dtype=np.int64)
     n_keys = 0
-    n_cand = offsets.shape[0] + 1  # and q itself (HOLD)
-    cands = np.empty((n_cand, n))
-    q5 = np.zeros((n_cand, 5))
-    clearance = np.empty(n_cand)
-    valid = np.empty(n_cand, dtype=np.bool_)
-    scored = np.zeros(n_cand, dtype=np.bool_)
-    pts = np.empty((6, 3))
+    cands = np.empty((CANDIDATES, n))
+    q5 = np.zeros((CANDIDATES, 5))  # the candidates as the scene scores them
+    clearance = np.empty(CANDIDATES)
+    valid = np.empty(CANDIDATES, dtype=np.bool_)
+    scored = np.zeros(CANDIDATES, dtype=np.bool_)
     spheres = obstacle_spheres(obs_s, obs_e, obs_r)
     base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
-    args = (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
+    pts = np.empty((6, 3))
+    scoring = (
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        boxes,
+        spheres,
+        base,
+        pts,
+        clearance,
+        valid,
+        scored,
+    )
     key = np.empty(n + 1, dtype=np.int64)
     while steps < budget:
         key[0] = direction
@@ -123,45 +121,15 @@ def _run(
                 return False, 3, steps, min_clear
         keys[n_keys] = key
         n_keys += 1
-        # plan_step: plane coordinates, heading, candidates
-        x0 = 0.0
-        x1 = 0.0
-        for j in range(n):
-            x0 += (q[j] - origin[j]) * basis[0, j]
-            x1 += (q[j] - origin[j]) * basis[1, j]
-        t0 = goal_x[0] - x0
-        t1 = goal_x[1] - x1
-        dist = math.hypot(t0, t1)
-        uf0, uf1 = (t0 / dist, t1 / dist) if dist > 1e-12 else (1.0, 0.0)
-        gap2 = 0.0
-        for j in range(n):
-            p_f = uf0 * basis[0, j] + uf1 * basis[1, j]
-            p_t = -uf1 * basis[0, j] + uf0 * basis[1, j]
-            for i in range(n_cand - 1):
-                cands[i, j] = q[j] + delta * (offsets[i, 0] * p_f + offsets[i, 1] * p_t)
-            cands[n_cand - 1, j] = q[j]
-            gap2 += (goal[j] - q[j]) * (goal[j] - q[j])
-        within = gap2 <= delta * delta
-        if within:
-            cands[0] = goal
+        within = candidates(q, subspace, delta, cands)
         q5[:, :n] = cands
         scored[:] = False
         steps += 1
-        chosen = -1
-        for attempt in range(2):
-            d = direction if attempt == 0 else -direction
-            row = 0 if d == 1 else 1
-            for rank in range(order.shape[1]):
-                idx = order[row, rank]
-                if qualifies(q5, idx, h, *args):
-                    chosen = idx
-                    break
-            if chosen >= 0:
-                if attempt == 1:
-                    return False, 1, steps, min_clear  # direction changed
-                break
-        if chosen < 0:
-            return False, 4, steps, min_clear  # hold
+        behaviour, chosen, direction = choose(q5, direction, h, scoring)
+        if behaviour == STEP_DIRECTION_CHANGED:
+            return False, 1, steps, min_clear
+        if behaviour == STEP_HOLD:
+            return False, 4, steps, min_clear
         min_clear = min(min_clear, clearance[chosen])
         q[:] = cands[chosen]
         if within and chosen == 0:
@@ -188,17 +156,12 @@ def run_static(
     robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
     success, code, steps, min_clear = _run(
         np.ascontiguousarray(q0, dtype=np.float64),
-        subspace.origin,
-        np.ascontiguousarray(subspace.basis),
-        subspace.goal_x,
-        subspace.goal,
+        subspace.packed,
         float(params.delta_rad),
         float(params.h_m),
         int(budget),
         int(local_direction),
         float(cycle_scale),
-        _OFFSETS,
-        _ORDER,
         robot,
         site,
         obs_s,
