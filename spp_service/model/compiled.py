@@ -61,6 +61,7 @@ __all__ = [
     "pairwise_clearance",
     "qualifies",
     "robot_capsules",
+    "scoring_of",
     "segment_distances",
     "step",
 ]
@@ -246,28 +247,33 @@ def _segment_sq(
 
 
 @jit
+def _segment_distance(p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatArray) -> float:
+    """Distance between the segments p0-p1 and q0-q1, each given by its ends (3,)."""
+    sq = _segment_sq(
+        p0[0],
+        p0[1],
+        p0[2],
+        p1[0] - p0[0],
+        p1[1] - p0[1],
+        p1[2] - p0[2],
+        q0[0],
+        q0[1],
+        q0[2],
+        q1[0] - q0[0],
+        q1[1] - q0[1],
+        q1[2] - q0[2],
+    )
+    return math.sqrt(sq)
+
+
+@jit
 def segment_distances(p0: FloatArray, p1: FloatArray, q0: FloatArray, q1: FloatArray) -> FloatArray:
     """Distances (n, m) between segments ``p0-p1`` (n, 3) and ``q0-q1`` (m, 3), metres."""
     n, m = p0.shape[0], q0.shape[0]
     out = np.empty((n, m))
     for i in range(n):
         for j in range(m):
-            out[i, j] = math.sqrt(
-                _segment_sq(
-                    p0[i, 0],
-                    p0[i, 1],
-                    p0[i, 2],
-                    p1[i, 0] - p0[i, 0],
-                    p1[i, 1] - p0[i, 1],
-                    p1[i, 2] - p0[i, 2],
-                    q0[j, 0],
-                    q0[j, 1],
-                    q0[j, 2],
-                    q1[j, 0] - q0[j, 0],
-                    q1[j, 1] - q0[j, 1],
-                    q1[j, 2] - q0[j, 2],
-                )
-            )
+            out[i, j] = _segment_distance(p0[i], p1[i], q0[j], q1[j])
     return out
 
 
@@ -680,36 +686,19 @@ def pairwise_clearance(starts: FloatArray, ends: FloatArray, radii: FloatArray) 
         for j in range(i + 1, n):
             best = math.inf
             for a in range(c):
-                p0 = starts[i, a]
-                p1 = ends[i, a]
                 for b in range(c):
-                    q0 = starts[j, b]
-                    q1 = ends[j, b]
-                    sq = _segment_sq(
-                        p0[0],
-                        p0[1],
-                        p0[2],
-                        p1[0] - p0[0],
-                        p1[1] - p0[1],
-                        p1[2] - p0[2],
-                        q0[0],
-                        q0[1],
-                        q0[2],
-                        q1[0] - q0[0],
-                        q1[1] - q0[1],
-                        q1[2] - q0[2],
-                    )
-                    best = min(best, math.sqrt(sq) - radii[a] - radii[b])
+                    d = _segment_distance(starts[i, a], ends[i, a], starts[j, b], ends[j, b])
+                    best = min(best, d - radii[a] - radii[b])
             out[i, j] = best
             out[j, i] = best
     return out
 
 
-# The candidate offsets of one tick in the plane basis (uF, uT), and the evaluated rows of
-# each local direction in order: the layout of spp_service.planner.step (its module
-# docstring), repeated here because the compiled step cannot read a Python table.
+# The candidate offsets of one tick in the plane basis (uF, uT), rows 1-4 for s = +1 and
+# 5-8 for s = -1 (spp_service.planner.step's module docstring; its numpy path uses this
+# table too). Row 8 repeats row 4: −ΔuF belongs to both local directions.
 _DIAG = 1.0 / math.sqrt(2.0)
-_STEP_OFFSETS = np.array(
+STEP_OFFSETS = np.array(
     [
         [1.0, 0.0],
         [_DIAG, _DIAG],
@@ -722,6 +711,7 @@ _STEP_OFFSETS = np.array(
         [-1.0, 0.0],
     ]
 )
+STEP_OFFSETS.setflags(write=False)
 STEP_GOAL, STEP_AROUND, STEP_DIRECTION_CHANGED, STEP_HOLD = 0, 1, 2, 3
 """What :func:`step` did: the behaviours of :class:`spp_service.planner.step.Behaviour`."""
 
@@ -811,8 +801,30 @@ def base_clearance(
     return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r, spheres)
 
 
-CANDIDATES = _STEP_OFFSETS.shape[0] + 1
+CANDIDATES = STEP_OFFSETS.shape[0] + 1
 """Rows a step evaluates: the moves of both local directions, then q itself (HOLD)."""
+
+
+@jit
+def scoring_of(
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    boxes: FloatArray,
+) -> Any:
+    """The arguments of :func:`qualifies` after ``h`` for one scene and one step's
+    :data:`CANDIDATES`: the scene, the obstacles' spheres, the base capsule's clearance,
+    room for joint points, then the scores ``clearance`` (index 9), ``valid`` and
+    ``scored`` (none scored yet; clear ``scored`` to score new candidates)."""
+    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
+    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
+    clearance = np.empty(CANDIDATES)
+    valid = np.empty(CANDIDATES, dtype=np.bool_)
+    scored = np.zeros(CANDIDATES, dtype=np.bool_)
+    pts = np.empty((6, 3))
+    return (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
 
 
 @jit
@@ -842,13 +854,13 @@ def candidates(q: FloatArray, subspace: FloatArray, delta: float, cands: FloatAr
     t0, t1 = gx0 - x0, gx1 - x1
     dist = math.sqrt(t0 * t0 + t1 * t1)
     f0, f1 = (t0 / dist, t1 / dist) if dist > 1e-12 else (1.0, 0.0)
-    rows = _STEP_OFFSETS.shape[0]
+    rows = STEP_OFFSETS.shape[0]
     gap2 = 0.0
     for j in range(n):
         uf = f0 * u1[j] + f1 * u2[j]  # towards the goal, in joint space
         ut = -f1 * u1[j] + f0 * u2[j]  # its normal in the plane
         for r in range(rows):
-            cands[r, j] = q[j] + delta * (_STEP_OFFSETS[r, 0] * uf + _STEP_OFFSETS[r, 1] * ut)
+            cands[r, j] = q[j] + delta * (STEP_OFFSETS[r, 0] * uf + STEP_OFFSETS[r, 1] * ut)
         cands[rows, j] = q[j]
         gap2 += (goal[j] - q[j]) * (goal[j] - q[j])
     within = gap2 <= delta * delta
@@ -906,29 +918,10 @@ def step(
     """
     cands = np.empty((CANDIDATES, q.shape[0]))
     within = candidates(q, subspace, delta, cands)
-    clearance = np.empty(CANDIDATES)
-    valid = np.empty(CANDIDATES, dtype=np.bool_)
-    scored = np.zeros(CANDIDATES, dtype=np.bool_)
-    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
-    pts = np.empty((6, 3))
-    scoring = (
-        robot,
-        site,
-        obs_s,
-        obs_e,
-        obs_r,
-        boxes,
-        spheres,
-        base,
-        pts,
-        clearance,
-        valid,
-        scored,
-    )
+    scoring = scoring_of(robot, site, obs_s, obs_e, obs_r, boxes)
     behaviour, idx, direction = choose(cands, local_direction, h, scoring)
     arrived = within and idx == 0
-    return behaviour, float(clearance[idx]), direction, arrived, cands[idx].copy()
+    return behaviour, float(scoring[9][idx]), direction, arrived, cands[idx].copy()
 
 
 @jit
@@ -1121,23 +1114,8 @@ def forearm_field(
                 continue
             for k in range(n3):
                 for a in range(2):
-                    s0 = starts[c, k, a]
-                    e0 = ends[c, k, a]
-                    sq = _segment_sq(
-                        s0[0],
-                        s0[1],
-                        s0[2],
-                        e0[0] - s0[0],
-                        e0[1] - s0[1],
-                        e0[2] - s0[2],
-                        ox,
-                        oy,
-                        oz,
-                        dx,
-                        dy,
-                        dz,
-                    )
-                    out[c, k] = min(out[c, k], math.sqrt(sq) - radii[a] - obs_r[j])
+                    axis = _segment_distance(starts[c, k, a], ends[c, k, a], obs_s[j], obs_e[j])
+                    out[c, k] = min(out[c, k], axis - radii[a] - obs_r[j])
     return out
 
 

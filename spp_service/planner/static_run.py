@@ -32,11 +32,10 @@ from spp_service.model.compiled import (
     CANDIDATES,
     STEP_DIRECTION_CHANGED,
     STEP_HOLD,
-    base_clearance,
     candidates,
     choose,
     jit,
-    obstacle_spheres,
+    scoring_of,
 )
 from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
@@ -86,26 +85,8 @@ def _run(
     n_keys = 0
     cands = np.empty((CANDIDATES, n))
     q5 = np.zeros((CANDIDATES, 5))  # the candidates as the scene scores them
-    clearance = np.empty(CANDIDATES)
-    valid = np.empty(CANDIDATES, dtype=np.bool_)
-    scored = np.zeros(CANDIDATES, dtype=np.bool_)
-    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
-    pts = np.empty((6, 3))
-    scoring = (
-        robot,
-        site,
-        obs_s,
-        obs_e,
-        obs_r,
-        boxes,
-        spheres,
-        base,
-        pts,
-        clearance,
-        valid,
-        scored,
-    )
+    scoring = scoring_of(robot, site, obs_s, obs_e, obs_r, boxes)
+    clearance, scored = scoring[9], scoring[11]
     key = np.empty(n + 1, dtype=np.int64)
     while steps < budget:
         key[0] = direction

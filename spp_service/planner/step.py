@@ -45,26 +45,13 @@ __all__ = ["Behaviour", "StepParams", "StepResult", "plan_step"]
 
 FloatArray = NDArray[np.float64]
 
-_DIAG = 1.0 / math.sqrt(2.0)
-
 # Candidate rows in the plane basis (uF, uT): index 0 is shared by both local
 # directions; rows 1-4 belong to s = +1, rows 5-8 to s = -1 (uT replaced by -uT).
-_OFFSETS = np.array(
-    [
-        [1.0, 0.0],
-        [_DIAG, _DIAG],
-        [0.0, 1.0],
-        [-_DIAG, _DIAG],
-        [-1.0, 0.0],
-        [_DIAG, -_DIAG],
-        [0.0, -1.0],
-        [-_DIAG, -_DIAG],
-        [-1.0, 0.0],
-    ]
-)
-_ORDER = {1: (0, 1, 2, 3, 4), -1: (0, 5, 6, 7, 8)}
 # Row 8 repeats row 4 (−ΔuF belongs to both directions); evaluating it twice
-# keeps the index arithmetic trivial and costs one row.
+# keeps the index arithmetic trivial and costs one row. The compiled step reads
+# the same table.
+_OFFSETS = compiled.STEP_OFFSETS
+_ORDER = {1: (0, 1, 2, 3, 4), -1: (0, 5, 6, 7, 8)}
 _CURRENT = len(_OFFSETS)  # the last evaluated row is q itself (for HOLD)
 
 
