@@ -59,6 +59,7 @@ __all__ = [
     "pack_site",
     "pack_subspace",
     "pairwise_clearance",
+    "point_repulsion",
     "qualifies",
     "robot_capsules",
     "scoring_of",
@@ -1079,6 +1080,85 @@ def central_gradient(
 
 
 @jit
+def point_repulsion(
+    q: FloatArray,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    point_radii: FloatArray,
+    field: FloatArray,
+) -> tuple[FloatArray, float]:
+    """The per-robot field's repulsion J^T F (5,) and the smallest ρ (m), compiled.
+
+    The computation of :func:`spp_service.sim.potential_fields.repulsive_step`
+    (its reference): seven points on the links (S, the middle of S-E, E, the
+    middle of E-W, W, the middle of W-T, T; radii ``point_radii`` (7,)), each
+    pushed away from the closest point of every obstacle capsule axis by
+    Khatib's FIRAS force, mapped to the joints with the points' Jacobians by
+    forward differences. ``field`` as for :func:`central_gradient`. No
+    obstacles: zeros and inf.
+    """
+    eta, rho0 = field[0], field[1]
+    eps, rho_min = field[4], field[5]
+    n = q.shape[0]
+    m = obs_s.shape[0]
+    step = np.zeros(n)
+    if m == 0:
+        return step, math.inf
+    links = robot[0:18].reshape((3, 6))
+    r0 = robot[18:24]
+    z0 = robot[24:30]
+    joints = np.empty((n + 1, 6, 3))
+    points = np.empty((n + 1, 7, 3))
+    config = np.empty(n)
+    for c in range(n + 1):
+        for j in range(n):
+            config[j] = q[j]
+        if c >= 1:
+            config[c - 1] += eps
+        _fk_one(config, site[0], site[1], site[2], site[3], links, r0, z0, joints[c])
+        for i in range(3):
+            for k in range(4):  # S, E, W, T are joint points 2..5
+                points[c, 2 * k, i] = joints[c, 2 + k, i]
+            for k in range(3):
+                points[c, 2 * k + 1, i] = 0.5 * (joints[c, 2 + k, i] + joints[c, 3 + k, i])
+    lowest = math.inf
+    force = np.zeros((7, 3))
+    for p in range(7):
+        for o in range(m):
+            seg_len2 = 0.0
+            proj = 0.0
+            for i in range(3):
+                d = obs_e[o, i] - obs_s[o, i]
+                seg_len2 += d * d
+                proj += (points[0, p, i] - obs_s[o, i]) * d
+            t = _clamp01(proj / (seg_len2 if seg_len2 > 0 else 1.0))
+            diff = np.empty(3)
+            dist2 = 0.0
+            for i in range(3):
+                diff[i] = points[0, p, i] - (obs_s[o, i] + t * (obs_e[o, i] - obs_s[o, i]))
+                dist2 += diff[i] * diff[i]
+            dist = math.sqrt(dist2)
+            rho = dist - obs_r[o] - point_radii[p]
+            lowest = min(lowest, rho)
+            magnitude = _firas(rho, eta, rho0, rho_min)[1]
+            if magnitude == 0.0:
+                continue
+            scale = dist if dist > 0.0 else 1.0
+            for i in range(3):
+                force[p, i] += magnitude * (diff[i] / scale)
+    for j in range(n):
+        acc = 0.0
+        for p in range(7):
+            for i in range(3):
+                acc += (points[1 + j, p, i] - points[0, p, i]) / eps * force[p, i]
+        step[j] = acc
+    return step, lowest
+
+
+@jit
 def forearm_field(
     starts: FloatArray,
     ends: FloatArray,
@@ -1124,8 +1204,9 @@ def warm_up() -> None:
 
     numba compiles one specialisation per combination of argument types, a
     read-only array being another type than a writable one: the inputs here
-    are flagged as the callers' are (the packed robot, the packed subspace
-    and the field's constants are read-only, everything else is writable).
+    are flagged as the callers' are (the packed robot, the packed subspace,
+    the field's constants and the link points' radii are read-only,
+    everything else is writable).
     ``make .venv/.installed`` runs this once (``python -m
     spp_service.model.compiled``) so that no service start and no test pays
     the compilation.
@@ -1154,6 +1235,7 @@ def warm_up() -> None:
         central_gradient(
             np.zeros(5), np.ones(5), robot, site, obs, obs, np.zeros(1), boxes, field, operational
         )
+    point_repulsion(np.zeros(5), robot, site, obs, obs, np.zeros(1), frozen(np.zeros(7)), field)
     forearm_field(
         np.zeros((1, 1, 2, 3)), np.zeros((1, 1, 2, 3)), np.zeros(2), obs, obs, np.zeros(1), 1.0
     )

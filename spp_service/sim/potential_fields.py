@@ -151,13 +151,19 @@ def _link_points(p: NDArray[np.float64]) -> Array:
     return out
 
 
+@functools.lru_cache(maxsize=16)
 def _point_radii(radii: tuple[float, float, float, float]) -> Array:
+    """The radii (7,) of the seven link points' spheres (read-only, built once)."""
     _, r1, r2, r3 = radii
-    return np.array([r1, r1, max(r1, r2), r2, max(r2, r3), r3, r3])
+    out = np.array([r1, r1, max(r1, r2), r2, max(r2, r3), r3, r3])
+    out.setflags(write=False)
+    return out
 
 
 def repulsive_step(scene: Scene, q: Array, params: PotentialFieldParams) -> tuple[Array, float]:
-    """Joint-space repulsion J^T F summed over link points and obstacles, and the smallest ρ (m).
+    """Joint-space repulsion J^T F summed over link points and obstacles, and the smallest ρ (m)
+    (the numpy reference of :func:`spp_service.model.compiled.point_repulsion`, which a
+    compiled scene uses).
 
     ``q`` is (5,). Returns the step (5,) in radians per tick (unclipped) and
     the smallest point-to-obstacle surface distance (inf without obstacles).
@@ -221,7 +227,20 @@ def field_step(
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
 
     def gradient() -> Array:
-        rep, _ = repulsive_step(scene, q, params)
+        if scene.compiled:
+            robot, site, obs_s, obs_e, obs_r, _ = scene.kernel_inputs()
+            rep, _ = compiled.point_repulsion(
+                np.ascontiguousarray(q, dtype=np.float64),
+                robot,
+                site,
+                obs_s,
+                obs_e,
+                obs_r,
+                _point_radii(scene.robot.radii_m),
+                _field_constants(params),
+            )
+        else:
+            rep, _ = repulsive_step(scene, q, params)
         out: Array = params.k_att * (goal - q) + rep
         return out
 

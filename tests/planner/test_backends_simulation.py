@@ -8,10 +8,11 @@ path (numba, the default scene backend) and in another on the reference
   hence the same tasks, ticks, faults and clearances. The compiled step
   builds its candidates with the reference's scalar operations in the same
   order, and its scoring takes the same decisions;
-- the centralised potential field: the same ticks, and configurations equal
-  to 1e-6 rad, not bit for bit. Its Jacobians are forward differences
-  (1e-6 rad), which turn the kinematics' rounding (1e-16 m) into 1e-10 in
-  the gradient, and a field's step follows the gradient continuously.
+- the potential fields, centralised and per robot: the same ticks, and
+  configurations equal to 1e-6 rad, not bit for bit. Their Jacobians are
+  forward differences (1e-6 rad), which turn the kinematics' rounding
+  (1e-16 m) into 1e-10 in the gradient, and a field's step follows the
+  gradient continuously.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+
+from spp_service.sim.simulation import PlannerKind
 
 _RUN = """
 import sys
@@ -38,7 +42,7 @@ if sys.argv[2] == "strategy":
     planner = PlannerKind.STRATEGY
 else:
     robots = tuple(RobotSpec(r) for r in ("r1", "r2", "r3"))
-    planner = PlannerKind.POTENTIAL_FIELDS_CENTRAL
+    planner = PlannerKind(sys.argv[2])
 spec = SimSpec(
     cell=cell,
     robots=robots,
@@ -73,6 +77,9 @@ def test_numba_and_numpy_scenes_give_the_same_simulation(tmp_path: Path) -> None
     np.testing.assert_array_equal(out["numba"], out["numpy"])
 
 
-def test_the_centralised_field_follows_the_reference_to_rounding(tmp_path: Path) -> None:
-    out = _trajectories(tmp_path, "central")
+@pytest.mark.parametrize(
+    "field", [PlannerKind.POTENTIAL_FIELDS_CENTRAL, PlannerKind.POTENTIAL_FIELDS]
+)
+def test_the_fields_follow_the_reference_to_rounding(tmp_path: Path, field: PlannerKind) -> None:
+    out = _trajectories(tmp_path, field.value)
     np.testing.assert_allclose(out["numba"], out["numpy"], rtol=0, atol=1e-6)

@@ -8,15 +8,19 @@ import numpy as np
 import pytest
 
 from spp_service.errors import ConfigError
+from spp_service.model import compiled
+from spp_service.model.cell import load_cell
 from spp_service.model.geometry import Capsules
 from spp_service.model.robot import RobotParams
-from spp_service.model.scene import Scene
+from spp_service.model.scene import Scene, robot_obstacles
 from spp_service.planner.params import default_step_params
 from spp_service.planner.step import Behaviour, StepParams, plan_step
 from spp_service.planner.subspace import STRATEGIES, make_subspace
 from spp_service.sim.potential_fields import (
     DEFAULT_PF,
     PotentialFieldParams,
+    _field_constants,
+    _point_radii,
     field_step,
     repulsive_step,
 )
@@ -123,3 +127,41 @@ def test_the_go_up_strategy_passes_the_pole_that_stops_the_field() -> None:
     assert step.arrived
     assert Behaviour.AROUND in behaviours
     assert Behaviour.DIRECTION_CHANGED not in behaviours
+
+
+def test_compiled_repulsion_is_the_reference_to_rounding() -> None:
+    """A compiled scene's repulsion against the numpy reference on random arms and peers.
+
+    Not bit for bit: the Jacobians are forward differences (1e-6 rad), which turn
+    the kinematics' rounding (1e-16 m) into 1e-10.
+    """
+    cell = load_cell("paper-1.1")
+    peers = [r for r in cell.robots if r.id != "r1"]
+    bases = np.array([r.base_m for r in peers])
+    yaws = np.array([r.yaw_rad for r in peers])
+    params = PotentialFieldParams(eta=1e-4, rho0_m=0.4, k_att=0.3)
+    rng = np.random.default_rng(8)
+    pushed = 0
+    for _ in range(300):
+        q = rng.uniform(-1.0, 1.0, 5) * np.array([1.5, 0.8, 1.2, 1.2, 2.0])
+        obstacles = robot_obstacles(cell.robot, bases, yaws, rng.uniform(-0.8, 0.8, (2, 2, 5)))
+        ref, ref_rho = repulsive_step(
+            Scene.in_cell(cell, "r1", obstacles, backend="numpy"), q, params
+        )
+        fast = Scene.in_cell(cell, "r1", obstacles, backend="numba")
+        robot, site, obs_s, obs_e, obs_r, _ = fast.kernel_inputs()
+        got, rho = compiled.point_repulsion(
+            q,
+            robot,
+            site,
+            obs_s,
+            obs_e,
+            obs_r,
+            _point_radii(cell.robot.radii_m),
+            _field_constants(params),
+        )
+        assert rho == pytest.approx(ref_rho, abs=1e-12)
+        scale = max(float(np.abs(ref).max()), 1e-12)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6 * scale)
+        pushed += bool(np.abs(ref).max() > 0)
+    assert pushed > 30  # many of the arms were within reach of a peer
