@@ -8,12 +8,17 @@ LOCK := requirements.lock
 
 .PHONY: cell test unit lint typecheck reproduce test-slow bench lock clean
 
+# pip brings uv (pinned by the lock too) and uv installs the rest: the same
+# pins, a few times faster. The bytecode is compiled at install, as pip does:
+# every `spp` process the tests start imports numpy, numba and Zenoh.
+UV := $(BIN)/uv pip install --quiet --compile-bytecode -c $(LOCK)
+
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
 # the test and the development tools.
 $(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c $(LOCK) -e '.[all,test,dev]'
+	$(BIN)/pip install --quiet -c $(LOCK) uv
+	$(UV) --python $(BIN)/python -e '.[all,test,dev]'
 	# compile the planner's hot path once, into numba's on-disk cache (docs/performance.md)
 	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
 	touch $(STAMP)
@@ -21,9 +26,9 @@ $(STAMP): pyproject.toml $(LOCK)
 # The layer check (import-linter) in a venv of its own; it reads the sources.
 TOOLS := .venv-tools
 TOOLS_STAMP := $(TOOLS)/.installed
-$(TOOLS_STAMP): $(LOCK)
-	$(PYTHON) -m venv $(TOOLS)
-	$(TOOLS)/bin/pip install --quiet -c $(LOCK) import-linter
+$(TOOLS_STAMP): $(LOCK) | $(STAMP)
+	$(PYTHON) -m venv --without-pip $(TOOLS)
+	$(UV) --python $(TOOLS)/bin/python import-linter
 	touch $(TOOLS_STAMP)
 
 ## The main job: the simulated three-robot cell with the embedded default configuration.
