@@ -36,14 +36,15 @@ cell: $(STAMP)
 	$(BIN)/spp cell
 
 ## Lint, type-check and run the default test suite (what CI runs). mypy runs
-## beside pytest, and pytest runs its test files on two workers: most of the
+## beside pytest, and pytest runs its test files on three workers: most of the
 ## suite waits on processes and sockets, not the CPU. A test file stays on one
-## worker, so the cells its module fixtures start are started once.
+## worker, so the cells its module fixtures start are started once; the files
+## go out in collection order, the long ones first (tests/conftest.py).
 test: $(STAMP) lint
 	$(MAKE) --no-print-directory -j2 typecheck unit
 
 unit: $(STAMP)
-	$(BIN)/pytest -n 2 --dist loadfile
+	$(BIN)/pytest -n 3 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP) $(TOOLS_STAMP)
 	$(BIN)/ruff check .

@@ -25,6 +25,40 @@ settings.register_profile("spp", deadline=None)
 settings.load_profile("spp")
 
 
+# The files that start cells, services or a browser, longest first: run first
+# (`make test` runs files on three workers in collection order), they do not
+# end the run alone while the other workers sit idle.
+_LONG_FILES = (
+    "console/test_console_browser.py",
+    "contract/test_zenoh_contract.py",
+    "ops/test_ops_cell.py",
+    "service/test_service.py",
+    "cellrun/test_cell_run.py",
+    "security/test_secured_cell.py",
+    "contract/test_acl_contract.py",
+    "offline/test_optimize_sim.py",
+    "service/test_safety.py",
+    "scorbot_acl/test_safety.py",
+    "scorbot_acl/test_cli.py",
+    "offline/test_problem1.py",
+    "scorbot_acl/test_faults.py",
+    "sim/test_reproduce_cli.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The long files first, in :data:`_LONG_FILES` order; the rest as collected."""
+
+    def rank(item: pytest.Item) -> int:
+        path = item.path.as_posix()
+        for i, name in enumerate(_LONG_FILES):
+            if path.endswith(f"/tests/{name}"):
+                return i
+        return len(_LONG_FILES)
+
+    items.sort(key=rank)  # stable: a file's own tests keep their order
+
+
 @pytest.fixture
 def new_endpoint() -> Callable[[], str]:
     """Factory of tcp endpoints on 127.0.0.1 whose port was free a moment ago."""
