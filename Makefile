@@ -8,16 +8,17 @@ LOCK := requirements.lock
 
 .PHONY: cell test unit lint typecheck reproduce test-slow bench lock clean
 
-# pip brings uv (pinned by the lock too) and uv installs the rest: the same
-# pins, a few times faster. The bytecode is compiled at install, as pip does:
-# every `spp` process the tests start imports numpy, numba and Zenoh.
+# The system's pip brings uv (pinned by the lock too) and uv installs the
+# rest, pip (for pip-tools) included: the same pins, a few times faster. The
+# bytecode is compiled at install, as pip does: every `spp` process the tests
+# start imports numpy, numba and Zenoh.
 UV := $(BIN)/uv pip install --quiet --compile-bytecode -c $(LOCK)
 
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
 # the test and the development tools.
 $(STAMP): pyproject.toml $(LOCK)
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet -c $(LOCK) uv
+	$(PYTHON) -m venv --without-pip $(VENV)
+	$(PYTHON) -m pip --python $(BIN)/python install --quiet -c $(LOCK) uv
 	$(UV) --python $(BIN)/python -e '.[all,test,dev]'
 	# compile the planner's hot path once, into numba's on-disk cache (docs/performance.md)
 	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
