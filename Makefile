@@ -8,12 +8,18 @@ LOCK := requirements.lock
 
 .PHONY: cell test unit lint typecheck reproduce test-slow bench lock clean
 
+# The system's pip brings uv (pinned by the lock too) and uv installs the
+# rest, pip (for pip-tools) included: the same pins, a few times faster. The
+# bytecode is compiled at install, as pip does: every `spp` process the tests
+# start imports numpy, numba and Zenoh.
+UV := $(BIN)/uv pip install --quiet --compile-bytecode -c $(LOCK)
+
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
 # the test and the development tools.
 $(STAMP): pyproject.toml $(LOCK)
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c $(LOCK) -e '.[all,test,dev]'
+	$(PYTHON) -m venv --without-pip $(VENV)
+	$(PYTHON) -m pip --python $(BIN)/python install --quiet -c $(LOCK) uv
+	$(UV) --python $(BIN)/python -e '.[all,test,dev]'
 	# compile the planner's hot path once, into numba's on-disk cache (docs/performance.md)
 	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
 	touch $(STAMP)
@@ -21,9 +27,9 @@ $(STAMP): pyproject.toml $(LOCK)
 # The layer check (import-linter) in a venv of its own; it reads the sources.
 TOOLS := .venv-tools
 TOOLS_STAMP := $(TOOLS)/.installed
-$(TOOLS_STAMP): $(LOCK)
-	$(PYTHON) -m venv $(TOOLS)
-	$(TOOLS)/bin/pip install --quiet -c $(LOCK) import-linter
+$(TOOLS_STAMP): $(LOCK) | $(STAMP)
+	$(PYTHON) -m venv --without-pip $(TOOLS)
+	$(UV) --python $(TOOLS)/bin/python import-linter
 	touch $(TOOLS_STAMP)
 
 ## The main job: the simulated three-robot cell with the embedded default configuration.
@@ -31,14 +37,15 @@ cell: $(STAMP)
 	$(BIN)/spp cell
 
 ## Lint, type-check and run the default test suite (what CI runs). mypy runs
-## beside pytest, and pytest runs its test files on two workers: most of the
+## beside pytest, and pytest runs its test files on three workers: most of the
 ## suite waits on processes and sockets, not the CPU. A test file stays on one
-## worker, so the cells its module fixtures start are started once.
+## worker, so the cells its module fixtures start are started once; the files
+## go out in collection order, the long ones first (tests/conftest.py).
 test: $(STAMP) lint
 	$(MAKE) --no-print-directory -j2 typecheck unit
 
 unit: $(STAMP)
-	$(BIN)/pytest -n 2 --dist loadfile
+	$(BIN)/pytest -n 3 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP) $(TOOLS_STAMP)
 	$(BIN)/ruff check .
