@@ -334,7 +334,8 @@ def client(cell: Cell) -> Iterator[Client]:
         for robot in ROBOTS:
             states.wait(lambda m, r=robot: m.robot == r, 15.0)  # type: ignore[misc]
             # and its token has reached this session (a query for tokens asks the peers)
-            alive_.wait(lambda m, k=c.key(robot, "alive"): m.key == k, 15.0)  # type: ignore[misc]
+            token = c.key(robot, "alive")
+            alive_.wait(lambda m, k=token: m.key == k, 15.0)  # type: ignore[misc]
         yield c
         for sub in subs:
             sub.undeclare()  # type: ignore[no-untyped-call]
