@@ -411,12 +411,16 @@ def test_state_messages_follow_the_contract(client: Client) -> None:
 
 
 def test_liveliness_token_of_every_robot(client: Client) -> None:
-    keys = sorted(
-        str(r.ok.key_expr)
-        for r in client.session.liveliness().get(f"spp/{client.cell}/robots/*/alive", timeout=5)
-        if r.ok is not None
-    )
-    assert keys == [client.key(r, "alive") for r in ROBOTS]
+    expected = [client.key(r, "alive") for r in ROBOTS]
+    # Asked again while the answer is short: at a busy start of the suite a first
+    # query has come back empty although this session had seen every token.
+    deadline = time.monotonic() + 30.0
+    while True:
+        replies = client.session.liveliness().get(f"spp/{client.cell}/robots/*/alive", timeout=5)
+        keys = sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+        if keys == expected or time.monotonic() > deadline:
+            break
+    assert keys == expected
     # the history subscriber saw them appear, and nothing went away
     seen = client.alive.since(0)
     assert {m.key for m in seen if m.kind == "PUT"} == set(keys)
