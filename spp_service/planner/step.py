@@ -116,7 +116,11 @@ def plan_step(
     Candidates ``ΔuF, Δ(uF + s uT)/√2, Δ s uT, Δ(−uF + s uT)/√2, −ΔuF``: the
     diagonals are scaled back to length Δ, so no step is longer than Δ. All
     candidates of both local directions, and ``q`` itself, are scored in one
-    batched :meth:`Scene.evaluate` call (clearance and validity together).
+    batched :meth:`Scene.evaluate` call (clearance and validity together); on
+    a compiled scene (:attr:`Scene.compiled`) a 5-DoF step is one call of
+    :func:`spp_service.model.compiled.step`, which scores the candidates in
+    the order of preference and stops at the first that qualifies (the same
+    decision).
     ``q`` (n,) rad has the subspace's dimension (5, or 3 for Problem 1, which
     the scene expands). A ``q`` off the plane keeps its offset: steps are
     added in joint space along ``u1``, ``u2``. Never returns a configuration
