@@ -165,9 +165,16 @@ def test_replay_slider_moves_the_arms(browser: webdriver.Chrome, tmp_path: Path)
         load(browser, console.url)
         assert browser.find_element(By.ID, "replay").is_displayed()
         assert not browser.find_element(By.ID, "dispatch").is_displayed()
-        if page(browser, "window.sppConsole.last.replay.playing"):
-            browser.find_element(By.ID, "replay-play").click()
-            wait(browser, lambda d: not page(d, "window.sppConsole.last.replay.playing"), 30)
+        # Paused through the page's own API: its play button toggles on the last frame
+        # the page has, which races with the replay reaching its end by itself.
+        status = browser.execute_async_script(
+            "const done = arguments[arguments.length - 1];"
+            "fetch('/api/replay', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+            " body: JSON.stringify({type: 'pause'})})"
+            ".then((r) => done(r.status), (e) => done(String(e)));"
+        )
+        assert status == 200, status
+        wait(browser, lambda d: not page(d, "window.sppConsole.last.replay.playing"), 30)
 
         def seek(t_s: float) -> dict[str, Any]:
             browser.execute_script(
