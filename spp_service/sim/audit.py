@@ -182,16 +182,17 @@ def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
     return out
 
 
-def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 30) -> Array:
-    """Lower bound, tight to 1e-6 of the segment length, of the distance from segments p0-p1
-    (..., 3) to a solid upright box, m (0 when touching or inside).
+def segment_box_distance(p0: Array, p1: Array, box: TraceBox) -> Array:
+    """Distance from segments p0-p1 (..., 3) to a solid upright box, m (0 when touching or
+    inside); exact to rounding.
 
-    The distance from a point moving along a line to a convex set is convex
-    in the line parameter, so a golden-section search on [0, 1] brackets the
-    minimum; after ``iterations`` the bracket has width w = 0.618^iterations
-    (5e-7 for 30), and since the distance is Lipschitz with the segment
-    length L in the parameter, the smallest value found minus L·w is a
-    guaranteed lower bound (what a conservative audit needs).
+    In the box's frame the point ``a + t b`` (t in [0, 1]) lies outside the
+    box along axis i by ``g_i(t) = max(|a_i + t b_i| - h_i, 0)``. The squared
+    distance, the sum of ``g_i²``, is convex and piecewise quadratic in t: its
+    knots are the six face crossings ``a_i + t b_i = ±h_i``. Between two knots
+    every ``g_i`` is either 0 or one linear function, so the minimum of each
+    piece is its stationary point clipped to the piece, and the distance is
+    the smallest of the seven pieces' minima.
     """
     c, s = np.cos(box.yaw_rad), np.sin(box.yaw_rad)
     center = np.asarray(box.center_m)
@@ -203,39 +204,44 @@ def segment_box_distance(p0: Array, p1: Array, box: TraceBox, iterations: int = 
             [c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1
         )
 
-    a0 = to_box(np.asarray(p0, dtype=np.float64))
-    a1 = to_box(np.asarray(p1, dtype=np.float64))
-    seg = a1 - a0
-
-    def dist(t: Array) -> Array:
-        pt = a0 + t[..., None] * seg
-        out = np.maximum(np.abs(pt) - half, 0.0)
-        res: Array = np.sqrt(np.einsum("...i,...i->...", out, out))
-        return res
-
-    inv_phi = (np.sqrt(5.0) - 1.0) / 2.0
-    lo = np.zeros(a0.shape[:-1])
-    hi = np.ones(a0.shape[:-1])
-    x1 = hi - inv_phi * (hi - lo)
-    x2 = lo + inv_phi * (hi - lo)
-    f1, f2 = dist(x1), dist(x2)
-    for _ in range(iterations):
-        left = f1 <= f2  # the minimum lies in [lo, x2]
-        hi = np.where(left, x2, hi)
-        lo = np.where(left, lo, x1)
-        x_new = np.where(left, hi - inv_phi * (hi - lo), lo + inv_phi * (hi - lo))
-        f_new = dist(x_new)
-        x1, x2, f1, f2 = (
-            np.where(left, x_new, x2),
-            np.where(left, x1, x_new),
-            np.where(left, f_new, f2),
-            np.where(left, f1, f_new),
-        )
-    ends = np.minimum(dist(np.zeros_like(lo)), dist(np.ones_like(lo)))
-    length = np.sqrt(np.einsum("...i,...i->...", seg, seg))
-    found = np.minimum(np.minimum(f1, f2), ends)
-    result: Array = np.minimum(ends, np.maximum(found - length * (hi - lo), 0.0))
+    a_all = to_box(np.asarray(p0, dtype=np.float64))
+    b_all = to_box(np.asarray(p1, dtype=np.float64)) - a_all
+    shape = np.broadcast_shapes(a_all.shape, b_all.shape)
+    a_flat = np.broadcast_to(a_all, shape).reshape(-1, 3)
+    b_flat = np.broadcast_to(b_all, shape).reshape(-1, 3)
+    out = np.empty(a_flat.shape[0])
+    for lo in range(0, a_flat.shape[0], _BOX_CHUNK):  # chunks small enough to stay in cache
+        chunk = slice(lo, lo + _BOX_CHUNK)
+        out[chunk] = _local_box_distance(a_flat[chunk], b_flat[chunk], half)
+    result: Array = out.reshape(shape[:-1])
     return result
+
+
+_BOX_CHUNK = 2048  # segments per chunk of :func:`segment_box_distance`
+
+
+def _local_box_distance(a: Array, b: Array, half: Array) -> Array:
+    """:func:`segment_box_distance` of segments ``a + t b`` (k, 3) in the box's frame."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossings = np.concatenate([(-half - a) / b, (half - a) / b], axis=-1)  # (..., 6)
+    crossings = np.where(np.isfinite(crossings), np.clip(crossings, 0.0, 1.0), 0.0)
+    ends = np.broadcast_to(np.array([0.0, 1.0]), (*a.shape[:-1], 2))
+    knots = np.sort(np.concatenate([ends, crossings], axis=-1), axis=-1)  # (..., 8)
+    lo, hi = knots[..., :-1], knots[..., 1:]  # the seven pieces (..., 7)
+    a_, b_ = a[..., None, :], b[..., None, :]
+    middle = a_ + (0.5 * (lo + hi))[..., None] * b_  # (..., 7, 3)
+    # On a piece, axis i is outside above the box (+1), below it (-1) or within (0),
+    # and g_i = side * (a_i + t b_i) - h_i where it is outside.
+    side = np.where(middle > half, 1.0, 0.0) - np.where(middle < -half, 1.0, 0.0)
+    alpha = side * a_ - np.abs(side) * half
+    beta = side * b_
+    bb = np.einsum("...i,...i->...", beta, beta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(bb > 0.0, -np.einsum("...i,...i->...", alpha, beta) / bb, lo)
+    t = np.clip(t, lo, hi)
+    gap = alpha + beta * t[..., None]
+    out: Array = np.sqrt(np.einsum("...i,...i->...", gap, gap).min(axis=-1))
+    return out
 
 
 def _lever_arms(robot: TraceRobot) -> Array:
@@ -278,15 +284,30 @@ class _Pair:
     tool_contact: bool = False  # tool against a box: a contact, not an overlap
 
 
-def _pair_distance(header: TraceHeader, pair: _Pair, qa: Array, qb: Array | None) -> Array:
-    """Min surface distance of the pair at qa (n, 5) and qb (n, 5) (robot pairs): (n,)."""
+Segments = tuple[Array, Array]
+"""Capsule axes of a robot at n configurations: starts and ends (n, 4, 3) (:func:`_segments`)."""
+
+
+def _pair_distance(
+    header: TraceHeader,
+    pair: _Pair,
+    qa: Array,
+    qb: Array | None,
+    segments_a: Segments | None = None,
+    segments_b: Segments | None = None,
+) -> Array:
+    """Min surface distance of the pair at qa (n, 5) and qb (n, 5) (robot pairs): (n,).
+
+    ``segments_a`` and ``segments_b``: the robots' capsule axes at qa and qb
+    when already known (every pair of a robot shares those of the trace's ticks).
+    """
     ra = header.robots[pair.ia]
-    sa, ea = _segments(ra, qa)  # (n, 4, 3)
+    sa, ea = segments_a if segments_a is not None else _segments(ra, qa)  # (n, 4, 3)
     rad_a = np.asarray(ra.radii_m)
     ib, box = pair.ib, pair.box
     if ib is not None and qb is not None:
         rb = header.robots[ib]
-        sb, eb = _segments(rb, qb)
+        sb, eb = segments_b if segments_b is not None else _segments(rb, qb)
         rad_b = np.asarray(rb.radii_m)
         d = segment_distance(
             sa[:, :, None, :], ea[:, :, None, :], sb[:, None, :, :], eb[:, None, :, :]
@@ -364,9 +385,10 @@ def audit_trace(
     overlaps = uncertified = contacts = samples = 0
     min_robot = min_box = min_tool = min_lower = float("inf")
     events: list[AuditEvent] = []
+    at_ticks = [_segments(r, q[:, i, :]) for i, r in enumerate(header.robots)]
     for pair in robot_pairs + box_pairs + tool_pairs:
         m_pair = motion[:, pair.ia] + (motion[:, pair.ib] if pair.ib is not None else 0.0)
-        out = _audit_pair(header, q, pair, m_pair, resolution_m, split)
+        out = _audit_pair(header, q, pair, m_pair, resolution_m, split, at_ticks)
         samples += out.samples
         if pair.tool_contact:
             contacts += int((out.overlap | out.unproven).sum())
@@ -425,12 +447,22 @@ def _audit_pair(
     m_pair: Array,
     resolution_m: float,
     split: int,
+    at_ticks: list[Segments],
 ) -> _PairOutcome:
-    """Audit one pair over every interval, refining where the swept bound is not positive."""
+    """Audit one pair over every interval, refining where the swept bound is not positive.
+
+    ``at_ticks``: every robot's capsule axes at the trace's ticks."""
     n_int = q.shape[0] - 1
     ib = pair.ib
     qb_all = q[:, ib, :] if ib is not None else None
-    d_nodes = _pair_distance(header, pair, q[:, pair.ia, :], qb_all)
+    d_nodes = _pair_distance(
+        header,
+        pair,
+        q[:, pair.ia, :],
+        qb_all,
+        at_ticks[pair.ia],
+        at_ticks[ib] if ib is not None else None,
+    )
     samples = d_nodes.size
     k = np.arange(n_int)
     d0, d1 = d_nodes[:-1], d_nodes[1:]

@@ -57,6 +57,7 @@ their current configurations (no commanded ones: the step is synchronous).
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -262,7 +263,7 @@ def _bounded_step(
     """
     p = scene.robot
     to_goal = goal - q
-    dist = float(np.linalg.norm(to_goal))
+    dist = math.sqrt(float(to_goal @ to_goal))  # np.linalg.norm's own sum, without its checks
     if dist <= delta_rad:
         clearance, valid = scene.evaluate(goal[None])
         if bool(valid[0]):
@@ -271,10 +272,10 @@ def _bounded_step(
     else:
         straight = q + to_goal * (delta_rad / dist)
     step = gradient()
-    norm = float(np.linalg.norm(step))
+    norm = math.sqrt(float(step @ step))
     if norm > delta_rad:
         step *= delta_rad / norm
-    q_next = np.clip(q + step, np.asarray(p.lower_rad), np.asarray(p.upper_rad))
+    q_next = np.minimum(np.maximum(q + step, p.lower_rad), p.upper_rad)  # np.clip, bit for bit
     clearance, valid = scene.evaluate(np.stack([q_next, q, straight]))
     blocked = bool(clearance[2] <= h_m)
     if not bool(valid[0]):

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -484,6 +485,8 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     reach = influence + 2.0 * max_point_speed_m_per_rad(cell.robot) * spec.step.delta_rad
     if not spec.prune:
         reach = math.inf
+    # the peers' radii as the obstacles of a tick stack them: each peer now and next
+    tiled_radii = [np.tile(radii, k) for k in range(2 * n - 1)]
     caps_now = [placed[i].capsules(robots[i].q) for i in range(n)]
     gaps = _pairwise_clearance(caps_now, radii)
     k = 0
@@ -497,9 +500,11 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
             rob = robots[i]
             near = [j for j in range(n) if j != i and gaps[i, j] <= reach]
             seen = no_commands if central else caps_next
-            decided = _decide(spec, rob, k, placed[i], i, near, caps_now, seen, radii, records)
+            decided = _decide(
+                spec, rob, k, placed[i], i, near, caps_now, seen, tiled_radii, records
+            )
             q_next[i] = decided
-            moved = not np.array_equal(decided, q_now[i])
+            moved = decided is not q_now[i] and not np.array_equal(decided, q_now[i])
             caps_next[i] = placed[i].capsules(decided) if moved else None
         for i, rob in enumerate(robots):
             rob.q = q_next[i]
@@ -550,9 +555,13 @@ def _obstacles(
     near: list[int],
     caps_now: list[tuple[Array, Array]],
     caps_next: list[tuple[Array, Array] | None],
-    radii: Array,
+    tiled_radii: Sequence[Array],
 ) -> Capsules:
-    """The peers ``near`` at q and, where already decided and moving, at q_cmd."""
+    """The peers ``near`` at q and, where already decided and moving, at q_cmd.
+
+    ``tiled_radii[k]``: the robot's capsule radii repeated k times. The capsules
+    come from the kinematics, finite, and are taken as they are.
+    """
     starts, ends = [], []
     for j in near:
         starts.append(caps_now[j][0])
@@ -563,9 +572,8 @@ def _obstacles(
             ends.append(nxt[1])
     if not starts:
         return Capsules.empty()
-    s = np.concatenate(starts)
-    return Capsules(
-        starts=s, ends=np.concatenate(ends), radii=np.tile(radii, s.shape[0] // radii.shape[0])
+    return Capsules.of_kernel(
+        np.concatenate(starts), np.concatenate(ends), tiled_radii[len(starts)]
     )
 
 
@@ -656,7 +664,7 @@ def _decide(
     near: list[int],
     caps_now: list[tuple[Array, Array]],
     caps_next: list[tuple[Array, Array] | None],
-    radii: Array,
+    tiled_radii: Sequence[Array],
     records: list[TaskRecord],
 ) -> Array:
     """The robot's command for tick k+1 with the peers ``near`` as obstacles.
@@ -680,7 +688,7 @@ def _decide(
             rob.waiting -= 1
             return rob.q
         _start_task(spec, rob, k)
-    scene = place.scene(_obstacles(near, caps_now, caps_next, radii), caps_now[i])
+    scene = place.scene(_obstacles(near, caps_now, caps_next, tiled_radii), caps_now[i])
     goal = rob.work.ends[rob.task + 1]
     if spec.planner is PlannerKind.STRATEGY:
         assert rob.subspace is not None
