@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Every install takes its versions from here (robot PCs too: deploy/INSTALL.md).
 LOCK := requirements.lock
 
-.PHONY: cell test unit lint typecheck reproduce test-slow bench lock clean
+.PHONY: cell test checks unit lint typecheck reproduce test-slow bench lock clean
 
 # The system's pip brings uv (pinned by the lock too) and uv installs the
 # rest, pip (for pip-tools) included: the same pins, a few times faster. The
@@ -20,9 +20,15 @@ $(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv --without-pip $(VENV)
 	$(PYTHON) -m pip --python $(BIN)/python install --quiet -c $(LOCK) uv
 	$(UV) --python $(BIN)/python -e '.[all,test,dev]'
-	# compile the planner's hot path once, into numba's on-disk cache (docs/performance.md)
-	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
 	touch $(STAMP)
+
+# The planner's hot path compiled once, into numba's on-disk cache
+# (docs/performance.md): about 30 s on one core, which `make test` spends
+# beside the lint and the type check.
+WARM := $(VENV)/.compiled
+$(WARM): $(STAMP)
+	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
+	touch $(WARM)
 
 # The layer check (import-linter) in a venv of its own; it reads the sources.
 TOOLS := .venv-tools
@@ -33,18 +39,22 @@ $(TOOLS_STAMP): $(LOCK) | $(STAMP)
 	touch $(TOOLS_STAMP)
 
 ## The main job: the simulated three-robot cell with the embedded default configuration.
-cell: $(STAMP)
+cell: $(WARM)
 	$(BIN)/spp cell
 
-## Lint, type-check and run the default test suite (what CI runs). mypy runs
-## beside pytest, and pytest runs its test files on three workers: most of the
-## suite waits on processes and sockets, not the CPU. A test file stays on one
-## worker, so the cells its module fixtures start are started once; the files
-## go out in collection order, the long ones first (tests/conftest.py).
-test: $(STAMP) lint
-	$(MAKE) --no-print-directory -j2 typecheck unit
+## Lint, type-check and run the default test suite (what CI runs). The lint
+## and mypy run beside the compilation of the hot path, then pytest runs its
+## test files on three workers: most of the suite waits on processes and
+## sockets, not the CPU. A test file stays on one worker, so the cells its
+## module fixtures start are started once; the files go out in collection
+## order, the long ones first (tests/conftest.py).
+test: $(STAMP)
+	$(MAKE) --no-print-directory -j2 checks unit
 
-unit: $(STAMP)
+checks: lint
+	$(MAKE) --no-print-directory typecheck
+
+unit: $(WARM)
 	$(BIN)/pytest -n 3 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP) $(TOOLS_STAMP)
@@ -56,15 +66,15 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 ## The paper's on-line results (Tables II and III).
-reproduce: $(STAMP)
+reproduce: $(WARM)
 	$(BIN)/spp reproduce table2
 	$(BIN)/spp reproduce table3
 
 ## Long statistical runs.
-test-slow: $(STAMP)
+test-slow: $(WARM)
 	$(BIN)/pytest -m slow
 
-bench: $(STAMP)
+bench: $(WARM)
 	$(BIN)/spp bench tick
 
 ## Re-pin every dependency after pyproject.toml changed (keeps the pins it can;
