@@ -451,6 +451,7 @@ class ScorbotDriver(ArmDriver):
         try:
             check_reply(reply, self._session.history)
             self._fresh = self._reading(reply)
+            self._stats.readings += 1
             self._consecutive_garbled = 0
         except ControllerError as exc:
             self._on_controller_error(exc, reply.command)

@@ -63,6 +63,7 @@ class LinkStats:
     retries: int
     resyncs: int
     reconnects: int
+    readings: int
     read_errors: int
     garbled: int
     pauses: int
@@ -96,6 +97,7 @@ class StatsRecorder:
         self.retries = 0
         self.resyncs = 0
         self.reconnects = 0
+        self.readings = 0  # streamed LISTPV replies read (read_errors: those that were not)
         self.read_errors = 0
         self.garbled = 0
         self.pauses = 0
@@ -148,6 +150,7 @@ class StatsRecorder:
             retries=self.retries,
             resyncs=self.resyncs,
             reconnects=self.reconnects,
+            readings=self.readings,
             read_errors=self.read_errors,
             garbled=self.garbled,
             pauses=self.pauses,

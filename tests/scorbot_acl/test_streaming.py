@@ -47,9 +47,13 @@ async def test_streamed_ticks_follow_the_waypoints_within_budget(
     last = arm.calibration.to_counts(_waypoint(TICKS))
     assert tuple(round(c) for c in sim.joint_counts()) == last
 
-    # Joints were measured at least every other tick ...
-    assert len(readings) >= TICKS // 2
-    assert all(k + 2 in readings for k in readings if k + 2 <= TICKS)
+    # Joints were asked for every other tick and every answer but the last one's was
+    # read (a starved process may read two answers between two ticks: the newer is
+    # returned) ...
+    assert [t.read for t in arm.tick_history()] == [k % 2 == 0 for k in range(TICKS)]
+    assert arm.stats.readings >= TICKS // 2 - 1
+    assert arm.stats.read_errors == 0
+    assert len(readings) >= TICKS // 4
     # ... and each measurement lies on the commanded path, a few ticks behind at most.
     for k, reading in readings.items():
         nearest = min(
