@@ -24,9 +24,12 @@ $(STAMP): pyproject.toml $(LOCK)
 
 # The planner's hot path compiled once, into numba's on-disk cache
 # (docs/performance.md): about 30 s on one core, which `make test` spends
-# beside the lint and the type check.
+# beside the lint and the type check. numba keys its cache on the source
+# files, so an edit of one compiles again here, not in every process the
+# tests start.
 WARM := $(VENV)/.compiled
-$(WARM): $(STAMP)
+JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py
+$(WARM): $(STAMP) $(JITTED)
 	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
 	touch $(WARM)
 
