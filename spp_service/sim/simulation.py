@@ -306,7 +306,7 @@ class _Placed:
     yaw_rad: float
     valid_boxes: tuple[Box, ...]
     arm_boxes: tuple[Box, ...]
-    arm_box_tops_m: Array
+    arm_box_tops_m: tuple[float, ...]
     table_top_z_m: float
     margin_m: float
     all_boxes: tuple[Box, ...] = ()
@@ -339,7 +339,7 @@ class _Placed:
             yaw_rad=float(pl.yaw_rad),
             valid_boxes=tuple(valid_boxes),
             arm_boxes=tuple(arm_boxes),
-            arm_box_tops_m=np.array([float(b.center[2] + b.size[2] / 2) for b in arm_boxes]),
+            arm_box_tops_m=tuple(float(b.center[2] + b.size[2] / 2) for b in arm_boxes),
             table_top_z_m=top_z,
             # a candidate moves any point by at most L·Δ; below h plus that a box may matter
             margin_m=h_m + max_point_speed_m_per_rad(p) * delta_rad + arm_radius,
@@ -351,8 +351,9 @@ class _Placed:
         near = (True,) * len(self.arm_boxes)
         if caps is not None and self.arm_boxes:
             # lowest point of the upper arm and forearm axes (capsules 1 and 2)
-            low = min(float(caps[0][1:3, 2].min()), float(caps[1][1:3, 2].min()))
-            near = tuple((low - self.arm_box_tops_m <= self.margin_m).tolist())
+            starts, ends = caps
+            low = float(min(starts[1, 2], starts[2, 2], ends[1, 2], ends[2, 2]))
+            near = tuple(low - top <= self.margin_m for top in self.arm_box_tops_m)
         empty = self._scenes.get(near)
         if empty is None:
             boxes = self.valid_boxes + tuple(
@@ -504,7 +505,7 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
                 spec, rob, k, placed[i], i, near, caps_now, seen, tiled_radii, records
             )
             q_next[i] = decided
-            moved = decided is not q_now[i] and not np.array_equal(decided, q_now[i])
+            moved = decided is not q_now[i] and bool((decided != q_now[i]).any())
             caps_next[i] = placed[i].capsules(decided) if moved else None
         for i, rob in enumerate(robots):
             rob.q = q_next[i]
@@ -534,8 +535,8 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
 def _pairwise_clearance(caps: list[tuple[Array, Array]], radii: Array) -> Array:
     """Surface distance (n, n) between every two robots' capsules (inf on the diagonal), m."""
     n = len(caps)
-    starts = np.stack([c[0] for c in caps])  # (n, 4, 3)
-    ends = np.stack([c[1] for c in caps])
+    starts = np.concatenate([c[0] for c in caps]).reshape(n, -1, 3)  # (n, 4, 3)
+    ends = np.concatenate([c[1] for c in caps]).reshape(n, -1, 3)
     if DEFAULT_BACKEND == "numba":
         result: Array = compiled.pairwise_clearance(starts, ends, radii)
         return result
