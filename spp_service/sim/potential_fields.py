@@ -276,7 +276,7 @@ def _bounded_step(
     if norm > delta_rad:
         step *= delta_rad / norm
     q_next = np.minimum(np.maximum(q + step, p.lower_rad), p.upper_rad)  # np.clip, bit for bit
-    clearance, valid = scene.evaluate(np.stack([q_next, q, straight]))
+    clearance, valid = scene.evaluate(np.array([q_next, q, straight]))
     blocked = bool(clearance[2] <= h_m)
     if not bool(valid[0]):
         return FieldStep(q.copy(), float(clearance[1]), False, True, blocked)

@@ -516,7 +516,7 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
                 rob.min_clearance = min(rob.min_clearance, float(gaps[i].min()))
             if rob.arrived:
                 _finish_task(spec, rob, k + 1, arrived=True, records=records)
-        trajectory.append(np.stack(q_next))
+        trajectory.append(np.array(q_next))
         k += 1
     traj = np.stack(trajectory)
     audit = None
@@ -714,7 +714,8 @@ def _decide(
         rob.went_around = True
     rob.arrived = fs.arrived
     # A field whose step vanishes before the goal is stuck in a local minimum.
-    if not fs.arrived and float(np.linalg.norm(fs.q_next - rob.q)) < spec.faults.stuck_step_rad:
+    moved = fs.q_next - rob.q
+    if not fs.arrived and math.sqrt(float(moved @ moved)) < spec.faults.stuck_step_rad:
         rob.still_ticks += 1
         rob.stuck = rob.stuck or rob.still_ticks >= spec.faults.stuck_ticks
     else:
