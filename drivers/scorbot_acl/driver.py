@@ -940,6 +940,7 @@ class ScorbotDriver(ArmDriver):
         self._rx_count += len(data)
         self._stats.count_bytes(into=len(data))
         self._last_rx = asyncio.get_running_loop().time()
+        prompts, state = self._session.prompts, self._session.state
         answer = self._session.receive(data)
         if not self._session.pending and self._transport is not None:
             self._transport.note_line_drained()
@@ -959,7 +960,11 @@ class ScorbotDriver(ArmDriver):
             task.add_done_callback(self._background.discard)
         self._on_signals()
         self._session.unsolicited.clear()
-        self._event.set()
+        # Wake the waiting exchange only when a reply closed or the exchange changed
+        # state: a reply arrives in a few dozen chunks, and a wake-up per chunk would
+        # cost more than the tick's planning.
+        if self._session.prompts != prompts or self._session.state is not state:
+            self._event.set()
 
     async def _write_quietly(self, data: bytes) -> None:
         try:
