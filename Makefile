@@ -9,10 +9,11 @@ LOCK := requirements.lock
 .PHONY: cell test checks unit lint typecheck reproduce test-slow bench lock clean
 
 # The system's pip brings uv (pinned by the lock too) and uv installs the
-# rest, pip (for pip-tools) included: the same pins, a few times faster. The
-# bytecode is compiled at install, as pip does: every `spp` process the tests
-# start imports numpy, numba and Zenoh.
-UV := $(BIN)/uv pip install --quiet --compile-bytecode -c $(LOCK)
+# rest, pip (for pip-tools) included: the same pins, a few times faster. No
+# bytecode is compiled at install: Python compiles a module the first time a
+# process imports it and keeps the result, and compiling all of site-packages
+# up front takes three times as long as the install itself.
+UV := $(BIN)/uv pip install --quiet -c $(LOCK)
 
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
 # the test and the development tools.
@@ -23,15 +24,18 @@ $(STAMP): pyproject.toml $(LOCK)
 	touch $(STAMP)
 
 # The planner's hot path compiled once, into numba's on-disk cache
-# (docs/performance.md): about 30 s on one core, which `make test` spends
-# beside the lint and the type check. numba keys its cache on the source
-# files, so an edit of one compiles again here, not in every process the
-# tests start.
+# (docs/performance.md): its two parts (the candidates' evaluation, the step)
+# compile side by side in about 20 s, while `make test` runs nothing else. numba
+# keys its cache on the source files, so an edit of one compiles again here,
+# not in every process the tests start.
 WARM := $(VENV)/.compiled
 JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py
-$(WARM): $(STAMP) $(JITTED)
-	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up()'
+WARM_PARTS := $(VENV)/.compiled-evaluation $(VENV)/.compiled-step
+$(WARM): $(WARM_PARTS)
 	touch $(WARM)
+$(VENV)/.compiled-%: $(STAMP) $(JITTED)
+	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up(["$*"])'
+	touch $@
 
 # The layer check (import-linter) in a venv of its own; it reads the sources.
 TOOLS := .venv-tools
@@ -45,14 +49,14 @@ $(TOOLS_STAMP): $(LOCK) | $(STAMP)
 cell: $(WARM)
 	$(BIN)/spp cell
 
-## Lint, type-check and run the default test suite (what CI runs). The lint
-## and mypy run beside the compilation of the hot path, then pytest runs its
-## test files on three workers: most of the suite waits on processes and
-## sockets, not the CPU. A test file stays on one worker, so the cells its
-## module fixtures start are started once; the files go out in collection
-## order, the long ones first (tests/conftest.py).
+## Lint, type-check and run the default test suite (what CI runs). The two
+## parts of the hot path compile first, side by side; then pytest runs its
+## test files on three workers, and the lint and mypy beside it: most of the
+## suite waits on processes and sockets, not the CPU. A test file stays on one
+## worker, so the cells its module fixtures start are started once; the files
+## go out in collection order, the long ones first (tests/conftest.py).
 test: $(STAMP)
-	$(MAKE) --no-print-directory -j2 checks unit
+	$(MAKE) --no-print-directory -j2 unit checks
 
 checks: lint
 	$(MAKE) --no-print-directory typecheck

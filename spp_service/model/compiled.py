@@ -32,7 +32,7 @@ imports numba, which takes about 0.3 s; callers import it lazily.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -1199,19 +1199,28 @@ def forearm_field(
     return out
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every entry point, with inputs of the real types.
+#: The parts of :func:`warm_up`, each compiled on its own (``make`` runs them side by side).
+WARM_UP_PARTS = ("evaluation", "step")
 
+
+def warm_up(parts: Sequence[str] = WARM_UP_PARTS) -> None:
+    """Compile (or load from the cache) the entry points, with inputs of the real types.
+
+    ``parts``: "evaluation" (candidate scoring, capsules, clearances, the
+    potential fields) and "step" (the on-line step); both by default.
     numba compiles one specialisation per combination of argument types, a
     read-only array being another type than a writable one: the inputs here
     are flagged as the callers' are (the packed robot, the packed subspace,
     the field's constants and the link points' radii are read-only,
     everything else is writable).
-    ``make .venv/.installed`` runs this once (``python -m
-    spp_service.model.compiled``) so that no service start and no test pays
-    the compilation.
+    ``make .venv/.compiled`` runs this once, so that no service start and no
+    test pays the compilation.
     """
     from spp_service.model.geometry import BoxSet
+
+    unknown = set(parts) - set(WARM_UP_PARTS)
+    if unknown:
+        raise ValueError(f"warm-up parts {sorted(unknown)}: known are {WARM_UP_PARTS}")
 
     def frozen(arr: FloatArray) -> FloatArray:
         arr.setflags(write=False)
@@ -1223,10 +1232,13 @@ def warm_up() -> None:
     seg = np.zeros((2, 3))
     boxes = BoxSet([]).packed
     site = pack_site(np.zeros(3), 0.0, 0.0, seg)
+    if "step" in parts:
+        subspace = frozen(pack_subspace(np.zeros(5), np.eye(2, 5), np.zeros(5), np.zeros(2)))
+        step(np.zeros(5), subspace, 1, 0.1, 0.1, robot, site, obs, obs, np.zeros(1), boxes)
+    if "evaluation" not in parts:
+        return
     evaluate(q, robot, site, obs, obs, np.zeros(1), boxes)
     evaluate_points(np.zeros((2, 6, 3)), q, robot, site, obs, obs, np.zeros(1), boxes)
-    subspace = frozen(pack_subspace(np.zeros(5), np.eye(2, 5), np.zeros(5), np.zeros(2)))
-    step(np.zeros(5), subspace, 1, 0.1, 0.1, robot, site, obs, obs, np.zeros(1), boxes)
     robot_capsules(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2, 5)), robot)
     segment_distances(seg, seg, seg, seg)
     pairwise_clearance(np.zeros((2, 4, 3)), np.ones((2, 4, 3)), np.zeros(4))

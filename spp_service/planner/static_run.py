@@ -23,6 +23,7 @@ outcomes are compared with the Python loop in tests/planner/test_static_run.py.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,7 @@ from spp_service.model.compiled import (
     CANDIDATES,
     STEP_DIRECTION_CHANGED,
     STEP_HOLD,
+    WARM_UP_PARTS,
     candidates,
     choose,
     jit,
@@ -153,15 +155,17 @@ def run_static(
     return StaticRun(bool(success), REASONS[int(code)], int(steps), float(min_clear))
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) the compiled kernels, this module's included, with
-    inputs of the real types (:func:`spp_service.model.compiled.warm_up`)."""
+def warm_up(parts: Sequence[str] = WARM_UP_PARTS) -> None:
+    """Compile (or load from the cache) the compiled kernels, this module's run with the
+    "step" part, with inputs of the real types (:func:`spp_service.model.compiled.warm_up`)."""
     from spp_service.model import compiled
     from spp_service.model.cell import load_cell
     from spp_service.planner.params import default_step_params
     from spp_service.planner.subspace import alpha_subspace
 
-    compiled.warm_up()
+    compiled.warm_up(parts)
+    if "step" not in parts:
+        return
     cell = load_cell("paper-0.8")
     scene = Scene.in_cell(cell, cell.robots[0].id)
     qi = np.zeros(3)
