@@ -9,11 +9,16 @@ LOCK := requirements.lock
 .PHONY: cell test checks unit lint typecheck reproduce test-slow bench lock clean
 
 # The system's pip brings uv (pinned by the lock too) and uv installs the
-# rest, pip (for pip-tools) included: the same pins, a few times faster. No
-# bytecode is compiled at install: Python compiles a module the first time a
-# process imports it and keeps the result, and compiling all of site-packages
-# up front takes three times as long as the install itself.
+# rest, pip (for pip-tools) included: the same pins, a few times faster.
 UV := $(BIN)/uv pip install --quiet -c $(LOCK)
+
+# Python compiles a module the first time a process imports it and keeps the
+# bytecode (__pycache__), even where the environment says not to: the tests
+# start a hundred processes that import numpy, numba and Zenoh, and each would
+# compile them again. That is also why nothing is compiled at install, which
+# would take three times as long as the install itself for modules mostly
+# never imported.
+unexport PYTHONDONTWRITEBYTECODE
 
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
 # the test and the development tools.

@@ -348,18 +348,22 @@ def client(cell: Cell) -> Iterator[Client]:
 
 def test_cell_flags_name_listen_and_json_summary() -> None:
     """``spp cell --jobs 0 --duration S --name N --listen EP --json``: states appear under
-    ``spp/N/`` at EP while it runs; exit 0 (no job, no overlap) with the §10 keys."""
+    ``spp/N/`` at EP while it runs; exit 0 (no job, no overlap) with the §10 keys.
+
+    One robot: the flags and the document do not depend on how many there are
+    (the module's cell has three)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_ports(1)[0]}"
     name = f"{CELL}x"
     args = ["--jobs", "0", "--duration", "4", "--name", name, "--listen", endpoint]
-    with CellProcess([*args, "--seed", "5", "--json", "--quiet", "--insecure"]) as proc:
+    with CellProcess(
+        [*args, "--robots", "1", "--seed", "5", "--json", "--quiet", "--insecure"]
+    ) as proc:
         proc.wait_ready(90)
         session = zenoh.open(zenoh_config("client", endpoint))
         try:
             rec = Recorder()
             sub = session.declare_subscriber(f"spp/{name}/robots/*/state", rec)
-            for robot in ROBOTS:
-                rec.wait(lambda m, r=robot: m.robot == r, 15.0)  # type: ignore[misc]
+            rec.wait(lambda m: m.robot == "r1", 15.0)
             sub.undeclare()  # type: ignore[no-untyped-call]
         finally:
             session.close()  # type: ignore[no-untyped-call]
