@@ -56,7 +56,7 @@ cell: $(WARM)
 
 ## Lint, type-check and run the default test suite (what CI runs). The two
 ## parts of the hot path compile first, side by side; then pytest runs its
-## test files on three workers, and the lint and mypy beside it: most of the
+## test files on four workers, and the lint and mypy beside it: most of the
 ## suite waits on processes and sockets, not the CPU. A test file stays on one
 ## worker, so the cells its module fixtures start are started once; the files
 ## go out in collection order, the long ones first (tests/conftest.py).
@@ -67,7 +67,7 @@ checks: lint
 	$(MAKE) --no-print-directory typecheck
 
 unit: $(WARM)
-	$(BIN)/pytest -n 3 --dist loadfile --no-loadscope-reorder
+	$(BIN)/pytest -n 4 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP) $(TOOLS_STAMP)
 	$(BIN)/ruff check .

@@ -26,7 +26,7 @@ settings.load_profile("spp")
 
 
 # The files that start cells, services or a browser, longest first: run first
-# (`make test` runs files on three workers in collection order), they do not
+# (`make test` runs files on four workers in collection order), they do not
 # end the run alone while the other workers sit idle.
 _LONG_FILES = (
     "console/test_console_browser.py",

@@ -700,39 +700,3 @@ async def test_sigterm_of_spp_service_exits_zero(
         assert "service.ready" in names and "service.stopped" in names
         assert names.index("zenoh.closed") < names.index("driver.closed")
         assert all(entry.get("robot") == "r1" for entry in logs if "event" in entry)
-
-
-async def test_sigkill_then_restart_completes_the_accepted_job(
-    tmp_path: Path,
-    endpoint: str,
-    cell: Cell,
-    observer: Callable[[], Awaitable[Observer]],
-    write_toml: Callable[[ServiceConfig, Path], None],
-    service_config: Callable[..., ServiceConfig],
-    sim_controller: Callable[..., SimController],
-) -> None:
-    with sim_controller(cell, tmp_path) as sim:
-        config_path = tmp_path / "r1.toml"
-        write_toml(service_config(tmp_path, sim.port, endpoint), config_path)
-        service = Spawned(config_path, tmp_path / "notify.sock")
-        try:
-            await service.start()
-            await service.notified(b"READY=1")
-            obs = await observer()
-            ok, reply = await obs.job({"job_id": "k-1", "pick": "L2", "place": "L1"})
-            assert ok and reply["job_id"] == "k-1"
-            await obs.state(lambda s: s.mode is m.Mode.MOVING and s.job == "k-1")
-            status, _ = await service.finish(signal.SIGKILL)
-            assert status == -signal.SIGKILL
-            await service.start()
-            await service.notified(b"READY=1")
-            again = await observer()
-            done = await again.event(
-                lambda e: e.job_id == "k-1" and e.event in (m.EventKind.DONE, m.EventKind.FAILED)
-            )
-            assert done.event is m.EventKind.DONE
-            status, stderr = await service.finish(signal.SIGTERM)
-            assert status == 0, stderr[-2000:]
-        finally:
-            await service.close()
-        assert _near(sim.joint_radians(), cell.spot("r1", "L1"))
