@@ -20,7 +20,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,51 +34,69 @@ from spp_service.planner.subspace import STRATEGIES
 from spp_service.sim.simulation import PlannerKind, RobotSpec, SimSpec, run_batch
 
 cell = load_cell("paper-1.1")
-if sys.argv[2] == "strategy":
-    robots = tuple(
-        RobotSpec(r, STRATEGIES["fold" if r == "r1" else "fold-r2"]) for r in ("r1", "r2", "r3")
+out = {}
+for planner in sys.argv[2:]:
+    if planner == "strategy":
+        robots = tuple(
+            RobotSpec(r, STRATEGIES["fold" if r == "r1" else "fold-r2"]) for r in ("r1", "r2", "r3")
+        )
+        kind = PlannerKind.STRATEGY
+    else:
+        robots = tuple(RobotSpec(r) for r in ("r1", "r2", "r3"))
+        kind = PlannerKind(planner)
+    spec = SimSpec(
+        cell=cell,
+        robots=robots,
+        tasks_per_robot=3,
+        audit=False,
+        keep_trajectory=True,
+        planner=kind,
     )
-    planner = PlannerKind.STRATEGY
-else:
-    robots = tuple(RobotSpec(r) for r in ("r1", "r2", "r3"))
-    planner = PlannerKind(sys.argv[2])
-spec = SimSpec(
-    cell=cell,
-    robots=robots,
-    tasks_per_robot=3,
-    audit=False,
-    keep_trajectory=True,
-    planner=planner,
-)
-result = run_batch(spec, 11)
-np.save(sys.argv[1], result.trajectory)
+    out[planner] = run_batch(spec, 11).trajectory
+np.savez(sys.argv[1], **out)
 """
 
+_PLANNERS = (
+    "strategy",
+    PlannerKind.POTENTIAL_FIELDS_CENTRAL.value,
+    PlannerKind.POTENTIAL_FIELDS.value,
+)
 
-def _trajectories(tmp_path: Path, planner: str) -> dict[str, np.ndarray]:
-    out = {}
+
+@pytest.fixture(scope="module")
+def trajectories(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, np.ndarray]]:
+    """planner -> backend -> trajectory: one process per backend runs every planner."""
+    folder = tmp_path_factory.mktemp("backends")
+    out: dict[str, dict[str, np.ndarray]] = {planner: {} for planner in _PLANNERS}
     for backend in ("numpy", "numba"):
-        path = str(tmp_path / f"{backend}.npy")
+        path = folder / f"{backend}.npz"
         subprocess.run(
-            [sys.executable, "-c", _RUN, path, planner],
+            [sys.executable, "-c", _RUN, str(path), *_PLANNERS],
             env=dict(os.environ, SPP_SCENE_BACKEND=backend),
             check=True,
             timeout=600,
         )
-        out[backend] = np.load(path)
-    assert out["numpy"].shape == out["numba"].shape
-    assert out["numpy"].shape[0] > 50  # the robots did move for a while
+        with np.load(path) as saved:
+            for planner in _PLANNERS:
+                out[planner][backend] = saved[planner]
+    for planner, runs in out.items():
+        assert runs["numpy"].shape == runs["numba"].shape, planner
+        assert runs["numpy"].shape[0] > 50, planner  # the robots did move for a while
     return out
 
 
-def test_numba_and_numpy_scenes_give_the_same_simulation(tmp_path: Path) -> None:
-    out = _trajectories(tmp_path, "strategy")
+def test_numba_and_numpy_scenes_give_the_same_simulation(
+    trajectories: dict[str, dict[str, np.ndarray]],
+) -> None:
+    out = trajectories["strategy"]
     np.testing.assert_array_equal(out["numba"], out["numpy"])
 
 
 @pytest.mark.parametrize(
     "field", [PlannerKind.POTENTIAL_FIELDS_CENTRAL, PlannerKind.POTENTIAL_FIELDS]
 )
-def test_the_fields_follow_the_reference_to_rounding(tmp_path: Path, field: PlannerKind) -> None:
-    out = _trajectories(tmp_path, field.value)
+def test_the_fields_follow_the_reference_to_rounding(
+    trajectories: dict[str, dict[str, np.ndarray]], field: PlannerKind
+) -> None:
+    out = trajectories[field.value]
     np.testing.assert_allclose(out["numba"], out["numpy"], rtol=0, atol=1e-6)
