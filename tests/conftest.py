@@ -31,7 +31,6 @@ settings.load_profile("spp")
 _LONG_FILES = (
     "console/test_console_browser.py",
     "contract/test_zenoh_contract.py",
-    "ops/test_ops_cell.py",
     "service/test_service.py",
     "cellrun/test_cell_run.py",
     "security/test_secured_cell.py",

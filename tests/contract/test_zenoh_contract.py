@@ -8,9 +8,14 @@ scouting off, connected to the cell's ``--listen`` endpoint) and ``json``.
 Every payload is read as strict JSON and checked field by field against the
 contract text, not against the service's own message models.
 
+The operator commands (``spp status``, ``dispatch``, ``estop``, ``watch``)
+are checked against the same cell, each run as its own ``spp`` process.
+
 One cell is shared by the module; tests that dispatch jobs use different
 robots (r3 intake, r1 events, r2 e-stop) so that they do not depend on each
-other's leftovers. Waits are on messages with deadlines, never fixed sleeps.
+other's leftovers; the operator commands run while the cell is still idle,
+and leave r1 at the pick of its events test. Waits are on messages with
+deadlines, never fixed sleeps.
 The test that may crash services (a deeply nested e-stop payload) runs last.
 """
 
@@ -22,6 +27,8 @@ import math
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -302,6 +309,10 @@ class Cell:
     endpoint: str
     name: str
 
+    def flags(self) -> list[str]:
+        """The operator commands' flags that reach this cell."""
+        return ["--cell", self.name, "--connect", self.endpoint]
+
 
 @pytest.fixture(scope="module")
 def cell() -> Iterator[Cell]:
@@ -314,7 +325,8 @@ def cell() -> Iterator[Cell]:
         family = proc.children()
         yield Cell(proc, endpoint, CELL)
         proc.signal(signal.SIGTERM)
-        proc.finish(60)
+        status, _ = proc.finish(60)
+        assert status == 128 + signal.SIGTERM
         assert not [pid for pid in family if alive(pid)]
 
 
@@ -471,6 +483,104 @@ def test_status_of_an_idle_robot(client: Client) -> None:
         doc = reply.doc()
         check_status(doc, robot)
         assert doc["active"] is None
+
+
+# --- docs/design.md §10: the operator commands against the same cell ----------------------------
+# Each command runs as its own ``spp`` process, as from a second terminal.
+
+
+def spp(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "spp_service.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def wait_idle(client: Client, timeout: float = 90.0) -> None:
+    """Until every robot has said it is idle with no job (the earlier tests' jobs ended)."""
+    start = client.states.mark()
+    for robot in ROBOTS:
+        idle = state_of(robot, lambda d: d["mode"] == "idle" and d["job"] is None)
+        client.states.wait(idle, timeout, start)
+
+
+def test_status_lists_every_robot(cell: Cell, client: Client) -> None:
+    wait_idle(client)
+    done = spp("status", "--json", *cell.flags())
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    robots = doc["robots"]
+    assert sorted(robots) == ["r1", "r2", "r3"]
+    for rid, status in robots.items():
+        assert status["state"]["robot"] == rid
+        assert status["state"]["mode"] == "idle"
+        assert status["queue"] == [] and status["active"] is None
+    one = spp("status", "--json", "--robot", "r2", *cell.flags())
+    assert sorted(json.loads(one.stdout)["robots"]) == ["r2"]
+    text = spp("watch", "--once", *cell.flags())
+    assert text.returncode == 0
+    assert [line.split()[0] for line in text.stdout.splitlines()[2:5]] == ["r1", "r2", "r3"]
+
+
+def test_dispatch_wait_and_errors_as_sent(cell: Cell) -> None:
+    done = spp(
+        "dispatch", "--robot", "r1", "--pick", "L2", "--place", "L1", "--job-id", "op-1",
+        "--wait", "--json", *cell.flags(),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(done.stdout)
+    assert doc["robot"] == "r1" and doc["job_id"] == "op-1"
+    assert doc["result"]["event"] == "done"
+    # r1 does not serve L3: the service's error reply is shown as it was sent.
+    bad = spp("dispatch", "--robot", "r1", "--pick", "L3", "--place", "L1", *cell.flags())
+    assert bad.returncode == 1
+    shown = bad.stderr.split("r1 replied ", 1)[1].strip()
+    reply = json.loads(shown)
+    assert reply["error"] == "unknown_table" and "L3" in reply["detail"]
+    nobody = spp("dispatch", "--pick", "L1", "--place", "C9", *cell.flags())
+    assert nobody.returncode == 2 and "no robot" in nobody.stderr
+
+
+def test_estop_on_and_off_report_every_robot(cell: Cell, client: Client) -> None:
+    wait_idle(client)
+    # What the e-stop does to jobs and queues: tests/contract/test_zenoh_contract.py.
+    on = spp("estop", "on", "--reason", "test", "--json", *cell.flags())
+    assert on.returncode == 0, on.stderr
+    assert json.loads(on.stdout)["modes"] == {"r1": "estopped", "r2": "estopped", "r3": "estopped"}
+    status = json.loads(spp("status", "--json", *cell.flags()).stdout)
+    assert all(s["state"]["mode"] == "estopped" for s in status["robots"].values())
+    off = spp("estop", "off", "--json", *cell.flags())
+    assert off.returncode == 0, off.stderr
+    assert set(json.loads(off.stdout)["modes"].values()) == {"idle"}
+
+
+@pytest.mark.usefixtures("ctrl_c")
+def test_watch_refreshes_until_ctrl_c(cell: Cell) -> None:
+    watch = subprocess.Popen(
+        [sys.executable, "-m", "spp_service.cli.main", "watch", "--interval", "0.2",
+         *cell.flags()],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert watch.stdout is not None
+    # Read frames until two complete ones showed every robot alive.
+    frames = 0
+    rows: set[str] = set()
+    for line in watch.stdout:
+        parts = line.split()
+        if parts[:1] in (["r1"], ["r2"], ["r3"]) and parts[1] == "yes":
+            rows.add(parts[0])
+        if not line.strip():
+            frames += 1 if rows == {"r1", "r2", "r3"} else 0
+            rows = set()
+            if frames >= 2:
+                break
+    watch.send_signal(signal.SIGINT)
+    _, err = watch.communicate(timeout=30)
+    assert watch.returncode == 0, err
+    assert frames >= 2
 
 
 # --- jobs --------------------------------------------------------------------------------
