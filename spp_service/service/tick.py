@@ -10,12 +10,17 @@ catch-up ticks: each tick moves the arm by at most one step).
 Per tick the clock records the compute time (work, s) and the wake-up
 jitter (wake time minus deadline, s); :meth:`TickClock.stats` summarises the
 last :data:`WINDOW` ticks in microseconds for the status reply.
+
+The time source and the sleep are the running loop's unless given: a test
+passes a fake pair and checks the grid, the overruns and the skips exactly,
+without waiting for real ticks.
 """
 
 from __future__ import annotations
 
 import asyncio
 from collections import deque
+from collections.abc import Awaitable, Callable
 
 import numpy as np
 import structlog
@@ -31,11 +36,19 @@ WINDOW = 1024
 class TickClock:
     """Absolute-deadline ticks of ``period_s`` seconds on the running loop."""
 
-    def __init__(self, period_s: float) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        *,
+        time: Callable[[], float] | None = None,
+        sleep: Callable[[float], Awaitable[None]] | None = None,
+    ) -> None:
+        """``time`` (s, monotonic) and ``sleep``: the running loop's by default."""
         if not period_s > 0:
             raise ValueError(f"tick period_s = {period_s!r}: must be > 0")
         self.period_s = period_s
-        self._loop = asyncio.get_running_loop()
+        self._time = time if time is not None else asyncio.get_running_loop().time
+        self._sleep = sleep if sleep is not None else asyncio.sleep
         self._t0: float | None = None
         self._k = 0  # index of the next deadline
         self.ticks = 0
@@ -49,12 +62,12 @@ class TickClock:
     def deadline(self) -> float:
         """Loop time of the next deadline."""
         if self._t0 is None:
-            return self._loop.time()
+            return self._time()
         return self._t0 + self._k * self.period_s
 
     async def wait(self) -> float:
         """Sleep until the next deadline; returns the deadline (loop time, s)."""
-        now = self._loop.time()
+        now = self._time()
         if self._t0 is None:
             self._t0 = now
             self._k = 0
@@ -74,8 +87,8 @@ class TickClock:
                 skipped=self.skipped,
             )
         else:
-            await asyncio.sleep(max(0.0, deadline - now))
-        self._jitter.append(max(0.0, self._loop.time() - deadline))
+            await self._sleep(max(0.0, deadline - now))
+        self._jitter.append(max(0.0, self._time() - deadline))
         self._k += 1
         self.ticks += 1
         return deadline

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import itertools
 import socket
 from pathlib import Path
@@ -47,25 +46,64 @@ def test_notify_to_missing_socket_does_not_raise(tmp_path: Path) -> None:
         assert not notifier.ready()
 
 
-async def test_tick_deadlines_stay_on_grid_and_overruns_are_counted() -> None:
-    period = 0.05
+class FakeTime:
+    """A monotonic clock that moves only when slept on or worked on."""
+
+    def __init__(self, start: float = 1000.0) -> None:
+        self.now = start
+
+    def __call__(self) -> float:
+        return self.now
+
+    async def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+    def work(self, seconds: float) -> None:
+        self.now += seconds
+
+
+async def test_tick_deadlines_stay_on_the_grid_whatever_the_work() -> None:
+    time = FakeTime()
+    clock = TickClock(0.2, time=time, sleep=time.sleep)
+    first = await clock.wait()
+    assert first == 1000.0 and clock.deadline == pytest.approx(1000.2)
+    deadlines = [first]
+    for work in (0.05, 0.15, 0.0, 0.199):  # all shorter than a period: no drift
+        time.work(work)
+        clock.record_compute(work)
+        deadlines.append(await clock.wait())
+    assert deadlines == pytest.approx([1000.0 + 0.2 * k for k in range(5)], abs=1e-9)
+    assert clock.overruns == 0 and clock.skipped == 0
+    stats = clock.stats()
+    assert stats.ticks == 5 and stats.jitter_us_p99 == pytest.approx(0.0, abs=1e-3)
+    assert stats.compute_us_max == pytest.approx(0.199e6)
+
+
+async def test_an_overrun_starts_the_next_tick_at_once_and_skips_what_it_missed() -> None:
+    time = FakeTime()
+    clock = TickClock(0.2, time=time, sleep=time.sleep)
+    await clock.wait()
+    time.work(0.25)  # late by 0.05 s: the next tick at once, nothing skipped
+    late = await clock.wait()
+    assert late == pytest.approx(1000.2) and time.now == pytest.approx(1000.25)
+    assert (clock.overruns, clock.skipped) == (1, 0)
+    time.work(0.7)  # 0.55 s after the deadline 1000.4: it and 1000.6 are skipped,
+    skipped = await clock.wait()  # and the tick of 1000.8 runs at once
+    assert (clock.overruns, clock.skipped) == (2, 2)
+    assert skipped == pytest.approx(1000.8) and time.now == pytest.approx(1000.95)
+    assert await clock.wait() == pytest.approx(1001.0)  # back on the grid, on time
+    assert time.now == pytest.approx(1001.0)
+    stats = clock.stats()
+    assert stats.ticks == 4 and stats.overruns == 2
+
+
+async def test_the_loop_clock_ticks_on_its_grid() -> None:
+    """The default time and sleep: the running loop's (a loaded machine may skip, not drift)."""
+    period = 0.02
     clock = TickClock(period)
     first = await clock.wait()
-    deadlines = [first]
-    for _ in range(3):
-        deadlines.append(await clock.wait())
-    # on the grid t0 + k * period, rising (a loaded machine may skip some, never drift)
+    deadlines = [first] + [await clock.wait() for _ in range(3)]
     steps = [(b - a) / period for a, b in itertools.pairwise(deadlines)]
     assert all(step >= 1 - 1e-9 and abs(step - round(step)) < 1e-6 for step in steps)
-    overruns = clock.overruns
-    # work that takes more than three periods: an overrun, missed deadlines skipped
-    await asyncio.sleep(3.5 * period)
-    clock.record_compute(3.5 * period)
-    late = await clock.wait()
-    assert clock.overruns == overruns + 1 and clock.skipped >= 2
-    assert abs((late - first) / period - round((late - first) / period)) < 1e-6
-    stats = clock.stats()
-    assert stats.ticks == 5 and stats.overruns == clock.overruns
-    assert stats.compute_us_max == pytest.approx(3.5 * period * 1e6)
     with pytest.raises(ValueError, match="period_s"):
         TickClock(0.0)
