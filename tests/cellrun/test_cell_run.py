@@ -65,7 +65,7 @@ def test_small_run_completes_with_contract_keys(
 
 
 def test_ctrl_c_stops_every_child(start_cell: Callable[..., CellProcess], endpoint: str) -> None:
-    """SIGINT, as a terminal's Ctrl-C sends it (SIGTERM: the module cell of tests/contract/test_zenoh_contract.py)."""
+    """SIGINT, as a terminal's Ctrl-C sends it (SIGTERM: the cell of the Zenoh contract test)."""
     signum = signal.SIGINT
     cell = start_cell(
         "--jobs", "0", "--duration", "120", "--name", f"e2e{signum}", "--listen", endpoint,
