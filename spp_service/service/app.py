@@ -73,6 +73,11 @@ T = TypeVar("T")
 
 #: How long the start-up question to the peers ("are you estopped?") waits, s.
 STATUS_QUERY_S = 1.0
+#: How long a latch restored from the journal waits at start for every peer's answer,
+#: and the pause between two questions, s: a session just opened may not know
+#: every peer's queryable yet.
+PEERS_ANSWER_S = 3.0
+PEERS_ASK_AGAIN_S = 0.25
 #: Seconds between reconnection attempts after a driver fault.
 RECONNECT_S = 1.0
 #: A tick that wakes this many periods late was paused (SIGSTOP, a clock jump):
@@ -474,9 +479,38 @@ class Service:
         down when the e-stop was put). A latch restored from the journal is
         released only when every other robot of the cell answered and none is
         estopped (the release was put while this robot was down): one peer
-        alone, perhaps a compromised one, cannot release it, and with a peer
-        down the latch holds until an operator releases it.
+        alone, perhaps a compromised one, cannot release it. While some peer
+        has not answered, the question is asked again for
+        :data:`PEERS_ANSWER_S`; with a peer down the latch then holds until an
+        operator releases it.
         """
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + PEERS_ANSWER_S
+        while True:
+            answers = await self._peer_estops(bridge)
+            engaged = [(robot, reason) for robot, estop, reason in answers if estop]
+            if engaged:
+                robot, reason = engaged[0]
+                log.warning("estop.adopted_from_peer", peer=robot, reason=reason)
+                self._engage_estop(reason or f"estop (reported by {robot})")
+                return
+            if not self._estopped:
+                return
+            answered = {robot for robot, _, _ in answers}
+            if self._cell_robots and answered >= self._cell_robots:
+                log.warning("estop.released_by_peers", peers=sorted(answered))
+                self._release_estop()
+                return
+            if loop.time() >= deadline or self._stop.is_set():
+                log.warning(
+                    "estop.kept_until_released",
+                    missing=sorted(self._cell_robots - answered),
+                )
+                return
+            await asyncio.sleep(PEERS_ASK_AGAIN_S)
+
+    async def _peer_estops(self, bridge: ZenohBridge) -> list[tuple[str, bool, str | None]]:
+        """(robot, estop, reason) of every peer whose status reply says whether it is estopped."""
         answers: list[tuple[str, bool, str | None]] = []
         for robot, payload in await bridge.ask_status(STATUS_QUERY_S):
             try:
@@ -487,21 +521,7 @@ class Service:
             if "estop" not in status.model_fields_set:
                 continue  # a peer that does not say is no vote for a release
             answers.append((robot, status.estop, status.estop_reason))
-        engaged = [(robot, reason) for robot, estop, reason in answers if estop]
-        if engaged:
-            robot, reason = engaged[0]
-            log.warning("estop.adopted_from_peer", peer=robot, reason=reason)
-            self._engage_estop(reason or f"estop (reported by {robot})")
-        elif self._estopped:
-            answered = {robot for robot, _, _ in answers}
-            if self._cell_robots and answered >= self._cell_robots:
-                log.warning("estop.released_by_peers", peers=sorted(answered))
-                self._release_estop()
-            else:
-                log.warning(
-                    "estop.kept_until_released",
-                    missing=sorted(self._cell_robots - answered),
-                )
+        return answers
 
     def _on_estop(self, payload: bytes) -> None:
         """The e-stop's own path: runs in the Zenoh hand-over callback, waits on nothing."""
