@@ -47,6 +47,9 @@ def browser() -> Iterator[webdriver.Chrome]:
         "--window-size=1400,800",
         "--enable-unsafe-swiftshader",  # WebGL on the CPU: there is no GPU here
         "--use-angle=swiftshader",
+        # the page composited in software: through SwiftShader, repainting the
+        # tables ten times a second kept a core busy
+        "--disable-gpu-compositing",
         "--disable-extensions",
         "--no-first-run",
     ):

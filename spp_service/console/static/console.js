@@ -34,6 +34,7 @@ class View {
     this.target = new THREE.Vector3(0, 0, 0.3);
     this.orbit = { azimuth: -Math.PI / 2.6, elevation: 0.62, distance: 2.7 };
     this.arms = new Map();
+    this.shown = null; // the capsules last drawn, as JSON
     this.unit = {
       cylinder: new THREE.CylinderGeometry(1, 1, 1, 20, 1, true),
       sphere: new THREE.SphereGeometry(1, 20, 14),
@@ -95,6 +96,7 @@ class View {
   setScene(scene) {
     for (const arm of this.arms.values()) this.scene.remove(arm.group);
     this.arms.clear();
+    this.shown = null;
     if (this.tables) this.scene.remove(this.tables);
     this.tables = new THREE.Group();
     for (const t of scene.tables) {
@@ -137,8 +139,12 @@ class View {
     this.dirty = true;
   }
 
-  // capsules: {robot: [[x0,y0,z0,x1,y1,z1] x 4]}
+  // capsules: {robot: [[x0,y0,z0,x1,y1,z1] x 4]}. A frame that shows the arms where
+  // they already are draws nothing: an idle cell costs the page no rendering.
   update(robots) {
+    const shown = JSON.stringify([...this.arms.keys()].map((id) => robots[id] && robots[id].capsules));
+    if (shown === this.shown) return;
+    this.shown = shown;
     const up = new THREE.Vector3(0, 1, 0);
     for (const [id, arm] of this.arms) {
       const caps = robots[id] && robots[id].capsules;
