@@ -15,9 +15,8 @@ UV := $(BIN)/uv pip install --quiet -c $(LOCK)
 # Python compiles a module the first time a process imports it and keeps the
 # bytecode (__pycache__), even where the environment says not to: the tests
 # start a hundred processes that import numpy, numba and Zenoh, and each would
-# compile them again. That is also why nothing is compiled at install, which
-# would take three times as long as the install itself for modules mostly
-# never imported.
+# compile them again. Nothing is compiled at install, which would take three
+# times as long as the install itself, mostly for modules never imported.
 unexport PYTHONDONTWRITEBYTECODE
 
 # Everything: the robot service plus the extras (off-line stage, fcl, plots),
@@ -42,6 +41,14 @@ $(VENV)/.compiled-%: $(STAMP) $(JITTED)
 	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up(["$*"])'
 	touch $@
 
+# One collection of the suite compiles the bytecode of everything the tests
+# import, once: pytest's four workers would each compile it again at the same
+# time (about 10 s of CPU each).
+BYTECODE := $(VENV)/.bytecode
+$(BYTECODE): $(STAMP)
+	$(BIN)/pytest --collect-only -q > /dev/null
+	touch $(BYTECODE)
+
 # The layer check (import-linter) in a venv of its own; it reads the sources.
 TOOLS := .venv-tools
 TOOLS_STAMP := $(TOOLS)/.installed
@@ -55,18 +62,19 @@ cell: $(WARM)
 	$(BIN)/spp cell
 
 ## Lint, type-check and run the default test suite (what CI runs). The two
-## parts of the hot path compile first, side by side; then pytest runs its
-## test files on four workers, and the lint and mypy beside it: most of the
-## suite waits on processes and sockets, not the CPU. A test file stays on one
-## worker, so the cells its module fixtures start are started once; the files
-## go out in collection order, the long ones first (tests/conftest.py).
+## parts of the hot path compile first, side by side, and the suite's
+## bytecode; then pytest runs its test files on four workers, and the lint and
+## mypy beside it (a test that waits on a process or a socket leaves the CPU to
+## another worker). A test file stays on one worker, so the cells its module
+## fixtures start are started once; the files go out in collection order, the
+## long ones first (tests/conftest.py).
 test: $(STAMP)
 	$(MAKE) --no-print-directory -j2 unit checks
 
 checks: lint
 	$(MAKE) --no-print-directory typecheck
 
-unit: $(WARM)
+unit: $(WARM) $(BYTECODE)
 	$(BIN)/pytest -n 4 --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP) $(TOOLS_STAMP)
