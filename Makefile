@@ -29,9 +29,9 @@ $(STAMP): pyproject.toml $(LOCK)
 
 # The planner's hot path compiled once, into numba's on-disk cache
 # (docs/performance.md): its two parts (the candidates' evaluation, the step)
-# compile side by side in about 20 s, while `make test` runs nothing else. numba
-# keys its cache on the source files, so an edit of one compiles again here,
-# not in every process the tests start.
+# compile side by side in about 20 s. numba keys its cache on the source
+# files, so an edit of one compiles again here, not in every process the
+# tests start.
 WARM := $(VENV)/.compiled
 JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py
 WARM_PARTS := $(VENV)/.compiled-evaluation $(VENV)/.compiled-step

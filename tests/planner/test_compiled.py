@@ -109,3 +109,11 @@ def test_raised_tables_empty_scene_and_problem1_shapes(cell: Cell) -> None:
     scenes = [Scene.in_cell(cell, "r1", backend=b) for b in ("numpy", "numba")]
     np.testing.assert_array_equal(scenes[1].valid(q3), scenes[0].valid(q3))
     np.testing.assert_allclose(scenes[1].clearance(q3), scenes[0].clearance(q3), rtol=0, atol=1e-9)
+
+
+def test_warm_up_takes_only_its_parts() -> None:
+    from spp_service.model import compiled
+
+    compiled.warm_up(["step"])  # loaded from the cache `make` filled
+    with pytest.raises(ValueError, match="warm-up parts"):
+        compiled.warm_up(["steps"])
