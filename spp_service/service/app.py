@@ -501,7 +501,7 @@ class Service:
                 log.warning("estop.released_by_peers", peers=sorted(answered))
                 self._release_estop()
                 return
-            if loop.time() >= deadline or self._stop.is_set():
+            if not self._cell_robots or loop.time() >= deadline or self._stop.is_set():
                 log.warning(
                     "estop.kept_until_released",
                     missing=sorted(self._cell_robots - answered),
