@@ -546,7 +546,7 @@ def test_dispatch_wait_and_errors_as_sent(cell: Cell) -> None:
 
 def test_estop_on_and_off_report_every_robot(cell: Cell, client: Client) -> None:
     wait_idle(client)
-    # What the e-stop does to jobs and queues: tests/contract/test_zenoh_contract.py.
+    # What the e-stop does to jobs and queues: the e-stop tests below.
     on = spp("estop", "on", "--reason", "test", "--json", *cell.flags())
     assert on.returncode == 0, on.stderr
     assert json.loads(on.stdout)["modes"] == {"r1": "estopped", "r2": "estopped", "r3": "estopped"}
