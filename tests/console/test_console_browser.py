@@ -253,6 +253,13 @@ def test_page_loads_and_draws_every_arm(browser: webdriver.Chrome, cell: LiveCel
     assert [r.get_attribute("data-robot") for r in rows] == list(ROBOTS)
     modes = browser.find_elements(By.CSS_SELECTOR, "#robots td.mode")
     wait(browser, lambda d: [m.text for m in modes] == ["idle"] * 3, 30)
+    # The arms stand still: frames keep coming, and the view is not drawn again.
+    renders, frames = (
+        page(browser, "window.sppConsole.renders"),
+        page(browser, "window.sppConsole.frames"),
+    )
+    wait(browser, lambda d: page(d, "window.sppConsole.frames") >= frames + 5, 30)
+    assert page(browser, "window.sppConsole.renders") == renders
     assert not browser.find_element(By.ID, "banner").is_displayed()
     shot = browser.find_element(By.ID, "view").screenshot_as_png
     pixels = robot_pixels(shot)

@@ -9,8 +9,9 @@ import * as THREE from "./vendor/three/three.module.js";
 const COLOURS = [0x1f77b4, 0xff7f0e, 0x2ca02c, 0xd62728, 0x9467bd, 0x8c564b];
 const $ = (id) => document.getElementById(id);
 
-// What tests and scripts may read: frames received, measured rate, the latest frame.
-const stats = { frames: 0, rate: 0, last: null, hello: null, times: [], socket: "connecting" };
+// What tests and scripts may read: frames received, measured rate, the latest frame,
+// renders of the 3-D view.
+const stats = { frames: 0, rate: 0, last: null, hello: null, times: [], socket: "connecting", renders: 0 };
 window.sppConsole = stats;
 
 // --- the 3-D view ------------------------------------------------------------------
@@ -46,6 +47,7 @@ class View {
     const loop = () => {
       if (this.dirty) {
         this.dirty = false;
+        stats.renders += 1;
         this.placeCamera();
         this.renderer.render(this.scene, this.camera);
       }
