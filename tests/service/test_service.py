@@ -540,22 +540,28 @@ async def test_estop_is_taken_from_the_peers_at_start(
                 endpoint,
                 zenoh={"listen": [endpoint], "connect": [peer_endpoint]},
             )
+
+            async def first_state(started: float) -> m.RobotState:
+                """r1's first state stamped after ``started`` (the queue may still hold
+                states the service before sent on its way out)."""
+                return await obs.state(lambda s: s.robot == "r1" and s.stamp > started)
+
+            started = time.time()
             async with running(build_service(config)):
-                first = await obs.state(lambda s: s.robot == "r1")
-                assert first.mode is m.Mode.ESTOPPED
+                assert (await first_state(started)).mode is m.Mode.ESTOPPED
                 assert (await obs.status()).estop_reason == "door"
             # released while r1 was down, but only r2 answers: one peer's word is not
             # enough to undo the journal's latch
             peer_estop["engage"] = False
             queryables.pop("r3").undeclare()
+            started = time.time()
             async with running(build_service(config)):
-                first = await obs.state(lambda s: s.robot == "r1")
-                assert first.mode is m.Mode.ESTOPPED
+                assert (await first_state(started)).mode is m.Mode.ESTOPPED
             # every peer answers that the cell is released: the latch gives way
             queryables["r3"] = peer.declare_queryable(m.status_key(CELL, "r3"), answerer("r3"))
+            started = time.time()
             async with running(build_service(config)):
-                first = await obs.state(lambda s: s.robot == "r1")
-                assert first.mode is m.Mode.IDLE
+                assert (await first_state(started)).mode is m.Mode.IDLE
                 assert not (await obs.status()).estop
         for queryable in queryables.values():
             queryable.undeclare()
