@@ -12,15 +12,22 @@ once beforehand and not timed, and plan robot A from qi to qf:
 - RRT-Connect (:func:`spp_service.offline.ompl_baseline.rrt_connect`) with the
   same validity test (valid and clearance > h) through the compiled scene.
 
+Each situation is planned ``--repeats`` times by each planner, in turns
+(compiled, Python, RRT-Connect, compiled, ...), so no run follows one of its
+own kind and each starts with the caches the other planners left. A
+situation's time is the mean of its repeats: RRT-Connect draws its own
+random numbers, and one draw of a situation can take ten times another, so
+repeating averages that out; the strategy planner is deterministic.
+
 Prints the median and mean planning time per situation of each (wall,
 ``time.perf_counter``, and CPU, ``time.thread_time``) and the ratios
-RRT-Connect / strategy, measured in this one run; also how many each
-solved. RRT-Connect's times vary from run to run (OMPL draws its own
-random numbers).
+RRT-Connect / strategy, measured in this one run; also how many runs each
+solved, of ``runs``.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_rrt.py [--situations 40] [--seed 1] [--alpha 2.827]
+    .venv/bin/python benchmarks/bench_rrt.py [--situations 100] [--repeats 3] [--seed 1]
+        [--alpha 2.827]
 """
 
 from __future__ import annotations
@@ -50,15 +57,25 @@ def _timed(fn: Callable[[], bool]) -> tuple[float, float, bool]:
     return time.perf_counter() - t0, time.thread_time() - c0, ok
 
 
+def _mean_of(runs: list[tuple[float, float, bool]]) -> tuple[float, float, int]:
+    """A situation's mean wall and CPU time over its repeats, and how many were solved."""
+    return (
+        statistics.fmean(r[0] for r in runs),
+        statistics.fmean(r[1] for r in runs),
+        sum(r[2] for r in runs),
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--situations", type=int, default=40)
+    parser.add_argument("--situations", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--alpha", type=float, default=2.827)
     args = parser.parse_args()
     problem = make_problem1("paper-0.8")
     params = problem.params
-    rows: dict[str, list[tuple[float, float, bool]]] = {"compiled": [], "python": [], "rrt": []}
+    rows: dict[str, list[tuple[float, float, int]]] = {"compiled": [], "python": [], "rrt": []}
     for situation in draw_situations(problem, args.situations, seed=args.seed):
         scene = situation_scene(problem, situation)
         qi, qf = np.asarray(situation.qi), np.asarray(situation.qf)
@@ -90,16 +107,26 @@ def main() -> None:
 
         if not rows["compiled"]:
             compiled_run()  # load the compiled loop once, untimed
-        rows["compiled"].append(_timed(compiled_run))
-        rows["python"].append(_timed(python_run))
-        rows["rrt"].append(_timed(rrt_run))
-    out: dict[str, Any] = {"situations": args.situations, "alpha": args.alpha, "seed": args.seed}
+        runs: dict[str, list[tuple[float, float, bool]]] = {name: [] for name in rows}
+        for _ in range(args.repeats):
+            runs["compiled"].append(_timed(compiled_run))
+            runs["python"].append(_timed(python_run))
+            runs["rrt"].append(_timed(rrt_run))
+        for name, timed in runs.items():
+            rows[name].append(_mean_of(timed))
+    out: dict[str, Any] = {
+        "situations": args.situations,
+        "repeats": args.repeats,
+        "alpha": args.alpha,
+        "seed": args.seed,
+    }
     for name, values in rows.items():
         out[name] = {
             "wall_ms_median": round(1e3 * statistics.median(v[0] for v in values), 3),
             "wall_ms_mean": round(1e3 * statistics.fmean(v[0] for v in values), 3),
             "cpu_ms_mean": round(1e3 * statistics.fmean(v[1] for v in values), 3),
             "solved": sum(v[2] for v in values),
+            "runs": args.situations * args.repeats,
         }
     for name in ("compiled", "python"):
         out[f"rrt_over_{name}_mean_cpu"] = round(

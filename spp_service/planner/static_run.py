@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +38,7 @@ from spp_service.model.compiled import (
     candidates,
     choose,
     jit,
+    jit_no_alloc,
     scoring_of,
 )
 from spp_service.model.scene import Scene
@@ -63,6 +65,62 @@ class StaticRun:
     min_clearance_m: float
 
 
+@jit_no_alloc
+def _walk(
+    q: FloatArray,
+    subspace: FloatArray,
+    delta: float,
+    h: float,
+    budget: int,
+    direction: int,
+    cycle_scale: float,
+    cands: FloatArray,
+    q5: FloatArray,
+    keys: NDArray[np.int64],
+    key: NDArray[np.int64],
+    scoring: Any,
+) -> tuple[bool, int, int, float]:
+    """The loop of :func:`_run` in the room it allocated: ``q`` moves, ``cands`` and ``q5``
+    hold a tick's candidates, ``keys`` the states seen (a row each), ``key`` this one."""
+    n = q.shape[0]
+    min_clear = math.inf
+    steps = 0
+    n_keys = 0
+    clearance, scored = scoring[9], scoring[11]
+    while steps < budget:
+        key[0] = direction
+        for j in range(n):
+            key[1 + j] = np.int64(np.round(q[j] * cycle_scale))
+        for r in range(n_keys):
+            same = True
+            for j in range(n + 1):
+                if keys[r, j] != key[j]:
+                    same = False
+                    break
+            if same:
+                return False, 3, steps, min_clear
+        for j in range(n + 1):
+            keys[n_keys, j] = key[j]
+        n_keys += 1
+        within = candidates(q, subspace, delta, cands)
+        for r in range(CANDIDATES):
+            for j in range(n):
+                q5[r, j] = cands[r, j]
+            scored[r] = False
+        steps += 1
+        behaviour, chosen, direction = choose(q5, direction, h, scoring)
+        if behaviour == STEP_DIRECTION_CHANGED:
+            return False, 1, steps, min_clear
+        if behaviour == STEP_HOLD:
+            return False, 4, steps, min_clear
+        min_clear = min(min_clear, clearance[chosen])
+        for j in range(n):
+            q[j] = cands[chosen, j]
+        if within and chosen == 0:
+            return True, 0, steps, min_clear
+    return False, 2, steps, min_clear  # time over
+
+
 @jit
 def _run(
     q0: FloatArray,
@@ -79,45 +137,16 @@ def _run(
     obs_r: FloatArray,
     boxes: FloatArray,
 ) -> tuple[bool, int, int, float]:
+    """A whole task: the room for :func:`_walk`, then the walk."""
     n = q0.shape[0]
-    q = q0.copy()
-    min_clear = math.inf
-    steps = 0
     keys = np.empty((budget + 1, n + 1), dtype=np.int64)
-    n_keys = 0
     cands = np.empty((CANDIDATES, n))
     q5 = np.zeros((CANDIDATES, 5))  # the candidates as the scene scores them
     scoring = scoring_of(robot, site, obs_s, obs_e, obs_r, boxes)
-    clearance, scored = scoring[9], scoring[11]
     key = np.empty(n + 1, dtype=np.int64)
-    while steps < budget:
-        key[0] = direction
-        for j in range(n):
-            key[1 + j] = np.int64(np.round(q[j] * cycle_scale))
-        for r in range(n_keys):
-            same = True
-            for j in range(n + 1):
-                if keys[r, j] != key[j]:
-                    same = False
-                    break
-            if same:
-                return False, 3, steps, min_clear
-        keys[n_keys] = key
-        n_keys += 1
-        within = candidates(q, subspace, delta, cands)
-        q5[:, :n] = cands
-        scored[:] = False
-        steps += 1
-        behaviour, chosen, direction = choose(q5, direction, h, scoring)
-        if behaviour == STEP_DIRECTION_CHANGED:
-            return False, 1, steps, min_clear
-        if behaviour == STEP_HOLD:
-            return False, 4, steps, min_clear
-        min_clear = min(min_clear, clearance[chosen])
-        q[:] = cands[chosen]
-        if within and chosen == 0:
-            return True, 0, steps, min_clear
-    return False, 2, steps, min_clear  # time over
+    return _walk(
+        q0.copy(), subspace, delta, h, budget, direction, cycle_scale, cands, q5, keys, key, scoring
+    )
 
 
 def run_static(

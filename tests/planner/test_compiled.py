@@ -117,3 +117,40 @@ def test_warm_up_takes_only_its_parts() -> None:
     compiled.warm_up(["step"])  # loaded from the cache `make` filled
     with pytest.raises(ValueError, match="warm-up parts"):
         compiled.warm_up(["steps"])
+
+
+def test_box_clearance_shortcut_is_the_knot_walk_bit_for_bit() -> None:
+    """A segment within a box's extent along two axes is at its bounding-box gap along
+    the third; the compiled clearance takes that gap instead of the knot walk. The two
+    must be the same number, on random segments, level and vertical ones, and ends
+    lying on the faces."""
+    from spp_service.model import compiled
+
+    centers = np.array([[0.1, -0.2, -0.015], [0.5, 0.3, 0.2]])
+    halves = np.array([[0.375, 0.225, 0.015], [0.1, 0.2, 0.05]])
+    yaws = np.array([0.0, 0.7])
+    cos_yaw, sin_yaw = np.cos(yaws), np.sin(yaws)
+    rng = np.random.default_rng(11)
+    n = 1500
+    p0 = rng.uniform(-0.6, 0.9, (4, n, 3))
+    p1 = p0 + rng.normal(0.0, 0.2, (4, n, 3))
+    p1[1, :, 2] = p0[1, :, 2]  # level
+    p1[2, :, :2] = p0[2, :, :2]  # vertical
+    p0[3, ::2, 2] = centers[0, 2] + halves[0, 2]  # on the top face
+    p1[3, ::3, 0] = centers[0, 0] + halves[0, 0]  # on a side face
+    shortcut_taken = 0
+    for a_end, b_end in zip(p0.reshape(-1, 3), p1.reshape(-1, 3), strict=True):
+        walks = []
+        for j in range(2):
+            c, s = cos_yaw[j], sin_yaw[j]
+            x0, y0 = a_end[0] - centers[j, 0], a_end[1] - centers[j, 1]
+            dx, dy = b_end[0] - a_end[0], b_end[1] - a_end[1]
+            a = (c * x0 + s * y0, c * y0 - s * x0, a_end[2] - centers[j, 2])
+            b = (c * dx + s * dy, c * dy - s * dx, b_end[2] - a_end[2])
+            walks.append(compiled._segment_box(a, b, halves[j]))
+            lo = np.minimum(a, np.add(a, b))
+            hi = np.maximum(a, np.add(a, b))
+            shortcut_taken += int(np.sum((lo >= -halves[j]) & (hi <= halves[j])) == 2)
+        got = compiled._box_clearance(a_end, b_end, 0.05, centers, halves, cos_yaw, sin_yaw, np.inf)
+        assert got == min(walks) - 0.05
+    assert shortcut_taken > 500  # the shortcut is exercised, not just the walk
