@@ -48,6 +48,8 @@ from spp_service.model.robot import RobotParams
 
 __all__ = [
     "CANDIDATES",
+    "SCORED_CLEARANCE",
+    "SCORED_ROWS",
     "base_clearance",
     "candidates",
     "central_gradient",
@@ -61,7 +63,7 @@ __all__ = [
     "jit_inlined",
     "jit_no_alloc",
     "kinematics_supported",
-    "obstacle_spheres",
+    "obstacle_table",
     "pack_robot",
     "pack_site",
     "pack_subspace",
@@ -233,12 +235,12 @@ def robot_capsules(
     return starts, ends, rad
 
 
-@jit_no_alloc
+@jit_inlined
 def _clamp01(x: float) -> float:
     return min(max(x, 0.0), 1.0)
 
 
-@jit_no_alloc
+@jit_inlined
 def _segment_sq(
     p0x: float,
     p0y: float,
@@ -257,7 +259,9 @@ def _segment_sq(
 
     Ericsson's clamped closest points (Real-Time Collision Detection 5.1.9),
     as :func:`spp_service.model.geometry._min_sq_distance`, measured between
-    the closest points.
+    the closest points. Written without branches: every case is computed and
+    the right one selected (a division by a zero ``denom`` gives inf or nan,
+    never selected), so a loop of these compiles to vector instructions.
     """
     rx, ry, rz = p0x - q0x, p0y - q0y, p0z - q0z
     a = d1x * d1x + d1y * d1y + d1z * d1z
@@ -267,18 +271,13 @@ def _segment_sq(
     f = d2x * rx + d2y * ry + d2z * rz
     inv_a = 1.0 / max(a, _TINY)
     s_lo = _clamp01(-c * inv_a)
+    s_hi = _clamp01((b - c) * inv_a)
     denom = a * e - b * b
-    if denom > _PARALLEL_SIN2_FAST * a * e + _MIN_DENOM:
-        s = _clamp01((b * f - c * e) / denom)
-    else:
-        s = s_lo
+    s_mid = _clamp01((b * f - c * e) / denom)
+    s = s_mid if denom > _PARALLEL_SIN2_FAST * a * e + _MIN_DENOM else s_lo
     t = (b * s + f) / max(e, _TINY)
-    if t < 0.0:
-        s = s_lo
-        t = 0.0
-    elif t > 1.0:
-        s = _clamp01((b - c) * inv_a)
-        t = 1.0
+    s = s_lo if t < 0.0 else (s_hi if t > 1.0 else s)
+    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
     gx = rx + s * d1x - t * d2x
     gy = ry + s * d1y - t * d2y
     gz = rz + s * d1z - t * d2z
@@ -369,23 +368,18 @@ def _segment_box(a: Point, b: Point, h: FloatArray) -> float:
     return math.sqrt(_gap_along(a, b, h, t)[0])
 
 
-# A pair is skipped only when its lower bound beats the best by this much (m): the
-# bound's own rounding (1e-15 m) can then never skip a pair that would lower the minimum.
-_CULL_MARGIN_M = 1e-9
-
-
 @jit
-def obstacle_spheres(obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray) -> FloatArray:
-    """A bounding sphere (m, 4) of each obstacle capsule: its axis' midpoint and the half
-    length plus the radius (:func:`_capsule_clearance` culls with them)."""
+def obstacle_table(obs_s: FloatArray, obs_e: FloatArray, obs_r: FloatArray) -> FloatArray:
+    """The obstacle capsules (m,) column by column (7, m): the axis' start x, y, z, its
+    direction (end - start) x, y, z, and the radius, as :func:`_capsule_clearance` reads
+    them."""
     m = obs_s.shape[0]
-    out = np.empty((m, 4))
+    out = np.empty((7, m))
     for j in range(m):
-        sq = 0.0
         for d in range(3):
-            out[j, d] = 0.5 * (obs_s[j, d] + obs_e[j, d])
-            sq += (obs_e[j, d] - obs_s[j, d]) ** 2
-        out[j, 3] = 0.5 * math.sqrt(sq) + obs_r[j]
+            out[d, j] = obs_s[j, d]
+            out[3 + d, j] = obs_e[j, d] - obs_s[j, d]
+        out[6, j] = obs_r[j]
     return out
 
 
@@ -398,27 +392,21 @@ def _capsule_clearance(
     ey: float,
     ez: float,
     radius: float,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
-    spheres: FloatArray,
+    table: FloatArray,
+    scratch: FloatArray,
     best: float,
 ) -> float:
     """``min(best, surface distance of one capsule to every obstacle capsule)``, exactly.
 
-    A pair whose bounding spheres (``spheres``, :func:`obstacle_spheres`) are
-    already farther apart than ``best`` is not solved: it cannot lower the
-    minimum.
+    ``table`` holds the obstacles (:func:`obstacle_table`), ``scratch`` (m,) is room for
+    the pairs' distances. Every pair is solved, in one loop without branches that
+    compiles to vector instructions (four pairs at a time), then the minimum is taken.
+    That is faster than culling pairs by bounding spheres, whose unpredictable skips
+    cost more than the pairs they saved.
     """
     dx, dy, dz = ex - sx, ey - sy, ez - sz
-    mx, my, mz = sx + 0.5 * dx, sy + 0.5 * dy, sz + 0.5 * dz
-    reach = 0.5 * math.sqrt(dx * dx + dy * dy + dz * dz) + radius + _CULL_MARGIN_M
-    for j in range(obs_s.shape[0]):
-        gap = best + reach + spheres[j, 3]
-        if gap > 0.0:
-            gx, gy, gz = mx - spheres[j, 0], my - spheres[j, 1], mz - spheres[j, 2]
-            if gx * gx + gy * gy + gz * gz >= gap * gap:
-                continue
+    m = table.shape[1]
+    for j in range(m):
         sq = _segment_sq(
             sx,
             sy,
@@ -426,14 +414,16 @@ def _capsule_clearance(
             dx,
             dy,
             dz,
-            obs_s[j, 0],
-            obs_s[j, 1],
-            obs_s[j, 2],
-            obs_e[j, 0] - obs_s[j, 0],
-            obs_e[j, 1] - obs_s[j, 1],
-            obs_e[j, 2] - obs_s[j, 2],
+            table[0, j],
+            table[1, j],
+            table[2, j],
+            table[3, j],
+            table[4, j],
+            table[5, j],
         )
-        best = min(best, (math.sqrt(sq) - obs_r[j]) - radius)
+        scratch[j] = (math.sqrt(sq) - table[6, j]) - radius
+    for j in range(m):
+        best = min(best, scratch[j])
     return best
 
 
@@ -521,10 +511,8 @@ def _score(
     lower: FloatArray,
     upper: FloatArray,
     base: float,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
-    spheres: FloatArray,
+    table: FloatArray,
+    scratch: FloatArray,
     centers: FloatArray,
     halves: FloatArray,
     cos_yaw: FloatArray,
@@ -534,8 +522,10 @@ def _score(
     raised: bool,
 ) -> tuple[float, bool]:
     """Clearance and validity of one configuration ``q[c]`` whose joint points are ``p``
-    (6, 3); ``base`` is the base capsule's clearance (it never moves), ``raised`` whether
-    some box top stands above ``table_top``. The per-row body of :func:`_evaluate`."""
+    (6, 3); ``base`` is the base capsule's clearance (it never moves), ``table`` and
+    ``scratch`` the obstacle capsules and room for their distances
+    (:func:`_capsule_clearance`), ``raised`` whether some box top stands above
+    ``table_top``. The per-row body of :func:`_evaluate`."""
     moving = math.inf
     for i in range(3):
         moving = _capsule_clearance(
@@ -546,10 +536,8 @@ def _score(
             p[3 + i, 1],
             p[3 + i, 2],
             radii[1 + i],
-            obs_s,
-            obs_e,
-            obs_r,
-            spheres,
+            table,
+            scratch,
             moving,
         )
     best = min(moving, base)
@@ -575,12 +563,7 @@ def _score(
 
 @jit_no_alloc
 def _base_clearance(
-    base_seg: FloatArray,
-    radius: float,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
-    spheres: FloatArray,
+    base_seg: FloatArray, radius: float, table: FloatArray, scratch: FloatArray
 ) -> float:
     """Clearance of the base capsule ``base_seg`` (2, 3) to the obstacle capsules."""
     return _capsule_clearance(
@@ -591,10 +574,8 @@ def _base_clearance(
         base_seg[1, 1],
         base_seg[1, 2],
         radius,
-        obs_s,
-        obs_e,
-        obs_r,
-        spheres,
+        table,
+        scratch,
         math.inf,
     )
 
@@ -628,8 +609,9 @@ def _evaluate(
     k = pts.shape[0]
     clearance = np.empty(k)
     valid = np.empty(k, dtype=np.bool_)
-    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
-    base = _base_clearance(base_seg, radii[0], obs_s, obs_e, obs_r, spheres)
+    table = obstacle_table(obs_s, obs_e, obs_r)
+    scratch = np.empty(obs_s.shape[0])
+    base = _base_clearance(base_seg, radii[0], table, scratch)
     raised = _raised(tops, table_top)
     for c in range(k):
         clearance[c], valid[c] = _score(
@@ -640,10 +622,8 @@ def _evaluate(
             lower,
             upper,
             base,
-            obs_s,
-            obs_e,
-            obs_r,
-            spheres,
+            table,
+            scratch,
             centers,
             halves,
             cos_yaw,
@@ -789,11 +769,9 @@ def qualifies(
     h: float,
     robot: FloatArray,
     site: FloatArray,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
     boxes: FloatArray,
-    spheres: FloatArray,
+    table: FloatArray,
+    scratch: FloatArray,
     base: float,
     pts: FloatArray,
     clearance: FloatArray,
@@ -804,9 +782,9 @@ def qualifies(
 
     The candidate is scored on first asking, into ``clearance[idx]`` and
     ``valid[idx]`` (``scored`` says which rows are; ``pts`` (6, 3) is room for
-    its joint points, ``spheres`` the obstacles' bounding spheres,
-    :func:`obstacle_spheres`, and ``base`` the base capsule's clearance,
-    :func:`base_clearance`). A step asks in its order of preference and stops
+    its joint points, ``table`` the obstacle capsules, :func:`obstacle_table`,
+    ``scratch`` room for their distances, and ``base`` the base capsule's
+    clearance, :func:`base_clearance`). A step asks in its order of preference and stops
     at the first yes, so a tick mostly scores one candidate; every score is
     the one :func:`evaluate` gives that row.
     """
@@ -829,10 +807,8 @@ def qualifies(
             robot[34:39],
             robot[39:44],
             base,
-            obs_s,
-            obs_e,
-            obs_r,
-            spheres,
+            table,
+            scratch,
             boxes[:, 0:3],
             boxes[:, 3:6],
             boxes[:, 6],
@@ -847,15 +823,11 @@ def qualifies(
 
 @jit_no_alloc
 def base_clearance(
-    robot: FloatArray,
-    site: FloatArray,
-    obs_s: FloatArray,
-    obs_e: FloatArray,
-    obs_r: FloatArray,
-    spheres: FloatArray,
+    robot: FloatArray, site: FloatArray, table: FloatArray, scratch: FloatArray
 ) -> float:
-    """Clearance of the robot's base capsule (it never moves) to the obstacle capsules."""
-    return _base_clearance(site[5:11].reshape((2, 3)), robot[30], obs_s, obs_e, obs_r, spheres)
+    """Clearance of the robot's base capsule (it never moves) to the obstacle capsules
+    ``table`` (:func:`obstacle_table`; ``scratch`` (m,) is room for their distances)."""
+    return _base_clearance(site[5:11].reshape((2, 3)), robot[30], table, scratch)
 
 
 CANDIDATES = STEP_OFFSETS.shape[0] + 1
@@ -872,16 +844,23 @@ def scoring_of(
     boxes: FloatArray,
 ) -> Any:
     """The arguments of :func:`qualifies` after ``h`` for one scene and one step's
-    :data:`CANDIDATES`: the scene, the obstacles' spheres, the base capsule's clearance,
-    room for joint points, then the scores ``clearance`` (index 9), ``valid`` and
-    ``scored`` (none scored yet; clear ``scored`` to score new candidates)."""
-    spheres = obstacle_spheres(obs_s, obs_e, obs_r)
-    base = base_clearance(robot, site, obs_s, obs_e, obs_r, spheres)
+    :data:`CANDIDATES`: the robot, its site and the boxes, the obstacle capsules
+    (:func:`obstacle_table`) and room for their distances, the base capsule's clearance,
+    room for joint points, then the scores ``clearance`` (index :data:`SCORED_CLEARANCE`),
+    ``valid`` and ``scored`` (index :data:`SCORED_ROWS`; none scored yet: clear it to
+    score new candidates)."""
+    table = obstacle_table(obs_s, obs_e, obs_r)
+    scratch = np.empty(obs_s.shape[0])
+    base = base_clearance(robot, site, table, scratch)
     clearance = np.empty(CANDIDATES)
     valid = np.empty(CANDIDATES, dtype=np.bool_)
     scored = np.zeros(CANDIDATES, dtype=np.bool_)
     pts = np.empty((6, 3))
-    return (robot, site, obs_s, obs_e, obs_r, boxes, spheres, base, pts, clearance, valid, scored)
+    return (robot, site, boxes, table, scratch, base, pts, clearance, valid, scored)
+
+
+SCORED_CLEARANCE, SCORED_ROWS = 7, 9
+"""Where :func:`scoring_of` keeps the candidates' clearances and which rows are scored."""
 
 
 @jit_no_alloc
@@ -978,7 +957,13 @@ def step(
     scoring = scoring_of(robot, site, obs_s, obs_e, obs_r, boxes)
     behaviour, idx, direction = choose(cands, local_direction, h, scoring)
     arrived = within and idx == 0
-    return behaviour, float(scoring[9][idx]), direction, arrived, cands[idx].copy()
+    return (
+        behaviour,
+        float(scoring[SCORED_CLEARANCE][idx]),
+        direction,
+        arrived,
+        cands[idx].copy(),
+    )
 
 
 @jit_no_alloc

@@ -32,6 +32,8 @@ from numpy.typing import NDArray
 
 from spp_service.model.compiled import (
     CANDIDATES,
+    SCORED_CLEARANCE,
+    SCORED_ROWS,
     STEP_DIRECTION_CHANGED,
     STEP_HOLD,
     WARM_UP_PARTS,
@@ -86,7 +88,7 @@ def _walk(
     min_clear = math.inf
     steps = 0
     n_keys = 0
-    clearance, scored = scoring[9], scoring[11]
+    clearance, scored = scoring[SCORED_CLEARANCE], scoring[SCORED_ROWS]
     while steps < budget:
         key[0] = direction
         for j in range(n):
