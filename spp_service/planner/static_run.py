@@ -24,8 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,11 +54,15 @@ REASONS = ("none", "direction-changed", "time-over", "cycle", "hold")
 """The end of a run, by code: arrived, or the fault that ended it (Sections 2.2, 2.3)."""
 
 
-@dataclass(frozen=True)
-class StaticRun:
+class StaticRun(NamedTuple):
     """A task in a static scene: ``success``, ``reason`` (:data:`REASONS`), ``steps`` taken
     (ticks, the last one included) and the smallest clearance ``min_clearance_m`` (m) of the
-    configurations moved to (inf when none)."""
+    configurations moved to (inf when none).
+
+    A named tuple rather than a frozen dataclass, whose ``__init__`` sets each field
+    through ``object.__setattr__``: a whole task costs well under a tenth of a
+    millisecond, and that took a few microseconds of it.
+    """
 
     success: bool
     reason: str
@@ -167,7 +170,6 @@ def run_static(
     (with the same local direction) count as a cycle. Raises ConfigError for
     a scene the kernels cannot take.
     """
-    robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
     success, code, steps, min_clear = _run(
         np.ascontiguousarray(q0, dtype=np.float64),
         subspace.packed,
@@ -176,14 +178,9 @@ def run_static(
         int(budget),
         int(local_direction),
         float(cycle_scale),
-        robot,
-        site,
-        obs_s,
-        obs_e,
-        obs_r,
-        boxes,
+        *scene.kernel_inputs(),
     )
-    return StaticRun(bool(success), REASONS[int(code)], int(steps), float(min_clear))
+    return StaticRun(success, REASONS[code], steps, min_clear)  # numba returns Python scalars
 
 
 def warm_up(parts: Sequence[str] = WARM_UP_PARTS) -> None:
