@@ -25,8 +25,10 @@ What is the same as the reference, and what is not:
 
 The functions a tick runs many times allocate nothing and are compiled
 without numba's reference counting (:func:`jit_no_alloc`); those that score
-one candidate are also inlined into their callers (:func:`jit_inlined`).
-Together that took a candidate's score from 1.8 to 0.7 µs.
+one candidate are also inlined into their callers (:func:`jit_inlined`), and
+the obstacle pairs are measured in a loop without branches that compiles to
+vector instructions (:func:`_capsule_clearance`). Together that halved a
+candidate's score (docs/performance.md, "Inside a candidate's score").
 
 Compilation is cached on disk (``cache=True``, next to this file or in
 numba's user cache directory), so only the first start on a machine pays it
@@ -400,7 +402,7 @@ def _capsule_clearance(
 
     ``table`` holds the obstacles (:func:`obstacle_table`), ``scratch`` (m,) is room for
     the pairs' distances. Every pair is solved, in one loop without branches that
-    compiles to vector instructions (four pairs at a time), then the minimum is taken.
+    compiles to vector instructions (several pairs at a time), then the minimum is taken.
     That is faster than culling pairs by bounding spheres, whose unpredictable skips
     cost more than the pairs they saved.
     """

@@ -86,7 +86,11 @@ def _walk(
     scoring: Any,
 ) -> tuple[bool, int, int, float]:
     """The loop of :func:`_run` in the room it allocated: ``q`` moves, ``cands`` and ``q5``
-    hold a tick's candidates, ``keys`` the states seen (a row each), ``key`` this one."""
+    hold a tick's candidates, ``keys`` the states seen (a row each), ``key`` this one.
+
+    Compiled without numba's runtime (:func:`~spp_service.model.compiled.jit_no_alloc`),
+    so rows are copied element by element: a slice assignment would allocate a
+    temporary."""
     n = q.shape[0]
     min_clear = math.inf
     steps = 0

@@ -154,3 +154,49 @@ def test_box_clearance_shortcut_is_the_knot_walk_bit_for_bit() -> None:
         got = compiled._box_clearance(a_end, b_end, 0.05, centers, halves, cos_yaw, sin_yaw, np.inf)
         assert got == min(walks) - 0.05
     assert shortcut_taken > 500  # the shortcut is exercised, not just the walk
+
+
+def _segment_sq_branching(p0, d1, q0, d2) -> float:  # type: ignore[no-untyped-def]
+    """Ericsson's clamped closest points with their branches, in plain Python floats."""
+
+    def clamp(x: float) -> float:
+        return min(max(x, 0.0), 1.0)
+
+    r = [p0[i] - q0[i] for i in range(3)]
+    a = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    b = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+    c = d1[0] * r[0] + d1[1] * r[1] + d1[2] * r[2]
+    e = d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]
+    f = d2[0] * r[0] + d2[1] * r[1] + d2[2] * r[2]
+    inv_a = 1.0 / max(a, 1e-300)
+    s_lo = clamp(-c * inv_a)
+    denom = a * e - b * b
+    s = clamp((b * f - c * e) / denom) if denom > 1e-16 * a * e + 1e-200 else s_lo
+    t = (b * s + f) / max(e, 1e-300)
+    if t < 0.0:
+        s, t = s_lo, 0.0
+    elif t > 1.0:
+        s, t = clamp((b - c) * inv_a), 1.0
+    g = [r[i] + s * d1[i] - t * d2[i] for i in range(3)]
+    return g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+
+
+def test_branch_free_segment_distance_is_the_branching_one_bit_for_bit() -> None:
+    """The compiled segment distance computes every case and selects one, so that its
+    loops vectorise. It must give the very number of the branching algorithm: random
+    pairs, parallel and crossing ones, points, and a point on a segment."""
+    from spp_service.model import compiled
+
+    rng = np.random.default_rng(12)
+    cases = []
+    for _ in range(3000):
+        p0, d1, q0, d2 = (rng.normal(0.0, 0.3, 3) for _ in range(4))
+        cases.append((p0, d1, q0, d2))
+        cases.append((p0, d1, q0, 0.7 * d1))  # parallel
+        cases.append((p0, d1, p0 + 0.5 * d1 - 0.5 * d2, d2))  # crossing
+        cases.append((p0, np.zeros(3), q0, d2))  # a point and a segment
+        cases.append((p0, np.zeros(3), q0, np.zeros(3)))  # two points
+        cases.append((q0 + 0.3 * d2, np.zeros(3), q0, d2))  # a point on the segment
+    for p0, d1, q0, d2 in cases:
+        got = compiled._segment_sq(*p0, *d1, *q0, *d2)
+        assert got == _segment_sq_branching(list(p0), list(d1), list(q0), list(d2))
