@@ -172,8 +172,12 @@ def _fk_one(
     th2 = q[1]
     th3 = th2 + q[2]
     th4 = th3 + q[3]
-    c2, c3, c4 = math.cos(th2), math.cos(th3), math.cos(th4)
-    s2, s3, s4 = math.sin(th2), math.sin(th3), math.sin(th4)
+    c2, c3 = math.cos(th2), math.cos(th3)
+    s2, s3 = math.sin(th2), math.sin(th3)
+    if q[3] == 0.0 and th3 != 0.0:  # a wrist held level (3-DoF tasks): th4 is th3, bit for bit
+        c4, s4 = c3, s3
+    else:
+        c4, s4 = math.cos(th4), math.sin(th4)
     ch, sh = math.cos(heading), math.sin(heading)
     for j in range(6):
         r = c2 * robot[j] + c3 * robot[6 + j] + c4 * robot[12 + j] + robot[18 + j]
@@ -869,7 +873,8 @@ SCORED_CLEARANCE, SCORED_ROWS = 7, 9
 def candidates(q: FloatArray, subspace: FloatArray, delta: float, cands: FloatArray) -> bool:
     """A step's candidates from q (n,) inside ``subspace`` (:func:`pack_subspace`).
 
-    Fills ``cands`` (:data:`CANDIDATES`, n) with the moves of
+    Fills the first n columns of ``cands`` (:data:`CANDIDATES`, n or more; the others
+    are left as they are) with the moves of
     :mod:`spp_service.planner.step` (``ΔuF``, the diagonals scaled to Δ,
     ``Δ s uT``, ``−ΔuF``, for s = +1 in rows 1-4 and s = −1 in rows 5-8),
     the goal itself in row 0 when it is within Δ, and q in the last row.

@@ -79,14 +79,14 @@ def _walk(
     budget: int,
     direction: int,
     cycle_scale: float,
-    cands: FloatArray,
     q5: FloatArray,
     keys: NDArray[np.int64],
     key: NDArray[np.int64],
     scoring: Any,
 ) -> tuple[bool, int, int, float]:
-    """The loop of :func:`_run` in the room it allocated: ``q`` moves, ``cands`` and ``q5``
-    hold a tick's candidates, ``keys`` the states seen (a row each), ``key`` this one.
+    """The loop of :func:`_run` in the room it allocated: ``q`` moves, ``q5`` holds a tick's
+    candidates (n columns written, the rest zero, as the scene scores them), ``keys`` the
+    states seen (a row each), ``key`` this one.
 
     Compiled without numba's runtime (:func:`~spp_service.model.compiled.jit_no_alloc`),
     so rows are copied element by element: a slice assignment would allocate a
@@ -111,10 +111,8 @@ def _walk(
         for j in range(n + 1):
             keys[n_keys, j] = key[j]
         n_keys += 1
-        within = candidates(q, subspace, delta, cands)
+        within = candidates(q, subspace, delta, q5)
         for r in range(CANDIDATES):
-            for j in range(n):
-                q5[r, j] = cands[r, j]
             scored[r] = False
         steps += 1
         behaviour, chosen, direction = choose(q5, direction, h, scoring)
@@ -124,7 +122,7 @@ def _walk(
             return False, 4, steps, min_clear
         min_clear = min(min_clear, clearance[chosen])
         for j in range(n):
-            q[j] = cands[chosen, j]
+            q[j] = q5[chosen, j]
         if within and chosen == 0:
             return True, 0, steps, min_clear
     return False, 2, steps, min_clear  # time over
@@ -149,12 +147,11 @@ def _run(
     """A whole task: the room for :func:`_walk`, then the walk."""
     n = q0.shape[0]
     keys = np.empty((budget + 1, n + 1), dtype=np.int64)
-    cands = np.empty((CANDIDATES, n))
-    q5 = np.zeros((CANDIDATES, 5))  # the candidates as the scene scores them
+    q5 = np.zeros((CANDIDATES, 5))
     scoring = scoring_of(robot, site, obs_s, obs_e, obs_r, boxes)
     key = np.empty(n + 1, dtype=np.int64)
     return _walk(
-        q0.copy(), subspace, delta, h, budget, direction, cycle_scale, cands, q5, keys, key, scoring
+        q0.copy(), subspace, delta, h, budget, direction, cycle_scale, q5, keys, key, scoring
     )
 
 
