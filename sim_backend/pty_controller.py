@@ -30,7 +30,10 @@ Fault injection (see :mod:`sim_backend.faults` for the byte-level ones):
   gets EIO); :meth:`replug` makes a new pty and points the link at it; the
   controller's state survives, as when a cable is pulled and pushed back.
 * :meth:`power_cycle` resets the controller (servo off, echo on, points and
-  moves forgotten, not homed) and prints the banner again.
+  moves forgotten, not homed) and prints the banner again. With
+  ``powered=False`` the controller starts switched off (it hears nothing and
+  says nothing) and :meth:`power_cycle` switches it on: a driver that opened
+  the line first then sees the whole banner while it waits.
 * :meth:`inject_error` answers the next command with a given ``***`` line;
   :meth:`inject_impact` trips impact protection (motion stops, servo off).
 
@@ -87,6 +90,7 @@ class SimController:
             re-pointed on :meth:`replug`, removed on close).
         faults: initial line faults (none by default).
         clock: monotonic time source (s).
+        powered: False to start switched off, until :meth:`power_cycle`.
     """
 
     def __init__(
@@ -96,6 +100,7 @@ class SimController:
         link: str | Path | None = None,
         faults: LineFaults | None = None,
         clock: Callable[[], float] = time.monotonic,
+        powered: bool = True,
     ) -> None:
         self.config = config or SimConfig()
         self._link = Path(link) if link is not None else None
@@ -118,9 +123,11 @@ class SimController:
         self._tx_clock = 0.0
         self._xoff = False
         self.bytes_in = 0
+        self.bytes_ignored = 0  # heard while muted or switched off, and thrown away
         self.bytes_out = 0
         self.internal_errors = 0
         self.unplugged = False
+        self._powered = powered
 
     # --- life cycle -----------------------------------------------------------------------
 
@@ -140,7 +147,8 @@ class SimController:
         except BaseException:
             self._close_pipe()
             raise
-        self._model.power_up(self._clock())
+        if self._powered:
+            self._model.power_up(self._clock())
         self._thread = threading.Thread(target=self._run, name="sim-controller", daemon=True)
         self._thread.start()
         _log.info("sim_controller.started", pty=self._slave_path, link=str(self._link))
@@ -299,12 +307,14 @@ class SimController:
             self._model.inject_impact(axis, self._clock())
 
     def power_cycle(self) -> None:
-        """Reset the controller and print the banner again (the pty stays)."""
+        """Reset the controller and print the banner again (the pty stays); switch
+        it on if it was off."""
         with self._lock:
             now = self._clock()
             self._model = ControllerModel(self.config, now)
             self._tx.clear()
             self._model.power_up(now)
+            self._powered = True
         self._wake()
 
     def unplug(self) -> None:
@@ -406,7 +416,7 @@ class SimController:
                     _log.exception("sim_controller.internal_error")
                 timeout = self._timeout(now)
                 master = self._master
-                if master is not None and not self.faults.mute and self._rx_credit(now) < 1:
+                if master is not None and not self._deaf() and self._rx_credit(now) < 1:
                     master = None  # the line is busy: the next byte waits in the kernel
                 self._changed.notify_all()
             fds = [self._wake_r] if master is None else [self._wake_r, master]
@@ -430,12 +440,12 @@ class SimController:
         with self._lock:
             if self._master != master:
                 return
-            mute = self.faults.mute
+            deaf = self._deaf()
             now = self._clock()
             if self._rx_idle:
                 self._rx_clock = now - self._byte_s  # the first byte after a quiet spell
                 self._rx_idle = False
-            credit = 4096 if mute else self._rx_credit(now)
+            credit = 4096 if deaf else self._rx_credit(now)
         if credit <= 0:
             return
         try:
@@ -449,9 +459,13 @@ class SimController:
             time.sleep(0.01)
             return
         with self._lock:
-            if self._master != master or self.faults.mute:
+            if self._master != master:
                 self._rx_idle = True
-                return  # muted: heard and thrown away
+                return  # unplugged or replugged meanwhile
+            if self._deaf():
+                self._rx_idle = True
+                self.bytes_ignored += len(data)
+                return  # muted or off: heard and thrown away
             self._rx_clock += len(data) * self._byte_s
             self.bytes_in += len(data)
             self._rx_idle = self._input_waiting() == 0
@@ -463,7 +477,13 @@ class SimController:
                         self._xoff = False
             self._model.feed(data)
 
+    def _deaf(self) -> bool:
+        """True while input is thrown away: muted, or switched off (lock held)."""
+        return self.faults.mute or not self._powered
+
     def _pump(self, now: float) -> None:
+        if not self._powered:
+            return  # switched off: nothing runs, nothing is sent
         out = self._model.step(now)
         if out:
             at = now + self.faults.delay_s

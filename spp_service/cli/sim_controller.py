@@ -11,9 +11,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-import threading
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from pydantic import ValidationError
@@ -21,6 +19,9 @@ from scorbot_acl import AclValueError, Calibration
 
 from sim_backend import SimConfig, SimController, SimError
 from spp_service.cli.common import fail
+
+#: The signals that stop the emulator (Ctrl-C, and systemd's or spp cell's stop).
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def register(subparsers: Any) -> None:
@@ -74,12 +75,11 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"sim-controller: {exc}")
     if args.link.exists() and not args.link.is_symlink():
         return fail(f"sim-controller: --link {str(args.link)!r} exists and is not a symlink")
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGINT and SIGTERM are blocked before the emulator's thread starts (it
+    # inherits the mask) and taken by sigwait: no Python handler runs. A handler
+    # that set a threading.Event could interrupt this thread while it held that
+    # Event's lock (inside Event.wait) and wait for it forever.
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
     try:
         with SimController(config, link=args.link) as sim:
             print(
@@ -88,12 +88,12 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-            while not stop.wait(0.5):
-                pass
+            signal.sigwait(_STOP_SIGNALS)
     except SimError as exc:
         return fail(f"sim-controller: {exc}", status=1)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        while signal.sigpending() & _STOP_SIGNALS:  # a second Ctrl-C during the close
+            signal.sigwait(_STOP_SIGNALS)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
     print("sim-controller: stopped, link removed", file=sys.stderr, flush=True)
     return 0

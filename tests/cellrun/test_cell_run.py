@@ -100,6 +100,7 @@ def test_children_follow_a_killed_runner(
     deadline = time.monotonic() + 30
     while any(alive(pid) for pid in family) and time.monotonic() < deadline:
         time.sleep(0.1)  # nothing to wait on: the children are no longer ours
-    assert not [pid for pid in family if alive(pid)]
+    left = {pid: cmd for pid, cmd in family.items() if alive(pid)}
+    assert not left, f"processes left behind: {left}"
     assert not list(folder.glob("*/tty"))
     shutil.rmtree(folder)  # the logs a killed runner could not remove

@@ -29,10 +29,17 @@ def _counts_close(a: tuple[float, ...], b: tuple[float, ...], tol: float = 1.0) 
 
 
 async def test_connect_during_the_banner(tmp_path: Path, config: DriverConfig) -> None:
+    """The controller is switched on while the driver looks for its prompt."""
     banner = (*(f"line {i} of a long power-up banner" for i in range(25)), "SYSTEM READY!")
-    with SimController(SimConfig(banner=banner), link=tmp_path / "r") as sim:
+    config = config.model_copy(update={"connect_timeout_s": 30.0})  # slow only under load
+    sim_config = SimConfig(banner=banner)
+    with SimController(sim_config, link=tmp_path / "r", powered=False) as sim:
         async with ScorbotDriver(sim.port, config=config) as arm:
-            await arm.connect()  # about a second of banner is still on its way
+            connecting = asyncio.create_task(arm.connect())
+            # the driver's first NOECHO: its line is open, and nobody answers
+            assert await asyncio.to_thread(sim.wait_for, lambda s: s.bytes_ignored > 0, 30.0)
+            sim.power_cycle()  # about a second of banner, then the prompt
+            await connecting
             assert arm.banner_seen
             assert sim.state()["echo"] is False
             assert arm.fault is None

@@ -105,6 +105,22 @@ def test_power_cycle_prints_the_banner_and_resets(term: Terminal, sim: SimContro
     assert sim.state()["servo"] is False
 
 
+def test_switched_off_it_hears_nothing_until_switched_on(tmp_path: Path) -> None:
+    with SimController(SimConfig(homing_s=0.2), link=tmp_path / "r", powered=False) as sim:
+        term = Terminal(sim.port)
+        try:
+            term.port.write(b"CON\r")
+            assert sim.wait_for(lambda s: s.bytes_ignored == 4, 5.0)  # heard, thrown away
+            term.port.timeout = 0.3
+            assert term.port.read(100) == b""  # no banner, no prompt, no answer
+            assert sim.command_log() == []
+            sim.power_cycle()
+            assert term.read_until(b"SYSTEM READY!\r\n>").endswith(b"SYSTEM READY!\r\n>")
+            assert term.ask(b"CON\r", b"Done.\r\n>").endswith(b"Done.\r\n>")
+        finally:
+            term.close()
+
+
 def test_one_shot_garble_and_mute(term: Terminal, sim: SimController) -> None:
     sim.garble_next(b"Done.", b"Dxne.")
     assert term.ask(b"OPEN\r", b"\r\n>").endswith(b"Dxne.\r\n>")
