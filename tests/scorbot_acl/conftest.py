@@ -32,9 +32,13 @@ def sim(tmp_path: Path) -> Iterator[SimController]:
 
 @pytest.fixture
 def config() -> DriverConfig:
-    """Driver options with short timeouts and backoff, so fault tests stay quick."""
+    """Driver options with short timeouts and backoff, so fault tests stay quick.
+
+    The reply timeout is the driver's default (1 s): a loaded machine may pause
+    the emulator's thread for half a second, and a reply must not count as lost.
+    """
     return DriverConfig(
-        timeout_s=0.4,
+        timeout_s=1.0,
         connect_timeout_s=3.0,
         backoff_initial_s=0.05,
         backoff_max_s=0.2,

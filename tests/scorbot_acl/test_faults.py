@@ -45,17 +45,22 @@ async def test_short_delay_is_transparent(arm: ScorbotDriver, sim: SimController
     assert arm.stats.timeouts == 0
 
 
-async def test_long_delay_times_out_then_recovers(arm: ScorbotDriver, sim: SimController) -> None:
-    sim.set_faults(delay_s=2.0)
-    with pytest.raises(AclTimeout) as info:
-        await arm.read_joints()
-    assert isinstance(info.value, TimeoutError)
-    assert any("LISTPV POSITION" in line for line in info.value.lines)
-    assert arm.stats.timeouts >= 1
-    sim.clear_faults()
-    assert sim.wait_for(lambda s: s.idle, 10.0)  # the late replies have arrived
-    reading = await arm.read_joints()
-    assert reading.counts == (0, 0, 0, 0, 0)
+async def test_long_delay_times_out_then_recovers(
+    sim: SimController, config: DriverConfig
+) -> None:
+    quick = config.model_copy(update={"timeout_s": 0.4})  # the delay: five timeouts
+    async with ScorbotDriver(sim.port, config=quick) as arm:
+        await arm.connect()
+        sim.set_faults(delay_s=2.0)
+        with pytest.raises(AclTimeout) as info:
+            await arm.read_joints()
+        assert isinstance(info.value, TimeoutError)
+        assert any("LISTPV POSITION" in line for line in info.value.lines)
+        assert arm.stats.timeouts >= 1
+        sim.clear_faults()
+        assert sim.wait_for(lambda s: s.idle, 10.0)  # the late replies have arrived
+        reading = await arm.read_joints()
+        assert reading.counts == (0, 0, 0, 0, 0)
 
 
 async def test_a_lost_prompt_is_retried(arm: ScorbotDriver, sim: SimController) -> None:
