@@ -45,9 +45,7 @@ async def test_short_delay_is_transparent(arm: ScorbotDriver, sim: SimController
     assert arm.stats.timeouts == 0
 
 
-async def test_long_delay_times_out_then_recovers(
-    sim: SimController, config: DriverConfig
-) -> None:
+async def test_long_delay_times_out_then_recovers(sim: SimController, config: DriverConfig) -> None:
     quick = config.model_copy(update={"timeout_s": 0.4})  # the delay: five timeouts
     async with ScorbotDriver(sim.port, config=quick) as arm:
         await arm.connect()
