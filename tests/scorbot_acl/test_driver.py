@@ -383,6 +383,8 @@ async def test_an_error_on_the_streamed_read_faults_the_arm(
     assert arm.joints is None
     assert not any("MOVE" in line for line in arm.history[-3:]), moves
     arm.clear_fault()
-    reading = await arm.send_waypoint([0.03] * 5, 0.2)  # tick 2 reads again
-    assert reading is None
-    assert (await arm.send_waypoint([0.04] * 5, 0.2)) is not None
+    # Tick 2 reads again. Its reading comes back from tick 3's call, or from its
+    # own when the machine is slow enough that the reply arrived before the call
+    # returned; never twice (tick 3 does not read).
+    readings = [await arm.send_waypoint([q] * 5, 0.2) for q in (0.03, 0.04)]
+    assert sum(reading is not None for reading in readings) == 1, readings
