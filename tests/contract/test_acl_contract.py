@@ -524,9 +524,7 @@ def make_controller() -> Iterator[Callable[..., ContractController]]:
         controller.close()
 
 
-DRIVER_CONFIG = DriverConfig(
-    timeout_s=0.5, connect_timeout_s=6.0, home_timeout_s=5.0, move_timeout_s=5.0
-)
+DRIVER_CONFIG = DriverConfig(connect_timeout_s=6.0, home_timeout_s=5.0, move_timeout_s=5.0)
 
 
 @contextlib.asynccontextmanager

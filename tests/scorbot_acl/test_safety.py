@@ -194,7 +194,7 @@ async def test_not_homed_refuses_motion_until_home(tmp_path: Path, config: Drive
 
 
 async def test_repeated_garbling_latches(tmp_path: Path) -> None:
-    config = DriverConfig(timeout_s=0.4, connect_timeout_s=3.0, garbled_fault_after=3)
+    config = DriverConfig(connect_timeout_s=3.0, garbled_fault_after=3)
     with SimController(SimConfig(homing_s=0.2), link=tmp_path / "r") as sim:
         async with ScorbotDriver(sim.port, config=config) as arm:
             await arm.connect()
