@@ -23,6 +23,7 @@ from scorbot_acl.errors import (
     ControllerError,
     DriverUnavailable,
     ErrorKind,
+    WaypointGap,
 )
 from scorbot_acl.stats import LinkStats, TickStats
 from scorbot_acl.units import DEFAULT_CALIBRATION, AxisCalibration, Calibration
@@ -51,4 +52,5 @@ __all__ = [
     "ScorbotDriver",
     "SessionState",
     "TickStats",
+    "WaypointGap",
 ]

@@ -330,6 +330,26 @@ def is_done(line: str) -> bool:
     return line.strip().lower().rstrip(".") == "done"
 
 
+def resembles_done(line: str) -> bool:
+    """True for a line one garbled, lost or extra character away from ``Done.``.
+
+    A MOVE is answered ``Done.`` or a ``***`` line, which no single changed
+    character turns into this: such a reply says the MOVE was taken.
+    """
+    text = line.strip().lower()
+    return "*" not in text and _one_edit_apart(text, "done.")
+
+
+def _one_edit_apart(a: str, b: str) -> bool:
+    """At most one substitution, insertion or deletion turns ``a`` into ``b``."""
+    if abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        return sum(x != y for x, y in zip(a, b, strict=True)) <= 1
+    short, long = (a, b) if len(a) < len(b) else (b, a)
+    return any(long[:i] + long[i + 1 :] == short for i in range(len(long)))
+
+
 def is_homed(line: str) -> bool:
     """True for ``Homing complete(robot).`` (any case, any spacing)."""
     return normalize(line).startswith("HOMING COMPLETE")

@@ -97,6 +97,7 @@ from scorbot_acl.errors import (
     ControllerError,
     DriverUnavailable,
     ErrorKind,
+    WaypointGap,
 )
 from scorbot_acl.ring import RingTick, WaypointRing
 from scorbot_acl.stats import LinkStats, StatsRecorder, TickStats
@@ -249,6 +250,7 @@ class ScorbotDriver(ArmDriver):
         self._open_tick: _OpenTick | None = None  # waits for its background LISTPV
         self._tail: asyncio.Task[None] | None = None  # the rest of the last streamed tick
         self._deferred: AclError | None = None  # what that tail could not raise itself
+        self._gap: str | None = None  # why a waypoint did not reach the arm (WaypointGap)
         self._rx_mark = 0  # bytes received before the current tick's window
         self._stats = StatsRecorder(cfg.baud, cfg.tick_period_s, cfg.budget_fraction)
         self.last_abort: AbortReport | None = None
@@ -354,6 +356,7 @@ class ScorbotDriver(ArmDriver):
             finally:
                 self._connecting = False
             self._connected_once = True
+            self._gap = None  # the moves of the old link were aborted on this one
 
     async def close(self) -> None:
         """Close the port and end the I/O threads (idempotent). Does not stop the arm,
@@ -395,6 +398,7 @@ class ScorbotDriver(ArmDriver):
             dialect.home(), retry=False, extra_s=self.config.home_timeout_s, aborts=aborts
         )
         self._homed = True
+        self._gap = None
         self._home_kind = "not_homed"
         self._jump_ref = self._jump_candidate = None  # homing re-references the encoders
 
@@ -463,17 +467,22 @@ class ScorbotDriver(ArmDriver):
         (axes that differ are sent again, ``verify_attempts`` tries in all).
         Every ``read_every``-th call also asks for the joints (LISTPV, not
         waited for); the call returns the newest reading that arrived since
-        the previous call, else None. A garbled or lost acknowledgement of the
-        MOVE does not fail the call (``stats.unconfirmed_moves``: the next
-        reading shows where the arm is); a MOVE the controller refused as
-        garbled (``***`` for a point or parameter it could not read) is sent
-        once more. See docs/acl.md for the byte budget.
+        the previous call, else None. A MOVE acknowledged by a line one
+        garbled character away from ``Done.`` ran (the controller's only other
+        answers are ``***`` lines); a MOVE the controller refused as garbled
+        (``***`` for a point or parameter it could not read) is sent once more.
+        A waypoint that did not reach the arm (its slot not verified, its MOVE
+        refused three times, or its MOVE's reply lost so nobody knows whether
+        it runs) makes this call, or the next, raise :class:`WaypointGap`
+        before anything is sent: the next target must be planned from where
+        the arm is. See docs/acl.md for the byte budget.
 
         Raises:
             ArmFaulted: a fault is latched or the controller is not homed.
             AclAborted: :meth:`abort` was called meanwhile (no MOVE goes out after it).
-            AclIOError: the slot could not be shown to hold the waypoint (no MOVE
-                was sent; the arm goes on to the previous waypoints only).
+            WaypointGap: this waypoint, or an earlier one, did not reach the arm;
+                nothing of this one was sent (the arm goes on to the waypoints
+                it took only).
             ControllerError: the controller refused the move (out of range,
                 impact, servo off, ...).
         """
@@ -489,6 +498,7 @@ class ScorbotDriver(ArmDriver):
                 self._deferred = None  # the fault says it already
                 raise
             self._raise_deferred()
+            self._raise_gap()
             await self._ensure_ready(aborts)
             tick = self._tick
             self._tick += 1
@@ -500,16 +510,22 @@ class ScorbotDriver(ArmDriver):
             start = _TickStart(tick, self._tx_count, t0, read)
             listpv = [dialect.listpv_position()] if read else []
             if plan.verified or not cfg.pipeline:
+                moved = False
                 try:
                     plan = await self._store_verified(self._ring, plan, aborts, "waypoint")
                 except AclIOError as exc:
                     if self._link_error is not None or self._closed:
                         raise
                     _log.warning("acl.waypoint_unverified", error=exc.message)
+                    self._gap = exc.message
                 else:
                     self._refuse_motion("waypoint")
                     await self._send_move(plan.move, listpv, aborts)
-                self._end_tick(start, loop.time() - t0, len(plan.setpvs) + 1 + len(listpv))
+                    moved = True
+                finally:
+                    self._end_tick(start, loop.time() - t0, len(plan.setpvs) + 1 + len(listpv))
+                if not moved:
+                    self._raise_gap()  # this waypoint's own: nothing of it was sent
             else:
                 # The slot's SETPVs and its read-back go out now; the rest of the tick
                 # (check the read-back, send again what differs, the MOVE) runs as the
@@ -562,6 +578,7 @@ class ScorbotDriver(ArmDriver):
                 self._deferred = exc
             else:
                 _log.warning("acl.waypoint_unverified", error=exc.message)
+                self._gap = exc.message
         finally:
             self._end_tick(start, call_s, len(commands) + 1 + len(listpv))
 
@@ -595,6 +612,13 @@ class ScorbotDriver(ArmDriver):
         deferred, self._deferred = self._deferred, None
         if deferred is not None:
             raise deferred
+
+    def _raise_gap(self) -> None:
+        """Raise :class:`WaypointGap` once when a waypoint did not reach the arm."""
+        gap, self._gap = self._gap, None
+        if gap is not None:
+            self._stats.gaps += 1
+            raise WaypointGap(f"a waypoint did not reach the arm: {gap}", self._session.history)
 
     @contextlib.asynccontextmanager
     async def _exclusive(self) -> AsyncIterator[None]:
@@ -716,29 +740,34 @@ class ScorbotDriver(ArmDriver):
         Raises ControllerError only for what the controller's state refuses (out
         of range, servo off, impact, not homed, a full buffer); a refusal that
         reads as a command garbled on the way is sent again (twice at most), then
-        given up like an unverified waypoint: the arm holds at the last one.
+        given up like an unverified waypoint: the arm holds at the last one. A
+        MOVE whose fate is unknown (no reply, replies merged, a reply unlike
+        ``Done.``) or given up leaves a gap (:class:`WaypointGap` next).
         """
         for attempt in range(3):
             replies = await self._exchange_tolerant([move], aborts, background)
             background = ()
             if replies is None:
-                self._stats.unconfirmed_moves += 1
-                return  # it may have run or not: the next reading shows where the arm is
+                self._unconfirmed(move, "its reply was lost")
+                return
             reply = replies[0]
             error = reply.error
             if len(reply.lines) != 1:
                 # more (or fewer) lines than a MOVE prints: replies merged by a lost
                 # prompt; whether it ran is unknown, and the session is out of step
                 self._session.lose_step("a MOVE's reply merged with another")
-                self._stats.unconfirmed_moves += 1
                 self._note_garbled(AclIOError(f"merged reply to {move.text!r}: {reply.lines!r}"))
+                self._unconfirmed(move, "its reply merged with another")
                 return
             if error is None:
-                if dialect.is_done(reply.lines[0]):
+                line = reply.lines[0]
+                if dialect.is_done(line):
                     self._note_clean()
+                elif dialect.resembles_done(line):
+                    self._note_garbled(AclIOError(f"garbled Done. to {move.text!r}: {line!r}"))
                 else:
-                    self._stats.unconfirmed_moves += 1
-                    self._note_garbled(AclIOError(f"garbled reply to {move.text!r}"))
+                    self._note_garbled(AclIOError(f"garbled reply to {move.text!r}: {line!r}"))
+                    self._unconfirmed(move, f"its reply {line!r} was unreadable")
                 return
             exc = dialect.controller_error(error, move.text, self._session.history)
             if exc.kind not in _MOVE_REFUSED_AS_GARBLED:
@@ -750,6 +779,12 @@ class ScorbotDriver(ArmDriver):
                 self._stats.resent_moves += 1
         self._stats.unverified += 1
         _log.warning("acl.move_refused", move=move.text, line=reply.error)
+        self._gap = f"{move.text!r} refused three times ({reply.error})"
+
+    def _unconfirmed(self, move: Command, why: str) -> None:
+        """A MOVE may have run or not: the next waypoint must wait for a reading."""
+        self._stats.unconfirmed_moves += 1
+        self._gap = f"{move.text!r} may not have run: {why}"
 
     async def _exchange_tolerant(
         self, commands: Sequence[Command], aborts: int, background: Sequence[Command] = ()
@@ -947,6 +982,7 @@ class ScorbotDriver(ArmDriver):
         self._ring.forget()
         self._move_ring.forget()
         self._open_tick = None
+        self._gap = None  # the queue is dropped: the caller reads where the arm stopped
         self._abort_pending = True
         self._abort_requested_at = requested
         transport = self._transport

@@ -108,6 +108,20 @@ class ArmFaulted(AclError):  # noqa: N818 (reads as a state, like DriverUnavaila
         self.fault = fault
 
 
+class WaypointGap(AclError):  # noqa: N818 (reads as what the call found)
+    """Nothing was sent: a waypoint before this one did not reach the arm.
+
+    That waypoint (or this one) could not be verified in its slot, its MOVE
+    was refused as garbled, or its MOVE's fate is unknown (the reply was
+    lost). The arm stands at, or goes on to, the last waypoint it took, so a
+    target planned as one step from the skipped one may be two steps from
+    the arm: the caller must confirm where the arm is and plan from there.
+    Raised once, by the next :meth:`~scorbot_acl.driver.ScorbotDriver.send_waypoint`
+    (or by the call whose own waypoint was not sent); an abort, a connect or
+    homing clears it (the queue is gone and the position is read afresh).
+    """
+
+
 class AclAborted(AclError):  # noqa: N818 (reads as what happened to the call)
     """The exchange in flight was abandoned because ``abort()`` was called.
 

@@ -43,8 +43,9 @@ class LinkStats:
     ``readbacks``: slot read-backs sent; ``resent_axes``: SETPVs sent again
     because a read-back showed another value; ``unverified``: waypoints given
     up without a MOVE (the slot could not be shown to hold them);
-    ``unconfirmed_moves``: MOVEs whose acknowledgement was garbled or lost
-    (the next reading shows where the arm is); ``resent_moves``: MOVEs the
+    ``unconfirmed_moves``: MOVEs whose fate is unknown (the reply lost, merged
+    or unreadable); ``gaps``: waypoint calls refused because a waypoint before
+    them did not reach the arm (``WaypointGap``); ``resent_moves``: MOVEs the
     controller refused as garbled and that were sent again; ``aborts_sent``:
     ``A`` commands written (urgent and confirming ones).
     """
@@ -78,6 +79,7 @@ class LinkStats:
     resent_axes: int = 0
     unverified: int = 0
     unconfirmed_moves: int = 0
+    gaps: int = 0
     resent_moves: int = 0
     aborts_sent: int = 0
 
@@ -118,6 +120,7 @@ class StatsRecorder:
         self.resent_axes = 0
         self.unverified = 0
         self.unconfirmed_moves = 0
+        self.gaps = 0
         self.resent_moves = 0
         self.aborts_sent = 0
 
@@ -177,6 +180,7 @@ class StatsRecorder:
             resent_axes=self.resent_axes,
             unverified=self.unverified,
             unconfirmed_moves=self.unconfirmed_moves,
+            gaps=self.gaps,
             resent_moves=self.resent_moves,
             aborts_sent=self.aborts_sent,
         )

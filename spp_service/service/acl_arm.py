@@ -33,11 +33,18 @@ from typing import TypeVar
 import numpy as np
 from scorbot_acl.config import DriverConfig
 from scorbot_acl.driver import ScorbotDriver
-from scorbot_acl.errors import AclError, ArmFaulted
+from scorbot_acl.errors import AclError, ArmFaulted, WaypointGap
 from scorbot_acl.units import AngleConvention, AxisCalibration, Calibration
 
 from spp_service.errors import ConfigError
-from spp_service.service.arm import NEEDS_HOME_KINDS, ArmFaultError, Array, Opened, Reading
+from spp_service.service.arm import (
+    NEEDS_HOME_KINDS,
+    ArmFaultError,
+    Array,
+    Opened,
+    Reading,
+    WaypointSkippedError,
+)
 from spp_service.service.config import SerialConfig
 
 T = TypeVar("T")
@@ -88,6 +95,8 @@ class AclArm:
         start = time.perf_counter()
         try:
             result = await awaitable
+        except WaypointGap as exc:  # no fault: the position is to be confirmed first
+            raise WaypointSkippedError(f"{what}: {exc.message}") from exc
         except ArmFaulted as exc:  # refused, nothing sent: the refusal's own fault
             raise ArmFaultError(
                 f"{what}: {exc}",

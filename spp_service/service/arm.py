@@ -68,6 +68,12 @@ class ArmFaultError(ServiceError):
         return self.kind in NEEDS_HOME_KINDS
 
 
+class WaypointSkippedError(ServiceError):
+    """A waypoint did not reach the arm (this one or one before it); nothing of this
+    one was sent. No fault: the arm stands at, or goes on to, the last waypoint it
+    took, so the next target must come from where it is confirmed to stand."""
+
+
 @dataclass(frozen=True)
 class Reading:
     """Measured joints ``q`` (5, rad) and the loop time they were read (s)."""
@@ -115,7 +121,9 @@ class Arm(Protocol):
 
     async def move(self, q: Array, duration_s: float) -> Reading | None:
         """Command a joint move to ``q`` (rad) taking ``duration_s``; returns a reading
-        taken with it, or None (the driver reads back only every few ticks)."""
+        taken with it, or None (the driver reads back only every few ticks). Raises
+        :class:`WaypointSkippedError` when this waypoint or an earlier one did not reach
+        the arm (nothing of this one was sent)."""
         ...
 
     async def grip(self, closed: bool) -> None:

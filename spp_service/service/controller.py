@@ -80,6 +80,7 @@ class ControllerStats:
     """Counters for tests and the status reply."""
 
     targets_refused: int = 0
+    waypoints_skipped: int = 0
     confirmations: int = 0
     aborts: int = 0
     journal_failures: int = 0
@@ -453,6 +454,16 @@ class RobotController:
         """A waypoint was sent; ``reading`` came with it (or None)."""
         self._now = now
         self._use(reading, now)
+        return self._take()
+
+    def skipped(self, now: float, why: str) -> list[act.Action]:
+        """A waypoint did not reach the arm, so the last command is not where the arm
+        goes: hold, confirm where it stands, and restart the waypoints there (the job
+        goes on)."""
+        self._now = now
+        self.stats.waypoints_skipped += 1
+        log.warning("tick.waypoint_skipped", reason=why)
+        self._restart_point()
         return self._take()
 
     def read(self, now: float, reading: Reading | None, purpose: act.Purpose) -> list[act.Action]:

@@ -25,7 +25,7 @@ import structlog
 from spp_service.errors import ServiceError
 from spp_service.metrics import ServiceMetrics
 from spp_service.service import actions as act
-from spp_service.service.arm import Arm, ArmFaultError, Array, Reading
+from spp_service.service.arm import Arm, ArmFaultError, Array, Reading, WaypointSkippedError
 from spp_service.service.arm_link import ArmLink
 from spp_service.service.controller import RobotController
 from spp_service.service.intake import Intake, take_job
@@ -165,8 +165,12 @@ class Executor:
                 if isinstance(action, act.SendWaypoint):
                     if not ctl.safety.may_move:  # an e-stop or a fault came meanwhile
                         continue
-                    reading = await self.link.exchange(_mover(action.q, action.duration_s))
-                    more = ctl.moved(loop.time(), reading)
+                    try:
+                        reading = await self.link.exchange(_mover(action.q, action.duration_s))
+                    except WaypointSkippedError as exc:
+                        more = ctl.skipped(loop.time(), str(exc))
+                    else:
+                        more = ctl.moved(loop.time(), reading)
                 elif isinstance(action, act.ReadArm):
                     if not self.link.connected:
                         continue

@@ -4,7 +4,9 @@
 |--------------------------------------------------|-----------------------------------------------|
 | a SETPV digit garbled on the way to the arm      | the read-back shows it: sent again, then MOVE |
 | a SETPV's point name garbled (NOT DEFINED)       | not a restart: the read-back decides          |
-| the MOVE's ``Done.`` garbled                     | the call succeeds, counted unconfirmed        |
+| the MOVE's ``Done.`` garbled by one character    | the MOVE was taken: the call succeeds         |
+| the MOVE's reply unreadable                      | a gap: the next waypoint call sends nothing   |
+| a slot that cannot be verified                   | no MOVE, and the next call sends nothing      |
 | the banner seen while connecting                 | not homed: no motion before ``home()``        |
 | a restart whose banner is lost                   | the points are gone: restart latched, no MOVE |
 | an abort while the cable is out                  | owed: the first bytes on the new link         |
@@ -16,12 +18,15 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import pytest
-from scorbot_acl import AclError, ArmFaulted, DriverConfig, ScorbotDriver
+from scorbot_acl import AclError, ArmFaulted, DriverConfig, ScorbotDriver, WaypointGap
 
 from sim_backend import SimConfig, SimController
+
+FillRing = Callable[[ScorbotDriver, SimController, float], Awaitable[None]]
 
 Q = [math.radians(v) for v in (10.0, 20.0, -15.0, 5.0, 30.0)]
 
@@ -77,6 +82,68 @@ async def test_a_garbled_move_acknowledgement_does_not_fail_the_call(
     assert arm.fault is None
     assert len(sim.move_log()) == moves + 1
     assert arm.stats.garbled >= 1
+    assert arm.stats.unconfirmed_moves == 0 and arm.stats.gaps == 0
+    await arm.send_waypoint(Q, 0.2)  # no gap: the next waypoint goes out
+    await arm.settle()
+    assert len(sim.move_log()) == moves + 2
+
+
+async def test_a_move_whose_reply_is_unreadable_leaves_a_gap_the_next_call_reports(
+    arm: ScorbotDriver, sim: SimController, fill_ring: FillRing
+) -> None:
+    await arm.servo(True)
+    await fill_ring(arm, sim, 0.0)
+    moves = len(sim.move_log())
+    sim.garble_next(b"Done.", b"#####")  # the MOVE's answer (the ring holds the point)
+    await arm.send_waypoint([0.0] * 5, 0.2)
+    await arm.settle()
+    assert len(sim.move_log()) == moves + 1 and arm.stats.unconfirmed_moves == 1
+    with pytest.raises(WaypointGap):
+        await arm.send_waypoint([0.01] * 5, 0.2)
+    assert len(sim.move_log()) == moves + 1, "a MOVE followed a MOVE of unknown fate"
+    assert arm.fault is None and arm.stats.gaps == 1
+    await arm.send_waypoint([0.0] * 5, 0.2)  # reported once: the caller re-planned
+    await arm.settle()
+    assert len(sim.move_log()) == moves + 2
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+async def test_a_waypoint_whose_slot_cannot_be_verified_stops_the_stream(
+    sim: SimController, config: DriverConfig, pipeline: bool
+) -> None:
+    tight = config.model_copy(update={"verify_attempts": 1, "pipeline": pipeline})
+    async with ScorbotDriver(sim.port, config=tight) as arm:
+        await arm.connect()
+        await arm.servo(True)
+        counts = arm.calibration.to_counts(Q)
+        sent = f"SETPV W[11] 3 {counts[2]}".encode()
+        sim.garble_next_input(sent, sent[:-1] + (b"1" if sent[-1:] != b"1" else b"2"))
+        if pipeline:  # the tail finds it after the call returned: the next call says so
+            await arm.send_waypoint(Q, 0.2)
+            await arm.settle()
+        with pytest.raises(WaypointGap):
+            await arm.send_waypoint(Q, 0.2)
+        assert sim.faults.pending_one_shots == 0, "the fault was not applied"
+        assert sim.move_log() == [] and arm.stats.unverified == 1
+        assert arm.fault is None
+        await arm.send_waypoint(Q, 0.2)
+        await arm.settle()
+        assert [target for _, target in sim.move_log()] == [counts]
+
+
+async def test_an_abort_clears_a_gap(
+    arm: ScorbotDriver, sim: SimController, fill_ring: FillRing
+) -> None:
+    await arm.servo(True)
+    await fill_ring(arm, sim, 0.0)
+    moves = len(sim.move_log())
+    sim.garble_next(b"Done.", b"#####")
+    await arm.send_waypoint([0.0] * 5, 0.2)
+    await arm.settle()
+    await arm.abort()  # the queue is dropped: the caller reads where the arm stopped
+    await arm.send_waypoint([0.0] * 5, 0.2)
+    await arm.settle()
+    assert len(sim.move_log()) == moves + 2 and arm.stats.gaps == 0
 
 
 async def test_the_banner_seen_while_connecting_means_not_homed(

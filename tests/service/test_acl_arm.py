@@ -12,7 +12,7 @@ import pytest
 from sim_backend import SimConfig, SimController
 from spp_service.model.robot import convert_angles
 from spp_service.service.acl_arm import AclArm, driver_config
-from spp_service.service.arm import ArmFaultError, Opened, Reading
+from spp_service.service.arm import ArmFaultError, Opened, Reading, WaypointSkippedError
 from spp_service.service.arm_link import ArmLink
 from spp_service.service.config import SerialConfig
 
@@ -93,6 +93,30 @@ async def test_an_abort_in_a_reconnect_gap_goes_out_when_the_line_is_back(
         assert link.connected and not link.aborting
     finally:
         await link.close()
+
+
+async def test_a_move_of_unknown_fate_is_reported_skipped_by_the_next_move(
+    sim: SimController,
+) -> None:
+    sim.power_cycle()
+    assert sim.wait_for(lambda s: s.idle, 5.0)
+    arm = _arm(sim)
+    await arm.open(servo_on=True, home=True)
+    try:
+        await arm.move(np.zeros(5), 0.2)  # slot 1 holds zeros now: the next sends only MOVE
+        for _ in range(3):
+            await arm.move(np.zeros(5), 0.2)
+        await arm.read()  # after the last streamed tick's MOVE
+        await asyncio.to_thread(sim.wait_for, lambda s: s.idle, 5.0)
+        moves = len(sim.move_log())
+        sim.garble_next(b"Done.", b"?!?!?")
+        await arm.move(np.zeros(5), 0.2)
+        with pytest.raises(WaypointSkippedError):
+            await arm.move(np.full(5, 0.01), 0.2)
+        assert len(sim.move_log()) == moves + 1  # nothing of the skipped call went out
+        await arm.move(np.zeros(5), 0.2)  # no fault: the next goes out
+    finally:
+        await arm.close()
 
 
 class _FailingArm:

@@ -99,6 +99,8 @@ class Rig:
     abort_fails: bool = False
     hold_aborts: bool = False
     held_aborts: list[act.Abort] = field(default_factory=list)
+    lose_waypoints: int = 0  # waypoints the line loses (the driver finds out after the call)
+    gap: bool = False  # a lost waypoint the driver reports at the next waypoint call
 
     # --- the shell's part -------------------------------------------------------------
 
@@ -144,8 +146,16 @@ class Rig:
                 self._journal(action)
         elif isinstance(action, act.SendWaypoint):
             before = self.arm.reading(self.now)
-            self.sent.append(action.q.copy())
-            self.arm.q = action.q.copy()
+            if self.gap:  # as the driver does: nothing of this one is sent
+                self.gap = False
+                self.run(ctl.skipped(self.now, "an earlier waypoint did not reach the arm"))
+                return
+            if self.lose_waypoints:
+                self.lose_waypoints -= 1
+                self.gap = True
+            else:
+                self.sent.append(action.q.copy())
+                self.arm.q = action.q.copy()
             self.run(ctl.moved(self.now, before))
         elif isinstance(action, act.ReadArm):
             self.run(ctl.read(self.now, self.arm.reading(self.now), action.purpose))
@@ -662,6 +672,7 @@ _FAULTS = st.lists(
         st.tuples(st.just("garble"), st.integers(0, 4), st.sampled_from([-1.0, 1.0])),
         st.just(("estop",)),
         st.just(("reconnect",)),
+        st.just(("lose_waypoint",)),
     ),
     min_size=5,
     max_size=60,
@@ -724,6 +735,8 @@ def test_dropped_garbled_and_repeated_readings_can_only_hold_the_arm(
             _fault(rig, "link_lost", latched=False)
             rig.tick()
             rig.connect()
+        elif what == "lose_waypoint" and k < len(script):
+            rig.lose_waypoints += 1
         before = rig.arm.q.copy()
         sent = len(rig.sent)
         rig.tick()
@@ -733,6 +746,21 @@ def test_dropped_garbled_and_repeated_readings_can_only_hold_the_arm(
             checked += 1
     assert rig.ctl.condition in Condition  # whatever happened, a known condition
     assert rig.ctl.waypoints.largest_step <= delta + 1e-9
+
+
+def test_a_waypoint_the_arm_never_got_restarts_the_waypoints_where_it_stands(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 5)
+    rig.lose_waypoints = 1
+    stood = rig.arm.q.copy()
+    rig.tick(2)  # one waypoint lost; the next call reports it and sends nothing
+    assert rig.ctl.stats.waypoints_skipped == 1
+    assert rig.ctl.condition is Condition.CONFIRMING  # holds until two readings agree
+    sent = len(rig.sent)
+    rig.until(lambda: len(rig.sent) > sent)
+    assert np.linalg.norm(rig.sent[sent] - stood) <= rig.ctl.waypoints.delta_rad + 1e-9
+    rig.until(lambda: "done" in rig.kinds())  # the job goes on: no fault, no failure
+    assert "failed" not in rig.kinds() and rig.ctl.fault is None
 
 
 def test_requests_beyond_the_intake_bound_are_busy_and_the_tick_goes_on(rig: Rig) -> None:
