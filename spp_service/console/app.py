@@ -5,7 +5,8 @@ Routes:
 - ``GET /`` the page; ``GET /static/...`` its script and style (shipped in
   the package); ``GET /login`` its login page, ``POST /api/login``
   ``{"token"}`` and ``POST /api/logout``.
-- ``WS /ws``: first ``{"type": "hello", "mode", "read_only", "scene", "period_s"}``, then a
+- ``WS /ws``: first ``{"type": "hello", "mode", "read_only", "scene", "period_s"}`` (a
+  replay adds ``"replay"``: its duration, events and closest approach), then a
   ``{"type": "frame", ...}`` every ``period_s`` (the latest one: a slow page
   skips frames, it never queues them).
 - ``GET /api/frame``: the latest frame (scripts, benchmarks).
@@ -425,6 +426,9 @@ class ConsoleApp:
             "scene": self.source.scene.to_json(),
             "period_s": self.period_s,
         }
+        replay_info = getattr(self.source, "replay_info", None)
+        if callable(replay_info):
+            hello["replay"] = replay_info()
         sender = asyncio.create_task(self._send_frames(ws, hello))
         try:
             # The page sends nothing; reading only notices that it went away.

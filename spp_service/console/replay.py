@@ -1,21 +1,39 @@
-"""A recorded trace (docs/design.md §10) played back for the page, with a time slider.
+"""A recorded run played back for the page, with a time slider, its events and its
+closest approach.
 
-The trace holds every robot's commanded configuration once per tick; between
-two lines the motion is linear in joints (as the trace format says), so the
-player interpolates at whatever time the slider or the clock asks for. One
-play position is shared by every page open on this console.
+Two kinds of file (told by their first bytes): a JSON Lines trace
+(docs/design.md §10), which holds every robot's commanded configuration once
+per tick and nothing else, and an MCAP recording (docs/recording.md), which
+also holds each robot's mode, job, problem, strategy and clearance, the
+events, and the tables' names. Between two tick lines the motion is linear in
+joints (as the trace format says), so the player interpolates at whatever
+time the slider or the clock asks for. One play position is shared by every
+page open on this console; it starts paused at the beginning (t = 0).
+
+Times on the page are seconds from the first tick line. A recording's
+messages are placed on that axis by their log time against the tick lines'
+own log times (``/spp/trace``; without it, the first joint state of each
+tick's ``seq``); anything logged before the first tick line is at 0.
+
+The closest approach is the smallest robot-robot surface distance over the
+tick lines (the planner's capsules, :mod:`.closest`), with the two surface
+points that realise it: the page marks it on the timeline and in 3-D.
 """
 
 from __future__ import annotations
 
 import asyncio
+import bisect
 import math
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from spp_service.console.closest import Approach, ArmPose, closest_approach
 from spp_service.console.live import ActionError
 from spp_service.console.scene import Scene
 from spp_service.errors import ConfigError
@@ -23,36 +41,121 @@ from spp_service.sim.trace import Trace, read_trace
 
 #: Playback speeds the page may ask for (times real time).
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+#: Events listed on the page at most (the first ones; the count says how many more).
+MAX_EVENTS = 2000
+#: Job outcomes of each robot kept in a frame (the latest first).
+HISTORY = 20
+
+
+@dataclass
+class Series:
+    """Values over replay time: ``times`` (s, non-decreasing) and the value from each on."""
+
+    times: list[float] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)
+
+    def add(self, t_s: float, value: Any) -> None:
+        self.times.append(t_s)
+        self.values.append(value)
+
+    def sort(self) -> None:
+        order = sorted(range(len(self.times)), key=lambda i: self.times[i])  # stable
+        self.times = [self.times[i] for i in order]
+        self.values = [self.values[i] for i in order]
+
+    def at(self, t_s: float) -> Any:
+        """The last value at or before ``t_s`` (None before the first)."""
+        i = bisect.bisect_right(self.times, t_s)
+        return self.values[i - 1] if i else None
+
+
+@dataclass
+class Timeline:
+    """What a recording says besides the motion, on the replay's time axis (s).
+
+    ``robots[id][kind]`` with kind ``mode`` (str), ``job`` ((job, problem)),
+    ``strategy`` ((strategy, problem)), ``clearance`` ((seq, metres or None));
+    ``events``: dicts ``{"t_s", "robot", "event", "job_id", "detail"}`` in
+    time order.
+    """
+
+    robots: dict[str, dict[str, Series]] = field(default_factory=dict)
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    def series(self, robot: str, kind: str) -> Series:
+        return self.robots.setdefault(robot, {}).setdefault(kind, Series())
+
+    def sort(self) -> None:
+        for kinds in self.robots.values():
+            for series in kinds.values():
+                series.sort()
+        self.events.sort(key=lambda e: float(e["t_s"]))
+
+
+def _arm_poses(scene: Scene) -> list[ArmPose]:
+    return [ArmPose(a.id, a.params, a.base_m, a.yaw_rad) for a in scene.arms]
 
 
 class TracePlayer:
     """Plays ``trace`` at a chosen speed; :meth:`control` takes play, pause, seek and speed.
 
-    Raises ConfigError when the trace has no tick line.
+    ``timeline`` (a recording's modes, jobs, strategies, clearances and
+    events; None for a bare trace) and ``table_names`` (the header's boxes in
+    order; empty: unnamed) come from an MCAP recording (:meth:`load`). The
+    player starts paused at t = 0. Raises ConfigError when the trace has no
+    tick line.
     """
 
     mode = "replay"
     read_only = True  # a recording takes no jobs and has no e-stop
 
-    def __init__(self, trace: Trace, name: str) -> None:
+    def __init__(
+        self,
+        trace: Trace,
+        name: str,
+        timeline: Timeline | None = None,
+        table_names: Sequence[str] = (),
+    ) -> None:
         if trace.q.shape[0] == 0:
             raise ConfigError(f"trace {name!r} has a header but no tick line")
         self.trace = trace
-        self.scene = Scene.from_trace(trace.header, name)
+        self.scene = Scene.from_trace(trace.header, name, table_names)
         self.tick_s = trace.header.tick_s
         self.duration_s = float((trace.q.shape[0] - 1) * self.tick_s)
+        self.timeline = timeline
         self.speed = 1.0
         self._t0 = 0.0  # play position (s into the trace) at loop time _anchor
         self._anchor: float | None = None  # loop time playing started; None = paused
+        ids = trace.header.robot_ids
+        self.closest: Approach | None = closest_approach(
+            _arm_poses(self.scene), {rid: trace.q[:, i] for i, rid in enumerate(ids)}
+        )
 
     @staticmethod
     def load(path: Path) -> TracePlayer:
-        """Read a trace file; ConfigError naming the file and line when it is not one."""
-        return TracePlayer(read_trace(path), path.name)
+        """Read a JSON Lines trace or an MCAP recording (told by the first bytes).
+
+        ConfigError naming the file (and the line) when it is neither, or an
+        MCAP file when the ``record`` extra (the ``mcap`` package) is missing.
+        """
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(8)
+        except OSError as exc:
+            raise ConfigError(f"cannot read {str(path)!r}: {exc}") from exc
+        if magic != b"\x89MCAP0\r\n":
+            return TracePlayer(read_trace(path), path.name)
+        try:
+            from spp_service.console.recorded import load_recording
+        except ImportError as exc:  # the mcap package is the record extra's
+            raise ConfigError(
+                f"{str(path)!r} is an MCAP recording: replaying it needs the extra 'record' ({exc})"
+            ) from exc
+        trace, timeline, tables = load_recording(path)
+        return TracePlayer(trace, path.name, timeline, tables)
 
     async def start(self) -> None:
-        """Start playing from the beginning."""
-        self._anchor = asyncio.get_running_loop().time()
+        """Nothing to start: the replay waits, paused at t = 0, for the page's play."""
 
     async def close(self) -> None:
         """Nothing to release."""
@@ -84,21 +187,86 @@ class TracePlayer:
     def connection(self) -> tuple[bool, str | None]:
         return True, None
 
+    def replay_info(self) -> dict[str, Any]:
+        """What the page gets once, in its hello: the duration, the events (the first
+        :data:`MAX_EVENTS`, with their count) and the closest approach (or None)."""
+        events = self.timeline.events if self.timeline is not None else []
+        c = self.closest
+        closest = None
+        if c is not None:
+            closest = {
+                "t_s": round(c.index * self.tick_s, 3),
+                "a": c.a,
+                "b": c.b,
+                "distance_m": round(c.distance_m, 4),
+                "points": [[round(v, 4) for v in c.point_a], [round(v, 4) for v in c.point_b]],
+            }
+        return {
+            "duration_s": self.duration_s,
+            "tick_s": self.tick_s,
+            "recorded": self.timeline is not None,
+            "events": events[:MAX_EVENTS],
+            "events_total": len(events),
+            "closest": closest,
+        }
+
+    def _robot_at(self, rid: str, t: float) -> dict[str, Any]:
+        """A recorded robot's mode, job, strategy, clearance and outcomes at ``t``."""
+        assert self.timeline is not None
+        kinds = self.timeline.robots.get(rid, {})
+
+        def at(kind: str) -> Any:
+            series = kinds.get(kind)
+            return None if series is None else series.at(t)
+
+        job = at("job") or (None, None)
+        strategy = at("strategy") or (None, None)
+        clearance = at("clearance")
+        history = [
+            e
+            for e in self.timeline.events
+            if e["robot"] == rid and e["t_s"] <= t and e["job_id"] is not None
+        ][-HISTORY:]
+        return {
+            "mode": at("mode"),
+            "job": job[0],
+            "problem": job[1] if job[1] is not None else strategy[1],
+            "strategy": strategy[0],
+            "seq": None if clearance is None else clearance[0],
+            "clearance": None if clearance is None else clearance[1],
+            "history": [
+                {"event": e["event"], "job_id": e["job_id"], "detail": e["detail"]}
+                for e in reversed(history)
+            ],
+        }
+
     def frame(self) -> dict[str, Any]:
         """The page's frame at the play position (no jobs, no e-stop in a recording)."""
         t = self.position_s()
-        caps = self.scene.capsules(self.q_at(t))
-        robots = {
-            a.id: {"mode": "replay", "capsules": caps.get(a.id), "queue": [], "history": []}
-            for a in self.scene.arms
-        }
+        q = self.q_at(t)
+        caps = self.scene.capsules(q)
+        distances = self.scene.robot_distances(q)
+        nearest: dict[str, float] = {}
+        for row in distances:
+            for rid in (row["a"], row["b"]):
+                nearest[rid] = min(nearest.get(rid, math.inf), row["distance_m"])
+        robots: dict[str, Any] = {}
+        for a in self.scene.arms:
+            robot: dict[str, Any] = {"mode": "replay", "queue": [], "history": []}
+            if self.timeline is not None:
+                robot.update(self._robot_at(a.id, t))
+            robot["capsules"] = caps.get(a.id)
+            robot["robot_clearance"] = nearest.get(a.id)
+            robots[a.id] = robot
+        modes = [r["mode"] for r in robots.values()]
         return {
             "type": "frame",
             "stamp": time.time(),
             "connected": True,
             "note": None,
-            "estop": False,
+            "estop": "estopped" in modes,
             "robots": robots,
+            "robot_distances": distances,
             "replay": {
                 "t_s": round(t, 3),
                 "duration_s": self.duration_s,

@@ -40,7 +40,8 @@ class Scene:
     """The static cell: arms and tables (boxes with a name when known).
 
     ``tables``: dicts ``{"name", "center", "size", "yaw"}`` (metres, radians);
-    a replayed trace has boxes without names (``name`` None).
+    a replayed JSON Lines trace has boxes without names (``name`` None), a
+    recording names them.
     """
 
     name: str
@@ -72,8 +73,15 @@ class Scene:
         return Scene(name=name or cell.name, arms=arms, tables=tables)
 
     @staticmethod
-    def from_trace(header: TraceHeader, name: str) -> Scene:
-        """The scene a trace header describes (each robot's own geometry; unnamed boxes)."""
+    def from_trace(header: TraceHeader, name: str, table_names: Sequence[str] = ()) -> Scene:
+        """The scene a trace header describes (each robot's own geometry).
+
+        ``table_names`` names the header's boxes in order; empty (or not one
+        per box): the boxes are unnamed.
+        """
+        names: Sequence[str | None] = (
+            table_names if len(table_names) == len(header.boxes) else [None] * len(header.boxes)
+        )
         arms = tuple(
             Arm(
                 id=r.id,
@@ -92,8 +100,8 @@ class Scene:
             for r in header.robots
         )
         tables = tuple(
-            {"name": None, "center": list(b.center_m), "size": list(b.size_m), "yaw": b.yaw_rad}
-            for b in header.boxes
+            {"name": n, "center": list(b.center_m), "size": list(b.size_m), "yaw": b.yaw_rad}
+            for n, b in zip(names, header.boxes, strict=True)
         )
         return Scene(name=name, arms=arms, tables=tables)
 

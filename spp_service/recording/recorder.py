@@ -214,16 +214,38 @@ class Recorder:
         if self._closed or not self._robot_ok(state.robot):
             return
         t = state.stamp if received_s is None else received_s
+        self.write_joints(state.robot, state.seq, state.q, state.q_cmd, state.stamp, t)
+        self.write_clearance(state, t)
+        self.write_changes(state, t)
+
+    def write_clearance(self, state: msg.RobotState, t_s: float | None = None) -> None:
+        """The state's clearance on ``/spp/<robot>/clearance`` (log time ``t_s``, default
+        the stamp)."""
+        if self._closed or not self._robot_ok(state.robot):
+            return
+        t = state.stamp if t_s is None else t_s
         r = state.robot
-        self.write_joints(r, state.seq, state.q, state.q_cmd, state.stamp, t)
-        base = {"stamp": state.stamp, "robot": r, "seq": state.seq}
         self._write(
             sc.robot_topic(r, "clearance"),
             sc.CLEARANCE,
             t,
-            {**base, "clearance_m": _finite_or_none(state.clearance)},
+            {
+                "stamp": state.stamp,
+                "robot": r,
+                "seq": state.seq,
+                "clearance_m": _finite_or_none(state.clearance),
+            },
             state.stamp,
         )
+
+    def write_changes(self, state: msg.RobotState, t_s: float | None = None) -> None:
+        """Mode, job and strategy of the state, each only when it differs from the last
+        one written for the robot (a mode ``faulted`` also on ``/spp/faults``)."""
+        if self._closed or not self._robot_ok(state.robot):
+            return
+        t = state.stamp if t_s is None else t_s
+        r = state.robot
+        base = {"stamp": state.stamp, "robot": r, "seq": state.seq}
         last = self._last.setdefault(r, {})
         mode = state.mode.value
         problem = state.problem.value if state.problem is not None else None

@@ -2,7 +2,8 @@
 
 One real (insecure) cell run of three robots, one job each, with both a JSON
 Lines trace and a recording; the recording's trace rows are the trace's
-ticks, its joint states every state the runner took, and every message
+ticks, its joint states one per robot and tick (ticks x robots, whatever
+number of states the runner took), and every message
 validates against its channel's schema (the vendored Foxglove ones for the
 scene).
 """
@@ -68,12 +69,12 @@ def test_cell_record_writes_every_channel_of_the_run(
     assert [row["k"] for row in rows] == list(range(ticks))
     assert sum(len(row["q"]) for row in rows) == ticks * len(ROBOTS)  # type: ignore[arg-type]
     assert read_trace_any(recording).q.shape == (ticks, len(ROBOTS), 5)
-    # every state the runner took, on its robot's channels
+    # one joint state per robot and tick: ticks x robots in all
+    assert sum(topics[sc.joint_states_topic(r)] for r in ROBOTS) == ticks * len(ROBOTS)
     for robot in ROBOTS:
-        taken = doc["states"][robot]["states"]
-        assert taken > 0
-        assert topics[sc.joint_states_topic(robot)] == taken
-        assert topics[sc.robot_topic(robot, "clearance")] == taken
+        assert doc["states"][robot]["states"] > 0
+        assert topics[sc.joint_states_topic(robot)] == ticks
+        assert topics[sc.robot_topic(robot, "clearance")] == ticks
         assert topics[sc.robot_topic(robot, "mode")] >= 2  # idle, moving, ...
         assert topics[sc.robot_topic(robot, "serial")] >= 1  # from the status polls
     assert topics[sc.EVENTS_TOPIC] >= 3 * len(ROBOTS)  # accepted, started, done each

@@ -352,3 +352,47 @@ def test_the_cell_runners_hooks_make_a_recording_the_audit_reads(tmp_path: Path)
     assert np.array_equal(trace.q, np.array(rows))
     serial = [m.data for m in scan(path) if m.topic == "/spp/r2/serial"]
     assert len(serial) == 15 and serial[0]["line_share"] == pytest.approx(0.2)
+
+
+def test_the_cell_recording_holds_one_joint_state_per_robot_and_tick(tmp_path: Path) -> None:
+    """States delivered unevenly (two in one tick, none in another, a robot late to start)
+    still give exactly ticks x robots joint states, sampled at each tick from the latest."""
+    from spp_service.recording.cell import CellRecording
+
+    rng = np.random.default_rng(9)
+    path = tmp_path / "cell.mcap"
+    ticks, taken = 40, Counter[str]()
+    sampled: dict[str, list[int]] = {r: [] for r in ROBOTS}
+    latest: dict[str, msg.RobotState] = {}
+    with CellRecording(path, load_cell("paper-1.1"), ROBOTS, TICK) as rec:
+        for k in range(ticks):
+            for r in ROBOTS:
+                # r1 twice on even ticks, r2 never on multiples of 3, r3 from tick 5 on
+                repeats = {"r1": 2 if k % 2 == 0 else 1, "r2": 0 if k % 3 == 0 else 1}
+                for n in range(repeats.get(r, 1 if k >= 5 else 0)):
+                    s = _state(r, 2 * k + n, rng)
+                    rec.on_state(s, s.stamp)
+                    latest[r] = s
+                    taken[r] += 1
+            commanded = {r: latest[r].q_cmd if r in latest else (0.0,) * 5 for r in ROBOTS}
+            for r in ROBOTS:
+                sampled[r].append(latest[r].seq if r in latest else 0)
+            rec.on_tick(commanded, T0 + k * TICK)
+        assert rec.ticks == ticks
+    counts: Counter[str] = Counter()
+    seqs: dict[str, list[int]] = {r: [] for r in ROBOTS}
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        by_id = {c.id: c.topic for c in summary.channels.values()}
+        for cid, n in summary.statistics.channel_message_counts.items():
+            counts[by_id[cid]] = n
+    for m in scan(path, topics={sc.joint_states_topic(r) for r in ROBOTS}):
+        seqs[m.data["robot"]].append(m.data["seq"])
+    assert sum(counts[sc.joint_states_topic(r)] for r in ROBOTS) == ticks * len(ROBOTS)
+    for r in ROBOTS:
+        assert counts[sc.joint_states_topic(r)] == ticks
+        assert seqs[r] == sampled[r]  # the latest state at each tick, in order
+    assert taken["r1"] > ticks > taken["r2"]  # the states taken differ from the ticks
+    assert counts[sc.TF_TOPIC] == ticks * len(ROBOTS)
+    assert counts[sc.TRACE_TOPIC] == ticks

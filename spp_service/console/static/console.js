@@ -9,9 +9,12 @@ import * as THREE from "./vendor/three/three.module.js";
 const COLOURS = [0x1f77b4, 0xff7f0e, 0x2ca02c, 0xd62728, 0x9467bd, 0x8c564b];
 const $ = (id) => document.getElementById(id);
 
-// What tests and scripts may read: frames received, measured rate, the latest frame,
-// renders of the 3-D view.
-const stats = { frames: 0, rate: 0, last: null, hello: null, times: [], socket: "connecting", renders: 0 };
+// What tests and scripts may read: frames received, the rate over the last second, the
+// latest frame, renders of the 3-D view, and in a replay the closest-approach marker.
+const stats = {
+  frames: 0, rate: 0, last: null, hello: null, times: [], socket: "connecting", renders: 0,
+  closest: { shown: false, now: false },
+};
 window.sppConsole = stats;
 
 // --- the 3-D view ------------------------------------------------------------------
@@ -41,6 +44,7 @@ class View {
       sphere: new THREE.SphereGeometry(1, 20, 14),
     };
     this.dirty = true;
+    this.closest = null; // the closest-approach marker of a replay
     this.bindControls();
     new ResizeObserver(() => this.resize()).observe(host);
     this.resize();
@@ -138,6 +142,50 @@ class View {
     });
     if (scene.robots.length) centre.divideScalar(scene.robots.length);
     this.target.set(centre.x, centre.y, 0.3);
+    this.setClosest(null);
+    this.dirty = true;
+  }
+
+  // The run's closest approach: a red bar between the two surface points, a dot on each and
+  // the distance; solid at its moment, faint otherwise. closest: {points, distance_m} or null.
+  setClosest(closest) {
+    if (this.closest) this.scene.remove(this.closest.group);
+    this.closest = null;
+    stats.closest = { shown: false, now: false };
+    if (!closest) return;
+    const [a, b] = closest.points.map((p) => new THREE.Vector3(p[0], p[1], p[2]));
+    const material = new THREE.MeshBasicMaterial({ color: 0xd0021b, transparent: true, depthTest: false });
+    const group = new THREE.Group();
+    const d = b.clone().sub(a);
+    const length = Math.max(d.length(), 1e-4);
+    const bar = new THREE.Mesh(this.unit.cylinder, material);
+    bar.position.copy(a).addScaledVector(d, 0.5);
+    bar.scale.set(0.004, length, 0.004);
+    bar.quaternion.setFromUnitVectors(new THREE.Vector3(0, 1, 0), d.clone().divideScalar(length));
+    group.add(bar);
+    for (const p of [a, b]) {
+      const dot = new THREE.Mesh(this.unit.sphere, material);
+      dot.scale.setScalar(0.012);
+      dot.position.copy(p);
+      group.add(dot);
+    }
+    const label = textSprite(`${(closest.distance_m * 1000).toFixed(0)} mm`, 0xd0021b);
+    label.position.copy(a).addScaledVector(d, 0.5).add(new THREE.Vector3(0, 0, 0.1));
+    group.add(label);
+    group.renderOrder = 10;
+    this.scene.add(group);
+    this.closest = { group, material, label, now: null };
+    stats.closest = { shown: true, now: false };
+    this.closestAt(false);
+  }
+
+  closestAt(now) {
+    const c = this.closest;
+    if (!c || c.now === now) return;
+    c.now = now;
+    c.material.opacity = now ? 1.0 : 0.3;
+    c.label.material.opacity = now ? 1.0 : 0.4;
+    stats.closest = { shown: true, now };
     this.dirty = true;
   }
 
@@ -225,7 +273,9 @@ function renderRobots(hello, frame) {
     mode.className = "mode mode-" + (down ? "down" : s.mode);
     tr.querySelector(".job").textContent = s.job || "–";
     tr.querySelector(".strategy").textContent = s.strategy ? `${s.strategy}${s.problem ? " (" + s.problem + ")" : ""}` : "–";
-    tr.querySelector(".clearance").textContent = s.clearance == null ? "–" : (s.clearance * 1000).toFixed(0);
+    // a state that says no obstacle is in range: "far"; no state (or a bare trace): "–"
+    tr.querySelector(".clearance").textContent =
+      s.clearance != null ? (s.clearance * 1000).toFixed(0) : (s.seq != null ? "far" : "–");
     tr.querySelector(".robot-clearance").textContent =
       s.robot_clearance == null ? "–" : (s.robot_clearance * 1000).toFixed(0);
   }
@@ -254,6 +304,7 @@ function renderDistances(frame) {
 
 let shownJobs = "";
 function renderJobs(hello, frame) {
+  const replaying = hello.mode === "replay";
   const host = $("jobs");
   const key = JSON.stringify(hello.scene.robots.map((r) => frame.robots[r.id] && [frame.robots[r.id].queue, frame.robots[r.id].history]));
   if (key === shownJobs) return; // rebuilt only when a queue or a history changed
@@ -266,7 +317,8 @@ function renderJobs(hello, frame) {
     box.dataset.robot = r.id;
     const h = document.createElement("h2");
     const total = s.queue_total == null ? s.queue.length : s.queue_total;
-    h.textContent = `${r.id}: queue ${total}` + (total > s.queue.length ? ` (first ${s.queue.length} shown)` : "");
+    h.textContent = replaying ? `${r.id}: jobs` :
+      `${r.id}: queue ${total}` + (total > s.queue.length ? ` (first ${s.queue.length} shown)` : "");
     const queue = document.createElement("ul");
     queue.className = "queue";
     for (const j of s.queue) {
@@ -282,7 +334,8 @@ function renderJobs(hello, frame) {
       li.dataset.job = j.job_id;
       li.dataset.event = j.event;
       li.className = "ev-" + j.event;
-      li.textContent = `${j.event} ${j.job_id} ${j.pick}→${j.place}${j.detail ? " (" + j.detail + ")" : ""}`;
+      const route = j.pick ? ` ${j.pick}→${j.place}` : "";
+      li.textContent = `${j.event} ${j.job_id}${route}${j.detail ? " (" + j.detail + ")" : ""}`;
       hist.append(li);
     }
     box.append(h, queue, hist);
@@ -344,6 +397,82 @@ function onHello(hello) {
   $("estop").hidden = !live || hello.read_only;
   $("replay").hidden = live;
   if (live) fillDispatch(hello);
+  buildReplay(hello.replay || null);
+}
+
+// --- replay: the timeline's marks, the list of events, the closest approach --------------
+function fmtTime(t) { return `${t.toFixed(1)} s`; }
+
+function seekTo(t) {
+  return post("/api/replay", { type: "seek", t_s: t }).catch((err) => warn(err.message));
+}
+
+function mark(host, t, duration, cls, title) {
+  const m = document.createElement("button");
+  m.type = "button";
+  m.className = "mark " + cls;
+  m.title = title;
+  m.dataset.tS = String(t);
+  // the slider's track runs from half a thumb in to half a thumb before its end
+  m.style.left = `calc(8px + (100% - 16px) * ${duration > 0 ? t / duration : 0})`;
+  m.addEventListener("click", () => seekTo(t));
+  host.append(m);
+  return m;
+}
+
+function buildReplay(replay) {
+  const line = $("timeline");
+  const list = $("event-list");
+  line.replaceChildren();
+  list.replaceChildren();
+  $("events").hidden = !replay;
+  view.setClosest(replay && replay.closest);
+  if (!replay) return;
+  const duration = replay.duration_s;
+  replay.events.forEach((e, i) => {
+    const text = `${e.robot} ${e.event}${e.job_id ? " " + e.job_id : ""}${e.detail ? " (" + e.detail + ")" : ""}`;
+    mark(line, e.t_s, duration, "ev ev-" + e.event, `${fmtTime(e.t_s)} ${text}`).dataset.index = String(i);
+    const li = document.createElement("li");
+    const b = document.createElement("button");
+    b.type = "button";
+    b.className = "event ev-" + e.event;
+    b.dataset.index = String(i);
+    b.dataset.tS = String(e.t_s);
+    b.textContent = `${fmtTime(e.t_s)}  ${text}`;
+    b.addEventListener("click", () => seekTo(e.t_s));
+    li.append(b);
+    list.append(li);
+  });
+  const more = replay.events_total - replay.events.length;
+  $("events-more").textContent = more > 0 ? `(${more} more not listed)` : "";
+  $("events-none").hidden = replay.events_total > 0;
+  const c = replay.closest;
+  const jump = $("closest-jump");
+  jump.hidden = !c;
+  if (c) {
+    const text = `closest approach ${(c.distance_m * 1000).toFixed(0)} mm, ${c.a}–${c.b}, at ${fmtTime(c.t_s)}`;
+    const m = mark(line, c.t_s, duration, "closest", text);
+    m.id = "closest-marker";
+    jump.textContent = text;
+    jump.dataset.tS = String(c.t_s);
+    jump.onclick = () => seekTo(c.t_s);
+  }
+}
+
+// Where the play position is: the past events dimmed, the latest one marked, and the
+// 3-D marker solid within half a tick of the closest approach.
+function renderReplay(hello, r) {
+  const replay = hello.replay;
+  if (!replay) return;
+  let latest = -1;
+  replay.events.forEach((e, i) => { if (e.t_s <= r.t_s + 1e-9) latest = i; });
+  for (const b of document.querySelectorAll("#event-list button")) {
+    const i = Number(b.dataset.index);
+    b.classList.toggle("past", i <= latest);
+    b.classList.toggle("latest", i === latest);
+  }
+  const c = replay.closest;
+  if (c) view.closestAt(Math.abs(r.t_s - c.t_s) <= replay.tick_s / 2 + 1e-9);
 }
 
 function onFrame(frame) {
@@ -353,16 +482,13 @@ function onFrame(frame) {
   stats.frames += 1;
   stats.last = frame;
   stats.lastAt = now;
+  if (stats.firstAt == null) stats.firstAt = now;
   stats.times.push(now);
-  while (stats.times.length && now - stats.times[0] > 2000) stats.times.shift();
-  if (stats.times.length > 1) {
-    stats.rate = (stats.times.length - 1) / ((now - stats.times[0]) / 1000);
-    $("rate").textContent = `${stats.rate.toFixed(1)} Hz`;
-  }
+  showRate();
   view.update(frame.robots);
   renderRobots(hello, frame);
   renderDistances(frame);
-  if (hello.mode === "live") renderJobs(hello, frame);
+  if (hello.mode === "live" || (hello.replay && hello.replay.recorded)) renderJobs(hello, frame);
   const warned = warning && performance.now() < warning.until ? warning.text : "";
   showBanner(frame.connected ? (warned || frame.note || "") : (frame.note || "the cell is not reachable"));
   document.body.classList.toggle("estopped", Boolean(frame.estop));
@@ -383,8 +509,21 @@ function onFrame(frame) {
     if (!slider.matches(":active")) slider.value = String(r.t_s);
     $("replay-time").textContent = `${r.t_s.toFixed(1)} / ${r.duration_s.toFixed(1)} s`;
     $("replay-play").textContent = r.playing ? "pause" : "play";
+    renderReplay(hello, r);
   }
 }
+
+// The rate is the frames that arrived in the last second (a sliding window), shown once the
+// page has listened for a whole second; recomputed on a timer too, so that it falls to 0
+// when frames stop.
+function showRate() {
+  const now = performance.now();
+  while (stats.times.length && now - stats.times[0] > 1000) stats.times.shift();
+  if (stats.firstAt == null || now - stats.firstAt < 1000) return;
+  stats.rate = stats.times.length;
+  $("rate").textContent = `${stats.rate} Hz`;
+}
+setInterval(showRate, 250);
 
 function connect() {
   const scheme = window.location.protocol === "https:" ? "wss" : "ws";
@@ -392,7 +531,7 @@ function connect() {
   ws.onopen = () => { stats.socket = "open"; };
   ws.onmessage = (event) => {
     const message = JSON.parse(event.data);
-    if (message.type === "hello") onHello(message);
+    if (message.type === "hello") { stats.times = []; stats.firstAt = null; onHello(message); }
     else if (message.type === "frame") onFrame(message);
   };
   ws.onclose = () => {
