@@ -63,10 +63,13 @@ class Series:
         self.times = [self.times[i] for i in order]
         self.values = [self.values[i] for i in order]
 
-    def at(self, t_s: float) -> Any:
-        """The last value at or before ``t_s`` (None before the first)."""
+    def at(self, t_s: float, lead_s: float = 0.0) -> Any:
+        """The last value at or before ``t_s``; before the first, the first when it comes
+        within ``lead_s`` (a state lags its tick line), else None."""
         i = bisect.bisect_right(self.times, t_s)
-        return self.values[i - 1] if i else None
+        if i:
+            return self.values[i - 1]
+        return self.values[0] if self.times and self.times[0] <= t_s + lead_s else None
 
 
 @dataclass
@@ -217,7 +220,7 @@ class TracePlayer:
 
         def at(kind: str) -> Any:
             series = kinds.get(kind)
-            return None if series is None else series.at(t)
+            return None if series is None else series.at(t, self.tick_s)
 
         job = at("job") or (None, None)
         strategy = at("strategy") or (None, None)

@@ -1,7 +1,7 @@
 """A short simulated run of the paper's cell, recorded through the cell runner's hooks.
 
 Three robots on a 0.2 s tick for 8 s: r1 carries a job from L1 to L2, r2 one
-from L3 towards L2 and back (the two meet over L2), r3 stays parked at L3.
+from L3 towards L2 and back (the two meet over L2), r3 one from L3 to L1.
 Each tick every robot publishes a state (mode, job, problem, strategy,
 clearance) and the recording gets the runner's trace row, exactly as
 ``spp cell --record`` writes it (:class:`spp_service.recording.cell.CellRecording`).
@@ -23,7 +23,11 @@ TICK_S = 0.2
 TICKS = 41
 T0 = 1_800_000_000.0
 #: (robot, job, first tick moving, last tick moving, strategy)
-JOBS = (("r1", "r1-j1", 5, 25, "fold"), ("r2", "r2-j1", 10, 34, "wait"))
+JOBS = (
+    ("r1", "r1-j1", 5, 25, "fold"),
+    ("r2", "r2-j1", 10, 34, "wait"),
+    ("r3", "r3-j1", 12, 30, "fold"),
+)
 
 
 def _path(a: NDArray[np.float64], b: NDArray[np.float64], k0: int, k1: int) -> NDArray[np.float64]:
@@ -40,7 +44,7 @@ def motion() -> dict[str, NDArray[np.float64]]:
     return {
         "r1": _path(cell.spot("r1", "L1"), cell.spot("r1", "L2"), 5, 25),
         "r2": np.where((np.arange(TICKS) <= 22)[:, None], r2_there, r2_back),
-        "r3": np.repeat(np.asarray(cell.spot("r3", "L3"))[None], TICKS, axis=0),
+        "r3": _path(cell.spot("r3", "L3"), cell.spot("r3", "L1"), 12, 30),
     }
 
 

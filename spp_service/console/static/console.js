@@ -516,11 +516,16 @@ function onFrame(frame) {
 // The rate is the frames that arrived in the last second (a sliding window), shown once the
 // page has listened for a whole second; recomputed on a timer too, so that it falls to 0
 // when frames stop.
+function framesInLastSecond(times, now) {
+  return times.filter((t) => t > now - 1000 && t <= now).length;
+}
+stats.framesInLastSecond = framesInLastSecond; // for tests: the rule, on any arrival times
+
 function showRate() {
   const now = performance.now();
   while (stats.times.length && now - stats.times[0] > 1000) stats.times.shift();
   if (stats.firstAt == null || now - stats.firstAt < 1000) return;
-  stats.rate = stats.times.length;
+  stats.rate = framesInLastSecond(stats.times, now);
   $("rate").textContent = `${stats.rate} Hz`;
 }
 setInterval(showRate, 250);
