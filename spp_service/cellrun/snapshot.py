@@ -2,7 +2,11 @@
 
 Drawn with matplotlib's Agg backend (no display needed). Capsules are thick
 lines whose width follows the capsule radius; boxes (tables) are wireframes.
-Used for the moment of minimum clearance of a ``spp cell`` run.
+The two closest points of any two robots (surface to surface, the planner's
+capsules: :func:`spp_service.console.closest.closest_approach`) are marked in
+red, joined, and labelled with the distance; a legend names each robot, the
+tables and that mark. Used for the moment of minimum clearance of a
+``spp cell`` run.
 """
 
 from __future__ import annotations
@@ -16,8 +20,10 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.lines import Line2D
 
 from spp_service.cellrun.monitor import Placement
+from spp_service.console.closest import Approach, ArmPose, closest_approach
 from spp_service.errors import ConfigError
 from spp_service.model.geometry import Box
 from spp_service.model.robot import RobotParams, capsules
@@ -55,18 +61,28 @@ def draw_cell(
     q: Mapping[str, Sequence[float]],
     boxes: Sequence[Box] = (),
     title: str = "",
-) -> None:
+) -> Approach | None:
     """Write a PNG of the robots at configurations ``q`` (radians, by robot id).
 
-    Robots without a configuration in ``q`` are left out. Raises ConfigError
-    if the file cannot be written.
+    Robots without a configuration in ``q`` are left out. Returns the closest
+    approach marked (None with fewer than two robots). Raises ConfigError if
+    the file cannot be written.
     """
-    fig = plt.figure(figsize=(7.0, 6.0), dpi=110)
+    arms = [ArmPose(p.robot, params, p.base_m, p.yaw_rad) for p in placements]
+    closest = closest_approach(arms, {r: np.asarray(v) for r, v in q.items()})
+    fig = plt.figure(figsize=(8.0, 6.6), dpi=110)
     try:
         ax = fig.add_subplot(projection="3d")
+        handles: list[Line2D] = []
+        if boxes:
+            handles.append(Line2D([], [], color="0.6", linewidth=0.8, label="tables"))
         for box in boxes:
             for a, b in _box_edges(box):
-                ax.plot(*zip(a, b, strict=True), color="0.6", linewidth=0.8)
+                ax.plot(
+                    *zip(a, b, strict=True),
+                    color="0.6",
+                    linewidth=0.8,
+                )
         for i, place in enumerate(placements):
             if place.robot not in q:
                 continue
@@ -82,7 +98,45 @@ def draw_cell(
                     solid_capstyle="round",
                     alpha=0.8,
                 )
-            ax.text(place.base_m[0], place.base_m[1], 0.0, place.robot, color=colour)
+            handles.append(Line2D([], [], color=colour, linewidth=6, alpha=0.8, label=place.robot))
+            ax.text(
+                place.base_m[0],
+                place.base_m[1],
+                0.0,
+                place.robot,
+                color=colour,
+                fontsize=11,
+                fontweight="bold",
+            )
+        if closest is not None:
+            pa, pb = np.asarray(closest.point_a), np.asarray(closest.point_b)
+            label = (
+                f"closest points {closest.a}–{closest.b}: {closest.distance_m * 1000:.0f} mm"
+                if closest.distance_m >= 0
+                else f"overlap {closest.a}–{closest.b}: {-closest.distance_m * 1000:.0f} mm"
+            )
+            ax.plot(
+                *zip(pa, pb, strict=True),
+                color="red",
+                linewidth=1.5,
+                linestyle="--",
+                marker="o",
+                markersize=5,
+            )
+            handles.append(
+                Line2D([], [], color="red", linewidth=1.5, linestyle="--", marker="o", label=label)
+            )
+            mid = (pa + pb) / 2
+            ax.text(
+                mid[0],
+                mid[1],
+                mid[2] + 0.08,
+                f"{closest.distance_m * 1000:.0f} mm",
+                color="red",
+                fontsize=10,
+                fontweight="bold",
+                ha="center",
+            )
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
@@ -95,11 +149,19 @@ def draw_cell(
         ax.set_ylim(mid_y - span, mid_y + span)
         ax.set_zlim(0.0, top)
         ax.set_box_aspect((2 * span, 2 * span, top))  # metres look like metres
+        fig.legend(
+            handles=handles,
+            loc="upper right",
+            bbox_to_anchor=(0.98, 0.86),
+            fontsize=9,
+            framealpha=0.9,
+        )
         if title:
-            ax.set_title(title, fontsize=9)
+            ax.set_title(title, fontsize=11)
         try:
             fig.savefig(path)
         except OSError as exc:
             raise ConfigError(f"--snapshot {str(path)!r}: cannot write: {exc}") from exc
     finally:
         plt.close(fig)
+    return closest
