@@ -12,11 +12,11 @@ The others are spp's own, defined here; the joint states are shaped like ROS's
 
 Topics (``<robot>`` a robot id)::
 
-    /spp/<robot>/joint_states   spp.JointState   every state (every tick)
+    /spp/<robot>/joint_states   spp.JointState   every state (live); per runner tick (a cell run)
     /spp/<robot>/mode           spp.Mode         on a change of mode
     /spp/<robot>/job            spp.Job          on a change of job or problem
     /spp/<robot>/strategy       spp.Strategy     on a change of strategy or problem
-    /spp/<robot>/clearance      spp.Clearance    every state
+    /spp/<robot>/clearance      spp.Clearance    with every joint state
     /spp/<robot>/serial         spp.SerialUse    when a tick's serial use is known
     /spp/events                 spp.Event        every job or robot event
     /spp/faults                 spp.Fault        faults: events of a fault kind, mode faulted
