@@ -151,9 +151,15 @@ def test_the_rate_counts_the_frames_of_the_last_second(
     browser: webdriver.Chrome, replay: dict[str, Any]
 ) -> None:
     rule = "window.sppConsole.framesInLastSecond"
-    # two frames 1 ms apart (a page's first frames) and then one every 100 ms
-    times = [0.0, 1.0] + [100.0 * i for i in range(2, 31)]
-    assert page(browser, f"{rule}({times}, 3000)") == 10  # the last second only
-    # 1..1000 ms: ten arrivals, the first two 1 ms apart (a page's first frames): 10 Hz
-    assert page(browser, f"{rule}({times}, 1000)") == 10
-    assert page(browser, f"{rule}({times}, 5000)") == 0  # frames stopped: nothing
+    # [arrived ms, sent s]: one frame every 100 ms, the first two 1 ms apart
+    steady = [[0.0, 0.0], [1.0, 0.1]] + [[100.0 * i, 0.1 * i] for i in range(2, 31)]
+    assert page(browser, f"{rule}({steady}, 3000)") == 10  # the last second only
+    assert page(browser, f"{rule}({steady}, 1000)") == 10  # 1..1000 ms: ten frames
+    assert page(browser, f"{rule}({steady}, 5000)") == 0  # frames stopped: nothing
+    # a busy page gets 2 s of frames in one burst: still 10 Hz, not 20
+    burst = [[1000.0 + i, 0.1 * i] for i in range(20)]
+    assert page(browser, f"{rule}({burst}, 1100)") == 10
+    # a frame lost in every two: 5 Hz
+    assert page(browser, f"{rule}({steady[::2]}, 3000)") == 5
+    # and the page's own: frames of --rate 10, once it has listened for a second
+    wait(browser, lambda d: 0 < page(d, "window.sppConsole.rate") <= 11, 30)

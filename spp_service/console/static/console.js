@@ -219,18 +219,22 @@ class View {
   }
 }
 
+// A label as wide as its text (64 px of canvas per 0.12 m of height).
 function textSprite(text, colour = 0x1d232b) {
   const canvas = document.createElement("canvas");
-  canvas.width = 128;
+  const font = "bold 40px sans-serif";
+  let ctx = canvas.getContext("2d");
+  ctx.font = font;
+  canvas.width = Math.max(128, Math.ceil(ctx.measureText(text).width) + 16);
   canvas.height = 64;
-  const ctx = canvas.getContext("2d");
-  ctx.font = "bold 40px sans-serif";
+  ctx = canvas.getContext("2d"); // resizing reset the context's state
+  ctx.font = font;
   ctx.textAlign = "center";
   ctx.textBaseline = "middle";
   ctx.fillStyle = "#" + colour.toString(16).padStart(6, "0");
-  ctx.fillText(text, 64, 32);
+  ctx.fillText(text, canvas.width / 2, 32);
   const sprite = new THREE.Sprite(new THREE.SpriteMaterial({ map: new THREE.CanvasTexture(canvas), depthTest: false }));
-  sprite.scale.set(0.24, 0.12, 1);
+  sprite.scale.set(0.24 * canvas.width / 128, 0.12, 1);
   return sprite;
 }
 
@@ -483,7 +487,7 @@ function onFrame(frame) {
   stats.last = frame;
   stats.lastAt = now;
   if (stats.firstAt == null) stats.firstAt = now;
-  stats.times.push(now);
+  stats.times.push([now, frame.stamp]);
   showRate();
   view.update(frame.robots);
   renderRobots(hello, frame);
@@ -513,17 +517,23 @@ function onFrame(frame) {
   }
 }
 
-// The rate is the frames that arrived in the last second (a sliding window), shown once the
-// page has listened for a whole second; recomputed on a timer too, so that it falls to 0
-// when frames stop.
-function framesInLastSecond(times, now) {
-  return times.filter((t) => t > now - 1000 && t <= now).length;
+// The rate is the frames of the last second (a sliding window): those that arrived within the
+// last second and were sent (the server's stamp) within the second before the newest of them.
+// A page that was busy (its first seconds: WebGL starting) gets the frames it missed in one
+// burst; counted by arrival alone, that burst read as 18 Hz and more at --rate 10. Shown once
+// the page has listened for a whole second; recomputed on a timer, so it falls to 0 when
+// frames stop. arrivals: [[arrived ms (performance.now), stamp s (Unix)], ...], oldest first.
+function framesInLastSecond(arrivals, now) {
+  const recent = arrivals.filter(([at]) => at > now - 1000 && at <= now);
+  if (!recent.length) return 0;
+  const newest = Math.max(...recent.map(([, stamp]) => stamp));
+  return recent.filter(([, stamp]) => stamp > newest - 1).length;
 }
-stats.framesInLastSecond = framesInLastSecond; // for tests: the rule, on any arrival times
+stats.framesInLastSecond = framesInLastSecond; // for tests: the rule, on any arrivals
 
 function showRate() {
   const now = performance.now();
-  while (stats.times.length && now - stats.times[0] > 1000) stats.times.shift();
+  while (stats.times.length && now - stats.times[0][0] > 1000) stats.times.shift();
   if (stats.firstAt == null || now - stats.firstAt < 1000) return;
   stats.rate = framesInLastSecond(stats.times, now);
   $("rate").textContent = `${stats.rate} Hz`;
