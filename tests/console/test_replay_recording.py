@@ -142,3 +142,45 @@ async def test_a_bare_traces_replay_has_its_closest_approach_and_no_timeline(
     assert not info["recorded"] and info["events"] == [] and info["closest"] is not None
     assert player.frame()["robots"]["r1"]["mode"] == "replay"
     assert all(t["name"] is None for t in player.scene.to_json()["tables"])
+
+
+async def test_a_live_recording_without_trace_rows_replays_from_its_joint_states(
+    tmp_path: Path,
+) -> None:
+    """``spp record``'s kind: states only; the ticks are the states' seq."""
+    from spp_service.recording.convert import open_cell_recording
+    from spp_service.wire import messages as msg
+
+    q = record_run_motion()
+    path = tmp_path / "live.mcap"
+    t0 = 1_900_000_000.0
+    with open_cell_recording(path, load_cell("paper-1.1"), ROBOTS, TICK_S) as rec:
+        for k in range(TICKS):
+            for r in ROBOTS:
+                if r == "r3" and k < 3:
+                    continue  # r3's first states came late: the replay starts at tick 3
+                joints = tuple(float(x) for x in q[r][k])
+                state = msg.RobotState(
+                    robot=r,
+                    seq=50 + k,
+                    stamp=t0 + k * TICK_S,
+                    q=joints,
+                    q_cmd=joints,
+                    mode=msg.Mode.MOVING if k >= 20 else msg.Mode.IDLE,
+                    clearance=None,
+                )
+                rec.write_state(state, state.stamp + 0.03)
+        rec.write_event(
+            msg.JobEvent(robot="r2", job_id="j", event=msg.EventKind.FAILED, stamp=t0 + 5.0),
+            t0 + 5.05,
+        )
+    player = TracePlayer.load(path)
+    assert player.duration_s == pytest.approx((TICKS - 4) * TICK_S)
+    [event] = player.replay_info()["events"]
+    assert event["t_s"] == pytest.approx((25 - 3) * TICK_S + 0.02, abs=1e-3)  # 5.05 - 0.63
+    await player.control({"type": "seek", "t_s": (20 - 3) * TICK_S + 0.05})
+    robots = player.frame()["robots"]
+    assert {r["mode"] for r in robots.values()} == {"moving"}
+    assert robots["r1"]["clearance"] is None and robots["r1"]["seq"] == 70  # nothing in range
+    await player.control({"type": "seek", "t_s": 0.0})
+    assert player.frame()["robots"]["r1"]["mode"] == "idle"
