@@ -23,6 +23,8 @@ FloatArray = NDArray[np.float64]
 
 #: Squared lengths below this (m²) count as a point, not a segment.
 _EPS = 1e-18
+#: Ticks evaluated at once by :func:`closest_approach`.
+_BLOCK = 4096
 
 
 @dataclass(frozen=True)
@@ -133,18 +135,25 @@ def closest_approach(arms: Sequence[ArmPose], q: Mapping[str, ArrayLike]) -> App
     are left out; None when fewer than two remain.
     """
     present = sorted((arm for arm in arms if arm.id in q), key=lambda arm: arm.id)
+    qs = {arm.id: np.atleast_2d(np.asarray(q[arm.id], dtype=np.float64)) for arm in present}
     best: Approach | None = None
     for n, arm_a in enumerate(present):
         for arm_b in present[n + 1 :]:
-            dist, on_a, on_b = pair_approach(arm_a, q[arm_a.id], arm_b, q[arm_b.id])
-            k = int(np.argmin(dist))
-            if best is None or dist[k] < best.distance_m:
-                best = Approach(
-                    a=arm_a.id,
-                    b=arm_b.id,
-                    index=k,
-                    distance_m=float(dist[k]),
-                    point_a=(float(on_a[k, 0]), float(on_a[k, 1]), float(on_a[k, 2])),
-                    point_b=(float(on_b[k, 0]), float(on_b[k, 1]), float(on_b[k, 2])),
+            ticks = min(qs[arm_a.id].shape[0], qs[arm_b.id].shape[0])
+            # in blocks of ticks: a long recording's temporaries stay a few MB
+            for lo in range(0, ticks, _BLOCK):
+                hi = min(lo + _BLOCK, ticks)
+                dist, on_a, on_b = pair_approach(
+                    arm_a, qs[arm_a.id][lo:hi], arm_b, qs[arm_b.id][lo:hi]
                 )
+                k = int(np.argmin(dist))
+                if best is None or dist[k] < best.distance_m:
+                    best = Approach(
+                        a=arm_a.id,
+                        b=arm_b.id,
+                        index=lo + k,
+                        distance_m=float(dist[k]),
+                        point_a=(float(on_a[k, 0]), float(on_a[k, 1]), float(on_a[k, 2])),
+                        point_b=(float(on_b[k, 0]), float(on_b[k, 1]), float(on_b[k, 2])),
+                    )
     return best

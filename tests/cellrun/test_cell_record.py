@@ -10,6 +10,7 @@ scene).
 
 from __future__ import annotations
 
+import asyncio
 import json
 from collections import Counter
 from collections.abc import Callable
@@ -20,6 +21,7 @@ import pytest
 from mcap.reader import make_reader
 
 from spp_service.cellrun.process import CellProcess
+from spp_service.console.replay import TracePlayer
 from spp_service.recording import schemas as sc
 from spp_service.recording.reader import read_trace_any
 from spp_service.sim.trace import read_trace
@@ -79,3 +81,21 @@ def test_cell_record_writes_every_channel_of_the_run(
         assert topics[sc.robot_topic(robot, "serial")] >= 1  # from the status polls
     assert topics[sc.EVENTS_TOPIC] >= 3 * len(ROBOTS)  # accepted, started, done each
     assert topics[sc.LIVELINESS_TOPIC] >= len(ROBOTS)  # each token appeared
+
+    # the console's replay of it: paused at 0 with every robot's mode; each robot on its
+    # job halfway between the job's start and end; the tables named; a closest approach
+    player = TracePlayer.load(recording)
+    first = player.frame()
+    assert first["replay"]["t_s"] == 0.0 and not first["replay"]["playing"]
+    assert all(first["robots"][r]["mode"] is not None for r in ROBOTS), first["robots"]
+    info = player.replay_info()
+    assert info["recorded"] and info["closest"] is not None
+    assert [t["name"] for t in player.scene.to_json()["tables"]] == ["L1", "L2", "L3", "C"]
+    for robot in ROBOTS:
+        mine = [e for e in info["events"] if e["robot"] == robot]
+        started = next(e for e in mine if e["event"] == "started")
+        done = next(e for e in mine if e["event"] == "done" and e["job_id"] == started["job_id"])
+        asyncio.run(player.control({"type": "seek", "t_s": (started["t_s"] + done["t_s"]) / 2}))
+        shown = player.frame()["robots"][robot]
+        assert (shown["mode"], shown["job"]) == ("moving", started["job_id"]), shown
+        assert shown["seq"] is not None
