@@ -3,8 +3,8 @@
 ``spp console [--connect ENDPOINT] [--cell lab] [--layout paper-1.1]`` joins a
 running cell over Zenoh with the same connection flags (and the same session
 opening) as ``spp dispatch`` / ``status`` / ``estop`` / ``watch``;
-``spp console --trace FILE.jsonl`` replays a recorded trace instead. Either
-way it prints the page's URL on stdout and serves until Ctrl-C/SIGTERM.
+``spp console --trace FILE`` (``--replay``; an ``.mcap`` recording or a
+``.jsonl`` trace) replays a recording instead. Either way it prints the page's URL on stdout and serves until Ctrl-C/SIGTERM.
 
 Binding: ``--bind`` defaults to ``127.0.0.1:8765``; any address other than the
 loopback needs ``--allow-remote`` and ``--token-file`` (see
@@ -156,7 +156,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="built-in cell or cell TOML file: robots, tables and spots (default paper-1.1)",
     )
     p.add_argument(
-        "--trace", type=Path, default=None, help="replay this trace (JSON Lines) with a time slider"
+        "--trace",
+        "--replay",
+        type=Path,
+        default=None,
+        dest="trace",
+        help="replay this file with a time slider: an MCAP recording or a JSON Lines trace",
     )
     p.add_argument(
         "--bind",
