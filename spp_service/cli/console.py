@@ -4,7 +4,8 @@
 running cell over Zenoh with the same connection flags (and the same session
 opening) as ``spp dispatch`` / ``status`` / ``estop`` / ``watch``;
 ``spp console --trace FILE`` (``--replay``; an ``.mcap`` recording or a
-``.jsonl`` trace) replays a recording instead. Either way it prints the page's URL on stdout and serves until Ctrl-C/SIGTERM.
+``.jsonl`` trace) replays a recording instead. Either way it prints the
+page's URL on stdout and serves until Ctrl-C/SIGTERM.
 
 Binding: ``--bind`` defaults to ``127.0.0.1:8765``; any address other than the
 loopback needs ``--allow-remote`` and ``--token-file`` (see
