@@ -107,10 +107,12 @@ class JournalCall:
 @dataclass(frozen=True)
 class TakeJob:
     """Run job intake (:func:`~spp_service.service.intake.take_job`) on the journal
-    thread; report with ``job_taken``."""
+    thread for requester ``identity`` (the request key's last chunk, ``anonymous``
+    on a bare key); report with ``job_taken``."""
 
     ticket: int
     payload: bytes
+    identity: str = msg.ANONYMOUS
 
 
 @dataclass(frozen=True)

@@ -664,7 +664,7 @@ class RobotController:
                 self._event(new.job_id, msg.EventKind.ACCEPTED, detail)
                 self._audit(identity, "dispatched", new.job_id, f"{new.pick}->{new.place}")
 
-        self._out.append(act.TakeJob(self._ticket(taken), payload))
+        self._out.append(act.TakeJob(self._ticket(taken), payload, identity))
         self._intake_requests[ticket] = request
         return self._take()
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Awaitable, Callable, Sequence
+from typing import Protocol, runtime_checkable
 
 import structlog
 
@@ -30,7 +31,7 @@ from spp_service.service.arm_link import ArmLink
 from spp_service.service.controller import RobotController
 from spp_service.service.intake import Intake, take_job
 from spp_service.service.journal import Journal, JournalThread
-from spp_service.service.zenoh_bridge import Request, ZenohBridge
+from spp_service.service.zenoh_bridge import ZenohBridge
 from spp_service.wire import messages as msg
 
 log = structlog.get_logger(__name__)
@@ -38,6 +39,16 @@ log = structlog.get_logger(__name__)
 #: Actions that use the serial line: only the tick carries them out.
 LINE_ACTIONS = (act.SendWaypoint, act.ReadArm, act.Grip)
 _LINE = LINE_ACTIONS
+
+
+@runtime_checkable
+class Replier(Protocol):
+    """What a :class:`~.actions.Reply` answers: a query that takes one data or error
+    reply (:class:`~spp_service.service.zenoh_bridge.Request` on Zenoh)."""
+
+    def reply(self, payload: bytes) -> None: ...
+
+    def reply_err(self, payload: bytes) -> None: ...
 
 
 class Executor:
@@ -87,7 +98,7 @@ class Executor:
                 bridge.publish_estop(action.payload)
         elif isinstance(action, act.Reply):
             request = action.request
-            assert isinstance(request, Request)
+            assert isinstance(request, Replier)
             if not action.ok and _is_busy(action.payload):
                 self.metrics.intake_busy()
             (request.reply if action.ok else request.reply_err)(action.payload)
@@ -110,8 +121,8 @@ class Executor:
         if journal is None or thread is None:
             return
         if isinstance(action, act.TakeJob):
-            robot, tables = ctl.robot, ctl.tables
-            future = thread.submit(take_job, action.payload, robot, tables, journal)
+            robot, tables, who = ctl.robot, ctl.tables, action.identity
+            future = thread.submit(take_job, action.payload, robot, tables, journal, identity=who)
         else:
             future = thread.submit(getattr(journal, action.method), *action.args)
 
