@@ -3,58 +3,54 @@
 Every decision is the robot controller's
 (:class:`~spp_service.service.controller.RobotController`, no I/O); this shell
 feeds it events and carries out the actions it returns
-(:mod:`spp_service.service.actions`). One lifecycle (:meth:`Service.run`): an
-:class:`contextlib.AsyncExitStack` opens the journal (on its own thread, the
-only one that touches SQLite), the arm and Zenoh in that order, and a
-:class:`asyncio.TaskGroup` nested in it runs the tasks ``tick`` (absolute
-deadlines; the state goes out before the line is used), ``driver`` (reconnects
-after a link fault, with backoff), ``notify`` (systemd READY/STATUS) and
-``stopper`` (ends the group on :meth:`Service.request_stop`). Whatever ends the
-group, the stack unwinds in one order: the arm stopped, the liveliness token
-withdrawn, Zenoh closed, the serial port closed, the journal closed.
+(:mod:`spp_service.service.actions`) through an
+:class:`~spp_service.service.executor.Executor`. What Zenoh delivers becomes
+controller events in :mod:`spp_service.service.inbound`; the metrics endpoint
+and the start-up question to the peers are :mod:`spp_service.service.startup`;
+what systemd sees is :mod:`spp_service.service.supervision`.
+
+One lifecycle (:meth:`Service.run`): an :class:`contextlib.AsyncExitStack`
+opens the journal (on its own thread, the only one that touches SQLite), the
+arm and Zenoh in that order, and a :class:`asyncio.TaskGroup` nested in it
+runs the tasks ``tick`` (absolute deadlines; the state goes out before the
+line is used), ``driver`` (reconnects after a link fault, with backoff),
+``notify`` (systemd READY/STATUS) and ``stopper`` (ends the group on
+:meth:`Service.request_stop`). Whatever ends the group, the stack unwinds in
+one order: the arm stopped, the liveliness token withdrawn, Zenoh closed, the
+serial port closed, the journal closed.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 
 import structlog
 
-from spp_service.errors import ConfigError, ServiceError, SppError
+from spp_service.errors import ServiceError, SppError
 from spp_service.metrics import MetricsServer, ServiceMetrics
 from spp_service.model.cell import Cell
 from spp_service.planner.step import StepParams
 from spp_service.service.arm import Arm, ArmFaultError
 from spp_service.service.arm_link import ArmLink
 from spp_service.service.config import ServiceConfig
-from spp_service.service.controller import RobotController, estop_answers
-from spp_service.service.executor import LINE_ACTIONS, Executor, fault_actions
+from spp_service.service.controller import RobotController
+from spp_service.service.executor import LINE_ACTIONS, Executor
+from spp_service.service.inbound import bridge_handlers
 from spp_service.service.journal import Journal, JournalThread
 from spp_service.service.motion import StrategyLookup
-from spp_service.service.retry import Backoff
-from spp_service.service.sdnotify import Notifier, watchdog_interval_s
+from spp_service.service.sdnotify import Notifier
+from spp_service.service.startup import open_metrics, sync_estop_with_peers
+from spp_service.service.supervision import EXTEND_S, Watchdog, extending, report_status
 from spp_service.service.tick import TickClock
-from spp_service.service.zenoh_bridge import BridgeHandlers, ZenohBridge
+from spp_service.service.zenoh_bridge import ZenohBridge
 from spp_service.wire import messages as msg
 
 log = structlog.get_logger(__name__)
 
-#: How long the start-up question to the peers ("are you estopped?") waits, s.
-STATUS_QUERY_S = 1.0
-#: How long a latch restored from the journal waits for every peer's answer, and the
-#: pause between two questions, s.
-PEERS_ANSWER_S = 3.0
-PEERS_ASK_AGAIN_S = 0.25
-#: First pause between reconnection attempts after a driver fault, s (doubles to 4 s).
-RECONNECT_S = 1.0
-#: During a long start-up step (the driver's connect, homing) the shell asks systemd
-#: for this much more start time (``EXTEND_TIMEOUT_USEC``), s, every EXTEND_EVERY_S.
-EXTEND_S = 30.0
-EXTEND_EVERY_S = 5.0
+__all__ = ["EXTEND_S", "Service"]
 
 
 class _ShutdownError(Exception):
@@ -146,7 +142,7 @@ class Service:
                     async with asyncio.TaskGroup() as tg:
                         self._run.start(tg)
                         tg.create_task(self._tick_task(), name="tick")
-                        tg.create_task(self._driver_task(), name="driver")
+                        tg.create_task(self._run.reconnect_forever(), name="driver")
                         tg.create_task(self._notify_task(), name="notify")
                         tg.create_task(self._stopper_task(), name="stopper")
                 except* _ShutdownError:
@@ -167,7 +163,9 @@ class Service:
         journal = self._run.journal = await thread.run(Journal, self.config.state_path())
         stack.push_async_callback(self._close_journal, journal, thread)
         stack.enter_context(self._notifier)
-        self._open_metrics(stack)
+        self.metrics_server = open_metrics(
+            stack, self.metrics, self.config.metrics.port, self._metrics_closed
+        )
         estop, fault, home, unfinished = await thread.run(journal.restored)
         ctl = self.controller
         ctl.restore(estop=estop, fault=fault, needs_home=home, unfinished=unfinished)
@@ -177,7 +175,7 @@ class Service:
         servo_on, home_now = ctl.start_arm(self.config.serial.home_on_start)
         what = "homing the arm" if home_now else "connecting the arm driver"
         try:
-            async with self._extending(what):
+            async with extending(self._notifier, what):
                 opened = await self._link.connect(servo_on=servo_on, home=home_now)
         except ArmFaultError as exc:
             log.error("driver.start_failed", port=self.config.serial.port, error=str(exc))
@@ -187,89 +185,16 @@ class Service:
         log.info("driver.open", port=self.config.serial.port, q=ctl.q.round(4).tolist())
         if self._stop.is_set():
             return
-        bridge = ZenohBridge(self.config.zenoh, self.config.cell.name, self.robot, self._handlers())
+        handlers = bridge_handlers(ctl, self._run, self._wall, lambda: self.tick_stats)
+        bridge = ZenohBridge(self.config.zenoh, self.config.cell.name, self.robot, handlers)
         stack.push_async_callback(self._close_zenoh, bridge)
         await bridge.open()
         self._run.bridge = bridge
         stack.push_async_callback(self._stop_arm_for_shutdown)
-        await self._sync_estop_with_peers(bridge)
+        await sync_estop_with_peers(bridge, ctl, self._run.do, self._stop.is_set)
 
-    @contextlib.asynccontextmanager
-    async def _extending(self, what: str) -> AsyncIterator[None]:
-        """While the block runs, tell systemd every :data:`EXTEND_EVERY_S` that the
-        start-up is still busy with ``what`` (start time extended by :data:`EXTEND_S`)."""
-
-        async def keep_extending() -> None:
-            while True:
-                self._notifier.extend_timeout(EXTEND_S, what)
-                await asyncio.sleep(EXTEND_EVERY_S)
-
-        task = asyncio.create_task(keep_extending(), name="extend-timeout")
-        try:
-            yield
-        finally:
-            task.cancel()
-            await asyncio.wait([task])  # ended; a cancellation of our own still reaches us
-
-    def _open_metrics(self, stack: contextlib.ExitStack | contextlib.AsyncExitStack) -> None:
-        """Serve ``/metrics`` on the loopback (``[metrics] port``; 0 or none: not at all).
-
-        A port that cannot be bound is logged as an error and the robot runs on
-        without the endpoint: monitoring never stops a robot.
-        """
-        port = self.config.metrics.port
-        if not port:
-            return
-        try:
-            server = MetricsServer(self.metrics, port)
-        except ConfigError as exc:
-            log.error("metrics.unavailable", port=port, error=str(exc))
-            return
-        self.metrics_server = server
-        stack.callback(self._close_metrics, server)
-        log.info("metrics.serving", url=server.url)
-
-    def _close_metrics(self, server: MetricsServer) -> None:
+    def _metrics_closed(self) -> None:
         self.metrics_server = None
-        server.close()
-
-    def _handlers(self) -> BridgeHandlers:
-        ctl = self.controller
-        loop = asyncio.get_running_loop()
-
-        def estop_from(identity: str, payload: bytes) -> None:
-            self._run.do(ctl.estop(payload, identity))
-
-        def peer_state(robot: str, payload: bytes, at: float) -> None:
-            self._run.do(ctl.peer_state(robot, payload, at))
-            self._run.peer_received(robot, at, self._wall())
-
-        return BridgeHandlers(
-            peer_state=peer_state,
-            liveliness=lambda robot, alive: self._run.do(ctl.liveliness(robot, alive, loop.time())),
-            estop=lambda payload: estop_from(msg.BARE_ESTOP_IDENTITY, payload),
-            estop_from=estop_from,
-            jobs=lambda r: self._run.do(ctl.job_request(r, r.identity, r.payload, loop.time())),
-            status=lambda r: self._run.do(ctl.status(r, r.identity, loop.time(), self.tick_stats)),
-            reset=lambda r: self._run.do(ctl.reset(r, r.identity, r.payload)),
-            cancel=lambda r: self._run.do(ctl.cancel(r, r.identity, r.payload)),
-            robot_estop=lambda robot, payload: self._run.do(ctl.robot_estop(robot, payload)),
-        )
-
-    async def _sync_estop_with_peers(self, bridge: ZenohBridge) -> None:
-        """Ask the peers' e-stop at start (Zenoh keeps no messages); the controller
-        decides, and asks again for :data:`PEERS_ANSWER_S` while some peer is silent."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + PEERS_ANSWER_S
-        again = Backoff(PEERS_ASK_AGAIN_S, PEERS_ASK_AGAIN_S)
-        while True:
-            answers = estop_answers(await bridge.ask_status(STATUS_QUERY_S))
-            final = loop.time() >= deadline or self._stop.is_set()
-            settled, actions = self.controller.peers_answered(answers, final)
-            self._run.do(actions)
-            if settled:
-                return
-            await again.wait()
 
     async def _stopper_task(self) -> None:
         await self._stop.wait()
@@ -297,31 +222,11 @@ class Service:
         self._run.journal = None
         await thread.run(journal.close)
 
-    async def _driver_task(self) -> None:
-        """Reconnect after a link fault: a fresh driver, servo untouched, with backoff."""
-        loop = asyncio.get_running_loop()
-        while True:
-            ticket = await self._run.reconnects.get()
-            backoff = Backoff(RECONNECT_S, 4 * RECONNECT_S)
-            while True:
-                try:
-                    opened = await self._link.connect(servo_on=False, home=False)
-                except ArmFaultError as exc:
-                    log.error("driver.reconnect_failed", error=str(exc), latched=exc.latched)
-                    if exc.latched:  # e.g. a line that failed too often: an operator's reset
-                        self._run.do(fault_actions(self.controller, loop.time(), exc))
-                        break
-                    await backoff.wait()
-                    continue
-                self._run.do(self.controller.connected(ticket, loop.time(), opened, None))
-                break
-
     # --- the tick ---------------------------------------------------------------------
 
     async def _tick_task(self) -> None:
         clock = self._clock = TickClock(self.period_s)
-        watchdog = watchdog_interval_s()
-        last_watchdog = -math.inf
+        watchdog = Watchdog(self._notifier)
         loop = asyncio.get_running_loop()
         try:
             while True:
@@ -337,22 +242,13 @@ class Service:
                 self._run.tick_done(
                     compute_s, woke - deadline, clock.overruns, self._serial_last, loop.time()
                 )
-                if watchdog is not None and loop.time() - last_watchdog >= watchdog:
-                    self._notifier.watchdog()
-                    last_watchdog = loop.time()
+                watchdog.alive(loop.time())
         finally:
             self._link.abandon()
 
     async def _notify_task(self) -> None:
         self.ready.set()
-        self._notifier.ready(self.controller.status_line())
         bridge = self._run.bridge
         zid = bridge.zid if bridge else None
         log.info("service.ready", robot=self.robot, cell=self.config.cell.name, zid=zid)
-        last = ""
-        while True:
-            await asyncio.sleep(1.0)
-            line = self.controller.status_line()
-            if line != last:
-                self._notifier.status(line)
-                last = line
+        await report_status(self._notifier, self.controller.status_line)

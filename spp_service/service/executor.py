@@ -5,8 +5,9 @@
 does them: puts on Zenoh, replies, journal calls on the journal's own thread
 (submitted in order, reported back as events), the abort (never behind the
 arm's lock), a reset's reconnect, and the tick's serial exchanges
-(:meth:`Executor.line`), feeding every outcome back to the controller. No
-decision is taken here.
+(:meth:`Executor.line`), the reconnects after a link fault
+(:meth:`Executor.reconnect_forever`), feeding every outcome back to the
+controller. No decision is taken here.
 
 The metrics (:class:`~spp_service.metrics.ServiceMetrics`) are counted here
 too, where the actions are carried out: every event put, every ``busy``
@@ -18,8 +19,8 @@ serial line's use and the peers' ages.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Awaitable, Callable, Sequence
-from typing import Protocol, runtime_checkable
+from collections.abc import Awaitable, Callable, Coroutine, Sequence
+from typing import Any, Protocol, runtime_checkable
 
 import structlog
 
@@ -31,6 +32,7 @@ from spp_service.service.arm_link import ArmLink
 from spp_service.service.controller import RobotController
 from spp_service.service.intake import Intake, take_job
 from spp_service.service.journal import Journal, JournalThread
+from spp_service.service.retry import Backoff
 from spp_service.service.zenoh_bridge import ZenohBridge
 from spp_service.wire import messages as msg
 
@@ -39,6 +41,8 @@ log = structlog.get_logger(__name__)
 #: Actions that use the serial line: only the tick carries them out.
 LINE_ACTIONS = (act.SendWaypoint, act.ReadArm, act.Grip)
 _LINE = LINE_ACTIONS
+#: First pause between reconnection attempts after a driver fault, s (doubles to 4 s).
+RECONNECT_S = 1.0
 
 
 @runtime_checkable
@@ -108,7 +112,7 @@ class Executor:
             self._abort(action)
         elif isinstance(action, act.Reconnect):
             if action.for_reset:
-                self.tasks.create_task(self._reset_connect(action), name="reset-connect")
+                self._spawn(self._reset_connect(action), "reset-connect")
             else:
                 self.reconnects.put_nowait(action.ticket)
         elif isinstance(action, act.JournalCall | act.TakeJob):
@@ -139,7 +143,24 @@ class Executor:
             else:
                 self.do(ctl.journal_done(action.ticket, error is None, result, error))
 
-        tasks.create_task(report(), name="journal")
+        if not self._spawn(report(), "journal"):  # shutting down: the write still lands
+            future.add_done_callback(_log_late_failure)
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> bool:
+        """Run ``coro`` as a task of the service's group; False (``coro`` closed) once the
+        group is shutting down (a stop, or a task that failed), when nothing new starts
+        and the shutdown stops the arm itself."""
+        tasks = self.tasks
+        if tasks is not None:
+            try:
+                tasks.create_task(coro, name=name)
+            except RuntimeError:  # "TaskGroup ... is shutting down"
+                pass
+            else:
+                return True
+        coro.close()
+        log.info("service.not_started_at_shutdown", task=name)
+        return False
 
     def _abort(self, action: act.Abort) -> None:
         ctl, tasks = self.controller, self.tasks
@@ -154,7 +175,11 @@ class Executor:
             self.metrics.fault(f"driver_{exc.kind or 'io'}")
             self.do(fault_actions(ctl, loop.time(), exc, in_abort=True, generation=generation))
 
-        self.link.abort_soon(tasks, action.why, stopped, failed)
+        try:
+            self.link.abort_soon(tasks, action.why, stopped, failed)
+        except RuntimeError:  # the group is shutting down: its last step stops the arm
+            log.info("service.not_started_at_shutdown", task="abort")
+            return
         if not self.link.aborting:  # no arm to abort (a new one drops its moves on open)
             self.do(ctl.aborted(loop.time(), None, generation))
 
@@ -166,6 +191,29 @@ class Executor:
             self.do(self.controller.connected(action.ticket, loop.time(), None, str(exc)))
             return
         self.do(self.controller.connected(action.ticket, loop.time(), opened, None))
+
+    async def reconnect_forever(self) -> None:
+        """The ``driver`` task: for each reconnect the controller asks for after a link
+        fault, open a fresh arm (servo untouched) until one answers, pausing
+        :data:`RECONNECT_S` doubling to four times that between attempts. A failure the
+        link latched (a line that failed too often) goes to the controller as a fault,
+        which waits for an operator's reset."""
+        loop = asyncio.get_running_loop()
+        while True:
+            ticket = await self.reconnects.get()
+            backoff = Backoff(RECONNECT_S, 4 * RECONNECT_S)
+            while True:
+                try:
+                    opened = await self.link.connect(servo_on=False, home=False)
+                except ArmFaultError as exc:
+                    log.error("driver.reconnect_failed", error=str(exc), latched=exc.latched)
+                    if exc.latched:
+                        self.do(fault_actions(self.controller, loop.time(), exc))
+                        break
+                    await backoff.wait()
+                    continue
+                self.do(self.controller.connected(ticket, loop.time(), opened, None))
+                break
 
     async def line(self, actions: Sequence[act.Action]) -> None:
         """The tick's serial exchanges (after the state went out), and what follows them."""
@@ -227,6 +275,13 @@ class Executor:
         if peer is None or peer.received != received or peer.state is None:
             return
         self.metrics.peer_state(robot, 0.0, wall_now - peer.state.stamp)
+
+
+def _log_late_failure(future: asyncio.Future[Any]) -> None:
+    """A journal call submitted while the service stopped: log its failure (no one
+    waits for it any more)."""
+    if not future.cancelled() and future.exception() is not None:
+        log.error("journal.failed_at_shutdown", error=str(future.exception()))
 
 
 def _is_busy(payload: bytes) -> bool:
