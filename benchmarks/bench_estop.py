@@ -50,18 +50,16 @@ from spp_service.model.cell import load_cell
 from spp_service.service.build import build_service
 from spp_service.service.config import parse_config
 from spp_service.wire import messages as m
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "bench"
 BAUD = 9600
 TARGET_MS = 50.0
 FLOOD = """
 import json, sys, threading, time, zenoh
+from spp_service.wire.zenoh_config import session_config
 endpoint, key, rate, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("listen/endpoints", "[]")
-conf.insert_json5("scouting/multicast/enabled", "false")
+conf = session_config("peer", connect=[endpoint])
 with zenoh.open(conf) as session:
     start, sent = time.monotonic(), 0
     while time.monotonic() - start < seconds:
@@ -167,11 +165,7 @@ class Bench:
     async def start(self) -> asyncio.Task[None]:
         task = asyncio.create_task(self.service.run())
         await asyncio.wait_for(self.service.ready.wait(), 60)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = session_config("peer", connect=[self.endpoint])
         self.session = await asyncio.to_thread(zenoh.open, conf)
 
         def on_state(sample: zenoh.Sample) -> None:

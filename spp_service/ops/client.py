@@ -63,6 +63,7 @@ from spp_service.errors import ConfigError, ServiceError
 from spp_service.security.pki import Pki, Role
 from spp_service.security.zenoh_security import ZenohSecurity, check_endpoints
 from spp_service.wire import messages as msg
+from spp_service.wire import zenoh_config
 
 _log = structlog.get_logger(__name__)
 
@@ -178,22 +179,24 @@ class ConnectOptions:
         return self.identity or self.requester or f"ops-{os.getpid()}"
 
     def zenoh_config(self) -> zenoh.Config:
-        """The Zenoh configuration: mode, explicit endpoints, multicast scouting off."""
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
-        conf.insert_json5("connect/endpoints", json.dumps(list(self.endpoints)))
-        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        if self.listen:
-            # A listening session must fail loudly when its port is taken.
-            conf.insert_json5("listen/exit_on_failure", "true")
+        """The Zenoh configuration (:func:`spp_service.wire.zenoh_config.session_config`):
+        mode, explicit endpoints, multicast scouting off, a listener that fails
+        loudly when its port is taken, and TLS with access control given a PKI.
+        ConfigError for an incomplete PKI or a value Zenoh refuses."""
+        secure: dict[str, object] = {}
         if self.pki is not None and self.identity is not None:
             # a client's one link is to a cell node that enforces the access
             # control; a peer talks to robots directly and checks them itself
             cell = Pki.open(self.pki).cell
             acl = self.mode == "peer"
-            ZenohSecurity(self.pki, self.identity, cell, access_control=acl).apply(conf)
-        return conf
+            secure = ZenohSecurity(self.pki, self.identity, cell, access_control=acl).settings()
+        return zenoh_config.session_config(
+            self.mode,
+            listen=self.listen,
+            connect=self.endpoints,
+            exit_on_failure=bool(self.listen),
+            extra=secure,
+        )
 
 
 def _open_hint(options: ConnectOptions) -> str:

@@ -32,7 +32,6 @@ control (debugging only, like ``spp cell --insecure``).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +41,7 @@ import zenoh
 from spp_service.errors import ConfigError, ServiceError
 from spp_service.security.pki import Pki
 from spp_service.security.zenoh_security import ZenohSecurity, check_endpoints, zenoh_file
+from spp_service.wire import zenoh_config
 
 __all__ = ["DEFAULT_ROUTER_IDENTITY", "open_router", "router_config"]
 
@@ -72,23 +72,26 @@ def router_config(
     if not listen:
         raise ConfigError("a router needs at least one listen endpoint (--listen)")
     if pki_dir is None:
-        doc: dict[str, Any] = {
-            "mode": "router",
-            "listen": {"endpoints": listen},
-            "connect": {"endpoints": connect},
-            "scouting": {"multicast": {"enabled": False}},
-        }
-    else:
-        check_endpoints([*listen, *connect], True, "endpoint")
-        pki = Pki.open(pki_dir)
-        if pki.cell != cell:
-            raise ConfigError(f"--pki {pki_dir} is for cell {pki.cell!r}, not {cell!r}")
-        security = ZenohSecurity(Path(pki_dir), identity, cell, access_control=True)
-        doc = zenoh_file(security, "router", listen, connect, folder_as=folder_as)
-    doc["scouting"]["gossip"] = {"enabled": False}
-    # a stopped router must free its port at once for its restart (systemd Restart=)
-    doc["listen"]["exit_on_failure"] = True
-    return doc
+        # gossip off too: clients name the router; exit_on_failure: a stopped router
+        # must free its port at once for its restart (systemd Restart=)
+        base = zenoh_config.settings(
+            "router", listen=listen, connect=connect, gossip_scouting=False, exit_on_failure=True
+        )
+        return zenoh_config.document(base)
+    check_endpoints([*listen, *connect], True, "endpoint")
+    pki = Pki.open(pki_dir)
+    if pki.cell != cell:
+        raise ConfigError(f"--pki {pki_dir} is for cell {pki.cell!r}, not {cell!r}")
+    security = ZenohSecurity(Path(pki_dir), identity, cell, access_control=True)
+    return zenoh_file(
+        security,
+        "router",
+        listen,
+        connect,
+        folder_as=folder_as,
+        gossip_scouting=False,
+        exit_on_failure=True,
+    )
 
 
 def open_router(doc: dict[str, Any]) -> zenoh.Session:
@@ -98,9 +101,9 @@ def open_router(doc: dict[str, Any]) -> zenoh.Session:
     taken port, a missing certificate file).
     """
     try:
-        conf = zenoh.Config.from_json5(json.dumps(doc))
-    except zenoh.ZError as exc:
-        raise ServiceError(f"zenoh refused the router config: {exc}") from exc
+        conf = zenoh_config.from_document(doc)
+    except ConfigError as exc:
+        raise ServiceError(f"router config: {exc}") from exc
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:

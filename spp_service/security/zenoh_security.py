@@ -45,7 +45,6 @@ filtered everything, and what it forwards would all look like that node's.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +55,7 @@ import zenoh
 from spp_service.errors import ConfigError
 from spp_service.security.pki import Identity, Pki, Role
 from spp_service.wire import messages as msg
+from spp_service.wire import zenoh_config
 
 #: The nine message kinds of Zenoh 1.x access control.
 ALL_MESSAGES = (
@@ -358,12 +358,12 @@ class ZenohSecurity:
         return out
 
     def apply(self, zconf: zenoh.Config) -> None:
-        """Insert TLS and access control into ``zconf``; ConfigError if Zenoh refuses."""
-        for path, value in self.settings().items():
-            try:
-                zconf.insert_json5(path, json.dumps(value))
-            except zenoh.ZError as exc:
-                raise ConfigError(f"zenoh refused {path}: {exc}") from exc
+        """Insert TLS and access control into ``zconf``; ConfigError if Zenoh refuses.
+
+        A whole session's config is
+        ``session_config(mode, listen=..., connect=..., extra=security.settings())``
+        (:func:`spp_service.wire.zenoh_config.session_config`)."""
+        zenoh_config.insert(zconf, self.settings())
 
 
 def zenoh_file(
@@ -372,30 +372,33 @@ def zenoh_file(
     listen: Iterable[str],
     connect: Iterable[str],
     folder_as: str | None = None,
+    *,
+    gossip_scouting: bool | None = None,
+    exit_on_failure: bool = False,
 ) -> dict[str, Any]:
     """A whole Zenoh config (for ``zenohd -c``, ``ZENOH_CONFIG``, the Zenoh tools) of one
-    identity: mode, ``tls/`` endpoints, multicast scouting off, TLS and access control.
+    identity: mode, ``tls/`` endpoints, multicast scouting off, TLS and access control
+    (:func:`spp_service.wire.zenoh_config.document`; ``gossip_scouting`` and
+    ``exit_on_failure`` as in :func:`~spp_service.wire.zenoh_config.settings`).
 
     ``folder_as`` writes the PKI folder's path as it will be on the target
     machine (e.g. ``/etc/spp/pki``) instead of where it is read now.
     """
     listen, connect = list(listen), list(connect)
     check_endpoints([*listen, *connect], True, "endpoint")
-    settings = security.settings()
-    tls = dict(settings["transport/link/tls"])
+    secure = security.settings()
+    tls = dict(secure["transport/link/tls"])
     if folder_as is not None:
         here = str(Path(security.pki_dir).resolve())
         tls = {k: v.replace(here, folder_as) if isinstance(v, str) else v for k, v in tls.items()}
-    doc: dict[str, Any] = {
-        "mode": mode,
-        "listen": {"endpoints": listen},
-        "connect": {"endpoints": connect},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"protocols": settings["transport/link/protocols"], "tls": tls}},
-    }
-    if "access_control" in settings:
-        doc["access_control"] = settings["access_control"]
-    return doc
+    base = zenoh_config.settings(
+        mode,
+        listen=listen,
+        connect=connect,
+        gossip_scouting=gossip_scouting,
+        exit_on_failure=exit_on_failure,
+    )
+    return zenoh_config.document(base, {**secure, "transport/link/tls": tls})
 
 
 def check_endpoints(endpoints: Iterable[str], secure: bool, what: str) -> None:

@@ -40,6 +40,7 @@ import zenoh
 
 from spp_service.cellrun.layout import free_tcp_ports
 from spp_service.cellrun.process import CellProcess, alive
+from spp_service.wire.zenoh_config import session_config
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -295,12 +296,7 @@ class Client:
 
 
 def zenoh_config(mode: str, endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("listen/endpoints", "[]")  # a peer's default listens on every interface
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return session_config(mode, connect=[endpoint])
 
 
 @dataclass(frozen=True)

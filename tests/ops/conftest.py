@@ -30,6 +30,7 @@ from spp_service.model.cell import load_cell
 from spp_service.service.app import Service
 from spp_service.service.build import build_service
 from spp_service.service.config import parse_config
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "opstest"
 BAUD = 115200
@@ -92,12 +93,7 @@ class OpsCell:
 
 
 def _session(connect: list[str], listen: list[str]) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return zenoh.open(session_config("peer", listen=listen, connect=connect))
 
 
 @pytest.fixture

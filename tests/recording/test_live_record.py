@@ -24,17 +24,14 @@ from mcap.reader import make_reader
 from spp_service.recording import schemas as sc
 from spp_service.recording.reader import Scan, read_trace_any, scan
 from spp_service.wire import messages as msg
+from spp_service.wire.zenoh_config import session_config
 
 ROBOTS = ("r1", "r2", "r3")
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _peer_conf(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return session_config("peer", listen=[endpoint])
 
 
 class FakeCell:

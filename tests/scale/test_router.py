@@ -29,6 +29,7 @@ from spp_service.errors import ConfigError
 from spp_service.security.pki import Pki, Role
 from spp_service.security.router import open_router, router_config
 from spp_service.security.zenoh_security import ZenohSecurity
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "hub"
 PREFIX = f"spp/{CELL}"
@@ -109,12 +110,8 @@ def client(pki: Pki, router: str) -> Iterator[Callable[[str], zenoh.Session]]:
     sessions: list[zenoh.Session] = []
 
     def open_as(identity: str) -> zenoh.Session:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([router]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        ZenohSecurity(pki.folder, identity, CELL, access_control=False).apply(conf)
-        session = zenoh.open(conf)
+        secure = ZenohSecurity(pki.folder, identity, CELL, access_control=False).settings()
+        session = zenoh.open(session_config("client", connect=[router], extra=secure))
         sessions.append(session)
         return session
 

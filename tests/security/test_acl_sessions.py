@@ -13,7 +13,6 @@ and its declarations are known to be up.
 
 from __future__ import annotations
 
-import json
 import queue
 import shutil
 import time
@@ -27,6 +26,7 @@ import zenoh
 from spp_service.cellrun.layout import free_tcp_ports
 from spp_service.security.pki import Pki, Role
 from spp_service.security.zenoh_security import ZenohSecurity
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "acl"
 P = f"spp/{CELL}"
@@ -41,13 +41,9 @@ IDENTITIES = [
 
 
 def _session(folder: Path, identity: str, listen: str | None, connect: str | None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    ZenohSecurity(folder, identity, CELL).apply(conf)
-    return zenoh.open(conf)
+    secure = ZenohSecurity(folder, identity, CELL).settings()
+    listen_on, connect_to = [listen] if listen else [], [connect] if connect else []
+    return zenoh.open(session_config("peer", listen=listen_on, connect=connect_to, extra=secure))
 
 
 class Robot:
@@ -224,12 +220,8 @@ def test_a_relay_forwards_its_clients_requests_under_their_identities(pki: Pki) 
 
             @contextmanager
             def via_relay(identity: str) -> Iterator[zenoh.Session]:
-                conf = zenoh.Config()
-                conf.insert_json5("mode", json.dumps("client"))
-                conf.insert_json5("connect/endpoints", json.dumps([relay_ep]))
-                conf.insert_json5("scouting/multicast/enabled", "false")
-                ZenohSecurity(folder, identity, CELL, access_control=False).apply(conf)
-                session = zenoh.open(conf)
+                secure = ZenohSecurity(folder, identity, CELL, access_control=False).settings()
+                session = zenoh.open(session_config("client", connect=[relay_ep], extra=secure))
                 try:
                     yield session
                 finally:

@@ -16,6 +16,7 @@ from spp_service.cli.main import main
 from spp_service.errors import ConfigError
 from spp_service.security.pki import CA_KEY_MARK, Pki, Role, cert_info
 from spp_service.security.zenoh_security import ZenohSecurity, acl_config
+from spp_service.wire.zenoh_config import from_document
 
 VERBS = ("jobs", "status", "cancel", "reset")
 
@@ -135,7 +136,7 @@ def test_revocation_retires_the_generation_and_a_reissue_never_repeats_it(
     doc = json.loads(text)
     assert doc["transport"]["link"]["tls"]["connect_certificate"] == "/etc/spp/pki/r1.pem"
     assert doc["access_control"]["default_permission"] == "deny"
-    zenoh.Config.from_json5(text)  # raises if Zenoh does not take it
+    from_document(text)  # raises if Zenoh does not take it
     assert main(["pki", "zenoh-config", str(tmp_path), "--as", "r1", "--listen", "tcp/x:1"]) == 2
 
 

@@ -30,6 +30,7 @@ from spp_service.model.cell import load_cell
 from spp_service.ops.client import NoReplyError
 from spp_service.security.zenoh_security import ZenohSecurity
 from spp_service.wire import messages as m
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "sec"  # as in conftest.py
 ROBOTS = ("r1", "r2", "r3")
@@ -64,18 +65,14 @@ def raw_session(
     ``pki``/``identity``: present that identity; ``ca_only``: trust this CA but
     present no certificate; neither: plain, whatever ``endpoint`` says.
     """
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
     endpoints = [endpoint] if isinstance(endpoint, str) else endpoint
-    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-    conf.insert_json5("listen/endpoints", "[]")  # a peer's default is a plain TCP listener
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    extra: dict[str, Any] = {}
     if pki is not None and identity is not None:
         # a client filters nothing itself: the node it reaches does (zenoh_security)
-        ZenohSecurity(pki, identity, CELL, access_control=mode != "client").apply(conf)
+        extra = ZenohSecurity(pki, identity, CELL, access_control=mode != "client").settings()
     elif ca_only is not None:
-        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca_only)))
-    return zenoh.open(conf)
+        extra = {"transport/link/tls/root_ca_certificate": str(ca_only)}
+    return zenoh.open(session_config(mode, connect=endpoints, extra=extra))
 
 
 def cell_state(cell: Any) -> dict[str, tuple[str, bool, tuple[str, ...]]]:

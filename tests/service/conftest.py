@@ -18,6 +18,7 @@ from sim_backend.config import SimConfig
 from sim_backend.pty_controller import SimController
 from spp_service.model.cell import Cell
 from spp_service.service.config import ServiceConfig, ZenohConfig, parse_config
+from spp_service.wire.zenoh_config import session_config
 
 
 @pytest.fixture
@@ -120,11 +121,7 @@ async def client() -> AsyncIterator[Callable[[str], Awaitable[zenoh.Session]]]:
     sessions: list[zenoh.Session] = []
 
     async def open_session(connect: str) -> zenoh.Session:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-        conf.insert_json5("listen/endpoints", "[]")  # a peer's default listens everywhere
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = session_config("peer", connect=[connect])
         session = await asyncio.to_thread(zenoh.open, conf)
         sessions.append(session)
         return session

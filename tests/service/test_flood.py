@@ -36,13 +36,10 @@ QUERIERS = 4
 #: argv: endpoint, key, rate per s, seconds, queriers. Prints the count of each answer.
 _FLOOD = """
 import json, sys, threading, time, zenoh
+from spp_service.wire.zenoh_config import session_config
 endpoint, key = sys.argv[1], sys.argv[2]
 rate, seconds, queriers = float(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("listen/endpoints", "[]")
-conf.insert_json5("scouting/multicast/enabled", "false")
+conf = session_config("peer", connect=[endpoint])
 codes, lock, sent = {}, threading.Lock(), 0
 def on_reply(reply):
     err = reply.err

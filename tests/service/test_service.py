@@ -34,6 +34,7 @@ from spp_service.service.app import Service
 from spp_service.service.build import build_service, load_parts
 from spp_service.service.config import ServiceConfig
 from spp_service.wire import messages as m
+from spp_service.wire.zenoh_config import session_config
 
 CELL = "t"  # the service_config fixture's cell
 #: Allowance for a message to cross loopback Zenoh and reach the loop, s.
@@ -536,9 +537,7 @@ async def test_estop_is_taken_from_the_peers_at_start(
 
     # the peers' PC: listens, answers status for r2 and r3 (the cell is estopped)
     peer_endpoint = new_endpoint()
-    conf = zenoh.Config()
-    conf.insert_json5("listen/endpoints", json.dumps([peer_endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = session_config("peer", listen=[peer_endpoint])
     peer = await asyncio.to_thread(zenoh.open, conf)
     try:
         queryables = {
