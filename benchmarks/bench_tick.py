@@ -1,4 +1,4 @@
-"""Time one planning tick, numpy vs python-fcl (prints numbers, asserts nothing).
+"""Time one planning tick on every scene backend: numpy, numba, python-fcl (prints numbers only).
 
 Usage::
 
