@@ -70,6 +70,7 @@ async def _stream(url: str, path: Path_, ticks: int, config: DriverConfig) -> di
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()  # the driver moves a homed arm only
         await arm.move_to(path(0), 1.0)
         loop = asyncio.get_running_loop()
         deadline = loop.time()
