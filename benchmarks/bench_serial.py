@@ -114,6 +114,7 @@ async def _grip_ticks(url: str, config: DriverConfig, repeats: int) -> dict[str,
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()
         spot = [0.2, 0.3, -0.2, 0.1, 0.0]
         await arm.move_to(spot, 0.5)
         loop = asyncio.get_running_loop()
@@ -176,6 +177,7 @@ async def _abort_case(
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()
         for k in range(repeats):
             sim.clear_faults()
             arm.clear_fault()
