@@ -70,6 +70,7 @@ async def _stream(url: str, path: Path_, ticks: int, config: DriverConfig) -> di
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()  # the driver moves a homed arm only
         await arm.move_to(path(0), 1.0)
         loop = asyncio.get_running_loop()
         deadline = loop.time()
@@ -113,6 +114,7 @@ async def _grip_ticks(url: str, config: DriverConfig, repeats: int) -> dict[str,
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()
         spot = [0.2, 0.3, -0.2, 0.1, 0.0]
         await arm.move_to(spot, 0.5)
         loop = asyncio.get_running_loop()
@@ -175,6 +177,7 @@ async def _abort_case(
     async with ScorbotDriver(url, config=config) as arm:
         await arm.connect()
         await arm.servo(True)
+        await arm.home()
         for k in range(repeats):
             sim.clear_faults()
             arm.clear_fault()
