@@ -14,8 +14,13 @@ EPF run on a workload where the candidate strategies differ:
   case = the other robot, the winner's strategy with the robot's own fault
   estimate on that task; and the robot's ``(task "*", case)`` entry over
   both tasks.
-- **Problem 3**: all robots, the same workload; candidates fold × 3
-  (Table III), fold / fold-r2 / fold-r2 and go-up × 3.
+- **Problem 3**, for every robot with two or more interacting peers
+  (sharing a table, or crossing: :func:`~spp_service.planner.problems.interacting_peers`)
+  and every set of two or more of them: that group moving, the same
+  workload; candidates fold / fold-r2 / ... (Table III), fold for all,
+  go-up for all. Entries for the robots of the group that are in Problem 3
+  there (two or more of their interacting peers move), case = those peers.
+  On the paper's triangle: one group, all three robots, entries for each.
 - **Problem 1**, for every robot and every non-empty set of its neighbours
   stopped in its way: situations like the Problem-1 sweep's but with the
   live 5-DoF arms — the robot's task drawn as in the workload, each stopped
@@ -54,7 +59,7 @@ from spp_service.model.scene import Scene
 from spp_service.offline.executor import batch_seed
 from spp_service.offline.stats import interval
 from spp_service.planner.params import derive_step_params
-from spp_service.planner.problems import case_of, in_the_way
+from spp_service.planner.problems import case_of, in_the_way, interacting_peers
 from spp_service.planner.static_run import run_static
 from spp_service.planner.strategy_table import StrategyEntry, StrategyTable, task_key
 from spp_service.planner.subspace import STRATEGIES, Strategy, make_subspace
@@ -72,7 +77,7 @@ P2_CANDIDATES = (
     ("go-up-0.67", "go-up-hand-down"),
 )
 """Table II's pairs (first robot of the pair, second robot); the paper's fold pair first."""
-P3_CANDIDATES = (
+P3_CANDIDATES = (  # the paper triangle's, as p3_candidates(3) gives them
     ("fold", "fold-r2", "fold-r2"),
     ("fold", "fold", "fold"),
     ("go-up", "go-up", "go-up"),
@@ -233,9 +238,50 @@ def _problem1(job: Job) -> list[Counts]:
 
 
 def neighbours(cell: Cell, robot: str) -> tuple[str, ...]:
-    """The robots sharing a table with ``robot``, in cell order."""
-    mine = set(cell.placement(robot).tables)
-    return tuple(p.id for p in cell.robots if p.id != robot and mine.intersection(p.tables))
+    """The robots ``robot`` interacts with, in cell order: those sharing a table with it and
+    those whose shuttle crosses its own (:func:`~spp_service.planner.problems.interacting_peers`).
+    """
+    return interacting_peers(cell)[robot]
+
+
+def p3_groups(cell: Cell) -> list[tuple[str, ...]]:
+    """The moving groups of the Problem-3 runs, in a fixed order.
+
+    For every robot with two or more interacting peers, and every set of two
+    or more of them: that robot and those peers, in cell order; a group met
+    twice is run once. The paper's triangle has one group, all three robots.
+    """
+    order = {p.id: k for k, p in enumerate(cell.robots)}
+    groups: list[tuple[str, ...]] = []
+    for p in cell.robots:
+        peers = neighbours(cell, p.id)
+        for k in range(2, len(peers) + 1):
+            for subset in itertools.combinations(peers, k):
+                group = tuple(sorted((p.id, *subset), key=order.__getitem__))
+                if group not in groups:
+                    groups.append(group)
+    return groups
+
+
+def p3_candidates(size: int) -> tuple[tuple[str, ...], ...]:
+    """Table III's candidates for ``size`` moving robots: fold for the first and fold(0.51)
+    for the others (the paper's), fold for all, go-up for all."""
+    return (
+        ("fold", *("fold-r2",) * (size - 1)),
+        ("fold",) * size,
+        ("go-up",) * size,
+    )
+
+
+def p3_members(cell: Cell, group: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """The robots of a Problem-3 group that are in Problem 3 in it (two or more of their
+    interacting peers move with them), each with those peers (its sub-case)."""
+    out: dict[str, tuple[str, ...]] = {}
+    for rid in group:
+        peers = tuple(x for x in group if x != rid and x in neighbours(cell, rid))
+        if len(peers) >= 2:
+            out[rid] = peers
+    return out
 
 
 def plan_jobs(cell: Cell, config: TableConfig) -> list[Job]:
@@ -265,9 +311,9 @@ def plan_jobs(cell: Cell, config: TableConfig) -> list[Job]:
         for cand in P2_CANDIDATES:
             # common random numbers: every candidate of a pair faces the same tasks
             jobs.append(Job("p2", cell, pair, cand, config.tasks, seed("p2", i)))
-    if len(ids) >= 3:
-        for cand3 in P3_CANDIDATES:
-            jobs.append(Job("p3", cell, ids[:3], cand3, config.tasks, seed("p3", 0)))
+    for g, group in enumerate(p3_groups(cell)):
+        for cand3 in p3_candidates(len(group)):
+            jobs.append(Job("p3", cell, group, cand3, config.tasks, seed("p3", g)))
     return jobs
 
 
@@ -388,11 +434,23 @@ def build_table(
                 "seed": win_job.seed,
             }
         )
+        in_problem = p3_members(cell, robots) if problem == "p3" else None
         for j, c in members:
             for rid, name in zip(robots, j.strategies, strict=True):
-                pool(problem, rid, name, *_sum(c, rid))
+                if in_problem is None or rid in in_problem:
+                    pool(problem, rid, name, *_sum(c, rid))
+        in_p3 = p3_members(cell, robots) if problem == "p3" else None
         for rid, name in zip(robots, win_job.strategies, strict=True):
-            case = case_of(tuple(x for x in robots if x != rid))
+            if in_p3 is not None:
+                if rid not in in_p3:
+                    continue  # in this group the robot meets fewer than two of its peers
+                case = case_of(in_p3[rid])
+            else:
+                case = case_of(tuple(x for x in robots if x != rid))
+            if any(
+                (e.problem, e.robot, e.task, e.case) == (problem, rid, "*", case) for e in entries
+            ):
+                continue  # the same sub-case from an earlier group
             for task in sorted({t for (x, t) in win.trials if x == rid}):
                 r, n = _sum(win, rid, task)
                 entries.append(_entry(problem, rid, task, case, name, r, n, win_job.seed))

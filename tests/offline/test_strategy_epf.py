@@ -100,3 +100,21 @@ def test_a_shipped_problem_1_run_regenerates_from_its_recorded_options() -> None
         else:
             key = (robot, entry.task)
             assert (round(entry.p_fault * entry.n), entry.n) == (best.faults[key], best.trials[key])
+
+
+def test_problem_3_of_a_line_of_six_runs_every_robot_with_two_or_more_of_its_peers() -> None:
+    from spp_service.model.cell import load_cell
+    from spp_service.offline.strategy_epf import TableConfig, p3_groups, p3_members, plan_jobs
+
+    line = load_cell("line-6")
+    groups = p3_groups(line)
+    # r2 and r5 have three peers each (two in the row, one across): four groups each;
+    # the end robots one each
+    assert ("r1", "r2", "r3") in groups and ("r1", "r2", "r3", "r5") in groups
+    assert ("r1", "r2", "r4") in groups and len(groups) == 12
+    assert p3_members(line, ("r1", "r2", "r3", "r5")) == {"r2": ("r1", "r3", "r5")}
+    jobs = plan_jobs(line, TableConfig(cell="line-6", tasks=1, situations=1))
+    p2 = {j.robots for j in jobs if j.problem == "p2"}
+    assert ("r2", "r5") in p2 and ("r1", "r5") not in p2 and len(p2) == 7
+    triangle = p3_groups(load_cell("paper-1.1"))
+    assert triangle == [("r1", "r2", "r3")]

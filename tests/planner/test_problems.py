@@ -7,7 +7,14 @@ import pytest
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import load_cell
-from spp_service.planner.problems import PeerPose, case_of, classify, in_the_way
+from spp_service.planner.problems import (
+    PeerPose,
+    case_of,
+    classify,
+    crossing_peers,
+    in_the_way,
+    interacting_peers,
+)
 
 CELL = load_cell("paper-1.1")
 
@@ -69,3 +76,31 @@ def test_case_keys_are_sorted_and_bad_tables_refused() -> None:
     q = CELL.spot("r1", "L1")
     with pytest.raises(ConfigError, match="L9"):
         classify(CELL, "r1", "L9", "L2", q, q, {})
+
+
+LINE6 = load_cell("line-6")
+
+
+def test_in_a_line_of_six_the_facing_middle_robots_cross_and_nobody_else_without_a_table() -> None:
+    crossing = crossing_peers(LINE6)
+    assert {r: p for r, p in crossing.items() if p} == {"r2": ("r5",), "r5": ("r2",)}
+    peers = interacting_peers(LINE6)
+    assert peers["r2"] == ("r1", "r3", "r5")
+    assert peers["r1"] == ("r2", "r4")  # r4 across the aisle shares E1
+    assert all(not p for p in crossing_peers(CELL).values())  # the triangle shares every pair
+
+
+def test_a_moving_peer_that_crosses_without_a_shared_table_is_in_the_way() -> None:
+    q, goal = LINE6.spot("r2", "A1"), LINE6.spot("r2", "A2")
+    far = (0.0, 1.5707963, 0.0, 0.0, 0.0)  # r5 straight up: far from r2's straight path
+    up = PeerPose(q=far, q_cmd=far, moving=True)
+    crossing = classify(LINE6, "r2", "A1", "A2", q, goal, {"r5": up})
+    assert (crossing.problem, crossing.case, crossing.crossing) == ("p2", "r5", ("r5",))
+    assert crossing.shared == ()  # no table in common
+    stopped = classify(LINE6, "r2", "A1", "A2", q, goal, {"r5": PeerPose(far, far, False)})
+    assert (stopped.problem, stopped.case) == ("p1", "none")
+    everyone = {
+        rid: PeerPose(q=far, q_cmd=far, moving=True) for rid in ("r1", "r3", "r4", "r5", "r6")
+    }
+    three = classify(LINE6, "r2", "A1", "A2", q, goal, everyone)
+    assert (three.problem, three.case) == ("p3", "r1+r3+r5")  # r4, r6: neither table nor path
