@@ -65,7 +65,34 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "reproduce", help="reproduce the paper's Tables II and III (simulated cell)"
     )
-    parser.add_argument("table", choices=("table2", "table3"), help="which table")
+    parser.add_argument(
+        "table",
+        choices=("table2", "table3", "cell", "alone"),
+        help="which table; cell: Tables II/III-style rows of a cell of N arms with its "
+        "strategy table's choices (--cell line-6); alone: a field's tasks alone in the "
+        "cell, each missed one with its cause (--of, --field)",
+    )
+    parser.add_argument(
+        "--of",
+        choices=("table2", "table3"),
+        default="table3",
+        help="alone: whose workload (default table3)",
+    )
+    parser.add_argument(
+        "--field",
+        choices=("central", "per-robot"),
+        default="central",
+        help="alone: which field (default the centralised one, the paper's)",
+    )
+    parser.add_argument(
+        "--strategy-table",
+        type=Path,
+        default=None,
+        help="cell: the strategy table to plan with (default: the cell's shipped one)",
+    )
+    parser.add_argument(
+        "--no-pairs", action="store_true", help="cell: skip the rows of each pair alone"
+    )
     parser.add_argument(
         "--tasks", type=int, default=DEFAULT_TASKS, help="tasks per robot per row (default 300)"
     )
@@ -179,6 +206,14 @@ def _trace_paths(first: Path, n: int) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.table == "cell":
+        from spp_service.cli.reproduce_cell import run as run_cell
+
+        return run_cell(args)
+    if args.table == "alone":
+        from spp_service.cli.reproduce_cell import run_alone
+
+        return run_alone(args)
     if args.tasks < 1:
         return fail(f"--tasks must be >= 1, got {args.tasks}")
     if args.workers < 1:

@@ -84,8 +84,9 @@ P3_CANDIDATES = (  # the paper triangle's, as p3_candidates(3) gives them
 )
 
 _STREAM = {"p1": 21, "p2": 22, "p3": 23}
-_MAX_DRAWS = 200
-"""Draws per kept Problem-1 situation before the sub-case is declared out of reach."""
+_MAX_DRAWS = 2000
+"""Draws per kept Problem-1 situation before the sub-case is declared out of reach (a robot
+in the middle of a row of six with both row neighbours stopped in its way takes a few hundred)."""
 
 
 @dataclass(frozen=True)
