@@ -85,6 +85,13 @@ def register(subparsers: Any) -> None:
         help="alone: which field (default the centralised one, the paper's)",
     )
     parser.add_argument(
+        "--well",
+        choices=("wrist-tip", "elbow-wrist-tip"),
+        default="wrist-tip",
+        help="alone: the centralised field's operational-space well: wrist and tool tip (the "
+        "rows', default) or with the elbow too (docs/reproduction.md)",
+    )
+    parser.add_argument(
         "--strategy-table",
         type=Path,
         default=None,

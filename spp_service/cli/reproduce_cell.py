@@ -136,7 +136,7 @@ def run_alone(args: argparse.Namespace) -> int:
             else PlannerKind.POTENTIAL_FIELDS
         )
         (row,) = [r for r in rows if r.spec.planner is kind]
-        tasks = diagnose_alone(row.spec, args.seed)
+        tasks = diagnose_alone(row.spec, args.seed, args.well)
     except SppError as exc:
         return fail(str(exc))
     wall = time.perf_counter() - t0
@@ -148,6 +148,7 @@ def run_alone(args: argparse.Namespace) -> int:
                 "table": "alone",
                 "of": args.of,
                 "field": args.field,
+                "well": args.well,
                 "row": row.name,
                 "seed": args.seed,
                 "cell": cell.name,
@@ -159,7 +160,10 @@ def run_alone(args: argparse.Namespace) -> int:
             }
         )
         return 0
-    print(f"{row.name}: each robot alone in cell {cell.name}, {args.of} workload, seed {args.seed}")
+    print(
+        f"{row.name}, {args.well} well: each robot alone in cell {cell.name}, "
+        f"{args.of} workload, seed {args.seed}"
+    )
     print(
         f"reached within 5x the M-line time: {counts['ok']}/{counts['robot_tasks']} "
         f"(chained as the row counts them), {counts['independent_ok']}/{counts['robot_tasks']} "
