@@ -9,6 +9,10 @@ wall time. ``--json`` prints one document instead (docs/design.md §10)::
     {"seed", "wall_s", "rows": [{"name", "method", "tests", "success",
      "overlaps", "met_fraction", "min_clearance_m", ...}]}
 
+``spp reproduce cell`` (a cell of N arms with its strategy table's choices) and
+``spp reproduce alone`` (a field's tasks alone, each missed one with its cause)
+are in :mod:`spp_service.cli.reproduce_cell`.
+
 Exit status: 0, or 1 when a strategy row shows an overlap (a safety defect;
 the potential-field baseline's overlaps are a result, not a defect), 2 on
 bad input. Rows run in a process pool (``--workers``).

@@ -118,3 +118,28 @@ def test_problem_3_of_a_line_of_six_runs_every_robot_with_two_or_more_of_its_pee
     assert ("r2", "r5") in p2 and ("r1", "r5") not in p2 and len(p2) == 7
     triangle = p3_groups(load_cell("paper-1.1"))
     assert triangle == [("r1", "r2", "r3")]
+
+
+def test_the_shipped_line_6_table_covers_every_problem_and_sub_case_of_the_cell() -> None:
+    import itertools
+
+    from spp_service.cli.reproduce_cell import cell_table_path
+    from spp_service.planner.problems import case_of, interacting_peers
+
+    line = load_cell("line-6")
+    table = load_table(cell_table_path("line-6"))
+    assert table.cell == "line-6"
+    args = shlex.split(table.created_by)
+    opts = dict(zip(args[3::2], args[4::2], strict=True))
+    assert opts["--cell"] == "line-6" and Path(opts["--out"]).name == "strategies-line-6.json"
+    keys = {(e.problem, e.robot, e.task, e.case) for e in table.entries}
+    for robot, peers in interacting_peers(line).items():
+        subsets = [c for k in range(1, len(peers) + 1) for c in itertools.combinations(peers, k)]
+        for subset in subsets:
+            assert ("p1", robot, "*", case_of(subset)) in keys
+            if len(subset) == 1:
+                assert ("p2", robot, "*", case_of(subset)) in keys
+            else:
+                assert ("p3", robot, "*", case_of(subset)) in keys
+        for problem in ("p1", "p2", "p3"):
+            assert (problem, robot, "*", "*") in keys
