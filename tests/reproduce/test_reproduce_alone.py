@@ -27,7 +27,7 @@ def test_the_counts_are_the_rows_alone_counts_and_a_miss_is_a_minimum_over_the_b
         (o.robot_id, o.index, o.within_line_deadline) for o in row
     ]
     missed = {(t.robot_id, t.index): t for t in tasks if not t.ok}
-    assert ("r1", 2) in missed  # the task of the audit's sample
+    assert ("r1", 2) in missed  # its hand's straight pull passes near the waist axis
     t = missed[("r1", 2)]
     assert t.cause == "local-minimum" and not t.arrived and t.over_back
     assert 1 in t.at_limits and 3 in t.at_limits  # shoulder and pitch at their limits
@@ -48,8 +48,8 @@ def test_the_elbow_well_is_refused_for_the_per_robot_field_and_unknown_wells() -
 
 
 @pytest.mark.slow
-def test_with_the_elbow_in_the_well_the_audits_sample_misses_fewer_tasks() -> None:
+def test_with_the_elbow_in_the_well_seed_31337_misses_fewer_tasks() -> None:
     spec = _central(50)
-    today = summary(diagnose_alone(spec, 31337))
+    rows_field = summary(diagnose_alone(spec, 31337))
     elbow = summary(diagnose_alone(spec, 31337, "elbow-wrist-tip"))
-    assert today["ok"] == 94 and elbow["ok"] == 98
+    assert rows_field["ok"] == 94 and elbow["ok"] == 98
