@@ -21,21 +21,39 @@ task ends in a ball around the spots, staggered random delays):
 
 A robot whose problem has no entry in the table is refused with a
 ConfigError naming it (the row would be uncertified).
+
+:func:`parked_blocks` names the faulted tasks whose goal a *parked* peer
+blocks: a robot that has done all its tasks stays at its last task end, and
+a goal within h of it is one the planner (which never comes within h of a
+peer) cannot reach, whatever its strategy.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
+from spp_service.model.geometry import Capsules
+from spp_service.model.robot import capsules
+from spp_service.model.scene import Scene
 from spp_service.planner.problems import case_of, interacting_peers
 from spp_service.planner.strategy_table import StrategyEntry, StrategyTable, lookup
 from spp_service.planner.subspace import STRATEGIES, Strategy
-from spp_service.sim.simulation import RobotSpec
+from spp_service.sim.simulation import BatchResult, RobotSpec, SimSpec, make_workload
 from spp_service.sim.tables import Row, WorkloadParams
 
-__all__ = ["Choice", "cell_rows", "choice_of", "strategy_of"]
+__all__ = [
+    "Blocked",
+    "Choice",
+    "cell_rows",
+    "choice_of",
+    "parked_blocks",
+    "strategy_of",
+    "tests_lost_only_to_parking",
+]
 
 
 @dataclass(frozen=True)
@@ -134,3 +152,74 @@ def cell_rows(
                 )
                 choices.append(pair)
     return rows, choices
+
+
+@dataclass(frozen=True)
+class Blocked:
+    """A faulted task whose goal lies within h of a peer parked after its last task.
+
+    ``clearance_m``: the robot at its goal against the parked peer (m, <= h).
+    """
+
+    robot: str
+    index: int
+    peer: str
+    clearance_m: float
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "robot": self.robot,
+            "index": self.index,
+            "peer": self.peer,
+            "clearance_m": round(self.clearance_m, 4),
+        }
+
+
+def parked_blocks(spec: SimSpec, seed: int, result: BatchResult) -> tuple[Blocked, ...]:
+    """The faulted tasks of ``run_batch(spec, seed)`` (``result``) whose goal lies within h
+    of a peer that had finished all its tasks before this task ended, parked at its last
+    task end (its last task reached; a peer whose last task was given up is not counted).
+
+    The goals are the workload's (the same draw as ``run_batch``'s, its first stream).
+    """
+    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
+    workload = make_workload(spec, np.random.default_rng(work_ss))
+    ends = {w.robot_id: w.ends for w in workload.robots}
+    finished: dict[str, int] = {}
+    last_ok: dict[str, bool] = {}
+    for t in result.tasks:
+        end = t.start_tick + t.ticks
+        if end >= finished.get(t.robot_id, -1):
+            finished[t.robot_id] = end
+            last_ok[t.robot_id] = t.index == spec.tasks_per_robot - 1 and t.success
+    radii = np.asarray(spec.cell.robot.radii_m, dtype=np.float64)
+    out: list[Blocked] = []
+    for t in result.tasks:
+        if t.success:
+            continue
+        goal = np.asarray(ends[t.robot_id][t.index + 1], dtype=np.float64)
+        for peer, done in finished.items():
+            if peer == t.robot_id or not last_ok[peer] or done > t.start_tick + t.ticks:
+                continue
+            place = spec.cell.placement(peer)
+            q = np.asarray(ends[peer][-1], dtype=np.float64)[None]
+            s, e = capsules(spec.cell.robot, np.asarray(place.base_m), place.yaw_rad, q)
+            scene = Scene.in_cell(spec.cell, t.robot_id, Capsules(s[0], e[0], radii), boxes=())
+            clearance = float(scene.clearance(goal[None])[0])
+            if clearance <= spec.step.h_m:
+                out.append(Blocked(t.robot_id, t.index, peer, clearance))
+                break
+    return tuple(out)
+
+
+def tests_lost_only_to_parking(result: BatchResult, blocked: tuple[Blocked, ...]) -> int:
+    """Faulted tests (the i-th task of every robot) all of whose faulted tasks are in
+    ``blocked``."""
+    faulted: dict[int, set[str]] = {}
+    for t in result.tasks:
+        if not t.success:
+            faulted.setdefault(t.index, set()).add(t.robot_id)
+    hit: dict[int, set[str]] = {}
+    for b in blocked:
+        hit.setdefault(b.index, set()).add(b.robot)
+    return sum(1 for i, robots in faulted.items() if robots <= hit.get(i, set()))

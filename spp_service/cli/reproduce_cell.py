@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from spp_service.model.cell import load_cell
     from spp_service.offline.executor import open_executor
     from spp_service.planner.strategy_table import load_table
-    from spp_service.reproduce_cell import cell_rows
+    from spp_service.reproduce_cell import cell_rows, parked_blocks, tests_lost_only_to_parking
     from spp_service.sim.simulation import PlannerKind, StartMode
     from spp_service.sim.tables import WorkloadParams, run_rows
 
@@ -71,6 +71,10 @@ def run(args: argparse.Namespace) -> int:
             results = run_rows(rows, args.seed, mapper)
     except SppError as exc:
         return fail(str(exc))
+    blocked = [
+        parked_blocks(row.spec, args.seed, r) for row, (_s, r) in zip(rows, results, strict=True)
+    ]
+    lost = [tests_lost_only_to_parking(r, b) for (_s, r), b in zip(results, blocked, strict=True)]
     wall = time.perf_counter() - t0
     summaries = [s for s, _ in results]
     if args.json:
@@ -87,8 +91,13 @@ def run(args: argparse.Namespace) -> int:
             "h_m": rows[0].spec.step.h_m,
             "wall_s": round(wall, 3),
             "rows": [
-                {**s.to_json(), "choices": [c.to_json() for c in ch]}
-                for s, ch in zip(summaries, choices, strict=True)
+                {
+                    **s.to_json(),
+                    "choices": [c.to_json() for c in ch],
+                    "goal_blocked_by_parked": [x.to_json() for x in b],
+                    "tests_lost_only_to_parking": n,
+                }
+                for s, ch, b, n in zip(summaries, choices, blocked, lost, strict=True)
             ],
         }
         print_json(doc)
@@ -100,6 +109,12 @@ def run(args: argparse.Namespace) -> int:
                 print(
                     f"  {s.name}: {c.robot} {c.problem} case {c.case}: {label}"
                     f" (table p_fault {c.entry.p_fault:.3f}, n {c.entry.n})"
+                )
+        for s, b, n in zip(summaries, blocked, lost, strict=True):
+            if b:
+                print(
+                    f"  {s.name}: {len(b)} faulted tasks end within h of a peer parked after "
+                    f"its last task; {n} tests lost only to that"
                 )
         print(f"strategy table {path}; {args.tasks} tasks per robot; wall time {wall:.1f} s")
     unsafe = [s.name for s in summaries if s.method == PlannerKind.STRATEGY.value and s.overlaps]

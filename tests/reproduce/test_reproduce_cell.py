@@ -71,3 +71,42 @@ def test_a_tiny_whole_cell_run_moves_every_robot_with_the_choices() -> None:
     result = run_batch(rows[0].spec, seed=3)
     assert sorted({t.robot_id for t in result.tasks}) == ["r1", "r2", "r3", "r4", "r5", "r6"]
     assert result.audit is not None and result.audit.overlaps == 0
+
+
+def test_a_test_is_lost_only_to_parking_when_every_faulted_task_of_it_is_blocked() -> None:
+    from dataclasses import replace
+
+    from spp_service.reproduce_cell import Blocked, parked_blocks, tests_lost_only_to_parking
+
+    rows, _ = cell_rows(LINE6, _table(), tasks=1, pairs=False)
+    result = run_batch(rows[0].spec, seed=3)
+    assert all(t.success for t in result.tasks)
+    assert parked_blocks(rows[0].spec, 3, result) == ()  # nothing faulted, nothing named
+    r2, r5 = (next(t for t in result.tasks if t.robot_id == r) for r in ("r2", "r5"))
+    faked = replace(
+        result,
+        tasks=tuple(
+            replace(t, success=False) if t.robot_id in ("r2", "r5") else t for t in result.tasks
+        ),
+    )
+    only_r5 = (Blocked("r5", r5.index, "r6", 0.05),)
+    assert tests_lost_only_to_parking(faked, only_r5) == 0  # r2 faulted for another reason
+    both = (*only_r5, Blocked("r2", r2.index, "r3", 0.01))
+    assert tests_lost_only_to_parking(faked, both) == 1
+
+
+@pytest.mark.slow
+def test_every_lost_test_of_the_six_arm_cell_seed_1_is_a_goal_beside_a_parked_peer() -> None:
+    from dataclasses import replace
+
+    from spp_service.cli.reproduce_cell import cell_table_path
+    from spp_service.planner.strategy_table import load_table
+    from spp_service.reproduce_cell import parked_blocks, tests_lost_only_to_parking
+
+    rows, _ = cell_rows(LINE6, load_table(cell_table_path("line-6")), 300, pairs=False)
+    spec = replace(rows[0].spec, audit=False)
+    result = run_batch(spec, seed=1)
+    blocked = parked_blocks(spec, 1, result)
+    lost = {t.index for t in result.tasks if not t.success}
+    assert len(lost) == 10 and len(blocked) == 10
+    assert tests_lost_only_to_parking(result, blocked) == 10
