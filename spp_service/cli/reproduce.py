@@ -410,7 +410,9 @@ _STAT_HEAD = [
 ]
 
 
-def _print_table(table: str, summaries: list[RowSummary], seed: int, cell: str) -> None:
+def _print_table(
+    table: str, summaries: list[RowSummary], seed: int, cell: str, title: str | None = None
+) -> None:
     if table == "table2":
         print(
             f"Table II. Results of several strategies on problem 2 (two robots cross); cell {cell}"
@@ -427,7 +429,8 @@ def _print_table(table: str, summaries: list[RowSummary], seed: int, cell: str) 
                     body.append(["  each robot alone in the cell", "", *_alone_stats(s)])
     else:
         print(
-            "Table III. Comparison of potential fields and strategy-based path planning, "
+            title
+            or "Table III. Comparison of potential fields and strategy-based path planning, "
             f"problem 3 (three robots cross); cell {cell}"
         )
         head = ["PATH PLANNING METHOD", *_STAT_HEAD]

@@ -102,7 +102,11 @@ def run(args: argparse.Namespace) -> int:
         }
         print_json(doc)
     else:
-        _print_table("table3", summaries, args.seed, cell.name)
+        title = (
+            f"Cell {cell.name}: every robot with the strategy table's choice for its problem, "
+            "then the fold for all, then each interacting pair alone"
+        )
+        _print_table("table3", summaries, args.seed, cell.name, title)
         for s, ch in zip(summaries, choices, strict=True):
             for c in ch:
                 label = _robot_label(c.to_json())
