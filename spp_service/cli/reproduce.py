@@ -9,6 +9,10 @@ wall time. ``--json`` prints one document instead (docs/design.md §10)::
     {"seed", "wall_s", "rows": [{"name", "method", "tests", "success",
      "overlaps", "met_fraction", "min_clearance_m", ...}]}
 
+``spp reproduce cell`` (a cell of N arms with its strategy table's choices) and
+``spp reproduce alone`` (a field's tasks alone, each missed one with its cause)
+are in :mod:`spp_service.cli.reproduce_cell`.
+
 Exit status: 0, or 1 when a strategy row shows an overlap (a safety defect;
 the potential-field baseline's overlaps are a result, not a defect), 2 on
 bad input. Rows run in a process pool (``--workers``).
@@ -65,7 +69,41 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "reproduce", help="reproduce the paper's Tables II and III (simulated cell)"
     )
-    parser.add_argument("table", choices=("table2", "table3"), help="which table")
+    parser.add_argument(
+        "table",
+        choices=("table2", "table3", "cell", "alone"),
+        help="which table; cell: Tables II/III-style rows of a cell of N arms with its "
+        "strategy table's choices (--cell line-6); alone: a field's tasks alone in the "
+        "cell, each missed one with its cause (--of, --field)",
+    )
+    parser.add_argument(
+        "--of",
+        choices=("table2", "table3"),
+        default="table3",
+        help="alone: whose workload (default table3)",
+    )
+    parser.add_argument(
+        "--field",
+        choices=("central", "per-robot"),
+        default="central",
+        help="alone: which field (default the centralised one, the paper's)",
+    )
+    parser.add_argument(
+        "--well",
+        choices=("wrist-tip", "elbow-wrist-tip"),
+        default="wrist-tip",
+        help="alone: the centralised field's operational-space well: wrist and tool tip (the "
+        "rows', default) or with the elbow too (docs/reproduction.md)",
+    )
+    parser.add_argument(
+        "--strategy-table",
+        type=Path,
+        default=None,
+        help="cell: the strategy table to plan with (default: the cell's shipped one)",
+    )
+    parser.add_argument(
+        "--no-pairs", action="store_true", help="cell: skip the rows of each pair alone"
+    )
     parser.add_argument(
         "--tasks", type=int, default=DEFAULT_TASKS, help="tasks per robot per row (default 300)"
     )
@@ -179,6 +217,14 @@ def _trace_paths(first: Path, n: int) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.table == "cell":
+        from spp_service.cli.reproduce_cell import run as run_cell
+
+        return run_cell(args)
+    if args.table == "alone":
+        from spp_service.cli.reproduce_cell import run_alone
+
+        return run_alone(args)
     if args.tasks < 1:
         return fail(f"--tasks must be >= 1, got {args.tasks}")
     if args.workers < 1:
@@ -364,7 +410,9 @@ _STAT_HEAD = [
 ]
 
 
-def _print_table(table: str, summaries: list[RowSummary], seed: int, cell: str) -> None:
+def _print_table(
+    table: str, summaries: list[RowSummary], seed: int, cell: str, title: str | None = None
+) -> None:
     if table == "table2":
         print(
             f"Table II. Results of several strategies on problem 2 (two robots cross); cell {cell}"
@@ -381,7 +429,8 @@ def _print_table(table: str, summaries: list[RowSummary], seed: int, cell: str) 
                     body.append(["  each robot alone in the cell", "", *_alone_stats(s)])
     else:
         print(
-            "Table III. Comparison of potential fields and strategy-based path planning, "
+            title
+            or "Table III. Comparison of potential fields and strategy-based path planning, "
             f"problem 3 (three robots cross); cell {cell}"
         )
         head = ["PATH PLANNING METHOD", *_STAT_HEAD]
