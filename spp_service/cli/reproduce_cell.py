@@ -22,11 +22,9 @@ __all__ = ["cell_table_path", "run", "run_alone"]
 
 def cell_table_path(cell: str) -> Path:
     """The shipped strategy table of a shipped cell (the default one for ``paper-1.1``)."""
-    from spp_service.planner.strategy_table import default_table_path
+    from spp_service.planner.strategy_table import cell_table_path as shipped
 
-    if cell == "paper-1.1":
-        return Path(default_table_path())
-    return Path(default_table_path()).with_name(f"strategies-{cell}.json")
+    return shipped(cell)
 
 
 def run(args: argparse.Namespace) -> int:

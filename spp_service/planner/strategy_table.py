@@ -207,6 +207,14 @@ def default_table_path() -> Path:
     return Path(str(resources.files("spp_service.data").joinpath("strategies.json")))
 
 
+def cell_table_path(cell: str) -> Path:
+    """The shipped table of shipped cell ``cell`` (``strategies-<cell>.json``; the
+    default table for ``paper-1.1``). The file may not exist: not every cell has one."""
+    if cell == "paper-1.1":
+        return default_table_path()
+    return default_table_path().with_name(f"strategies-{cell}.json")
+
+
 def load_default_table() -> StrategyTable:
     """Load the shipped default table (made by ``spp epf optimize``; see its ``created_by``)."""
     return load_table(default_table_path())

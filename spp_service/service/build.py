@@ -48,7 +48,7 @@ def load_parts(
     """
     require_preflight(config, host=host)
     cell = load_cell(config.cell.layout)
-    chooser = load_chooser(config.planner.strategy_table)
+    chooser = load_chooser(config.planner.strategy_table, cell.name)
     return cell, chooser, step_params(config, cell)
 
 

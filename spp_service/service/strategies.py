@@ -67,15 +67,19 @@ class StrategyChooser:
         return STRATEGIES[name]
 
 
-def load_chooser(path: str | Path | None) -> StrategyChooser:
-    """The chooser of a config's ``planner.strategy_table``.
+def load_chooser(path: str | Path | None, cell: str = "paper-1.1") -> StrategyChooser:
+    """The chooser of a config's ``planner.strategy_table`` for cell ``cell`` (its name).
 
-    None: the shipped default table if the package has one, else the
+    None: the table shipped for that cell if the package has one
+    (``strategies-<cell>.json``), else the shipped default table, else the
     paper's choices only. Raises ConfigError (from the table loader) naming
     the file, entry and field when a table is unreadable or malformed.
     """
     if path is not None:
         return StrategyChooser(load_table(path), f"strategy table {str(path)!r}")
+    own = cell_table_path(cell)
+    if cell != "paper-1.1" and own.is_file():
+        return StrategyChooser(load_table(own), f"shipped strategy table {str(own)!r}")
     default = default_table_path()
     if default.is_file():
         return StrategyChooser(load_table(default), f"shipped strategy table {str(default)!r}")
