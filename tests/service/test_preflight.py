@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from sim_backend.pty_controller import SimController
+from spp_service.model.cell import load_cell
 from spp_service.security.pki import Pki, Role
 from spp_service.service.config import load_config
 from spp_service.service.preflight import preflight, waypoint_bytes
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -163,3 +170,99 @@ def test_config_check_refuses_the_broken_configs_naming_the_field(
     assert spp_config_cli(["config", "check", str(path)]) == 2
     err = capsys.readouterr().err
     assert "serial.baud = 1200" in err and "zenoh.identity = 'r2'" in err
+
+
+def _break(case: str, tmp_path: Path, provisioning: Pki) -> Path:
+    """A robot PC's config of r1, broken one way; the config file's path."""
+    pki = _robot_pc_pki(provisioning, tmp_path / "pki")
+    extra, zenoh = "", ""
+    if case == "pki_dir missing":
+        shutil.rmtree(pki)
+    elif case == "roles.json missing":
+        (pki / "roles.json").unlink()
+    elif case == "another robot's identity":
+        zenoh = 'identity = "r2"'
+    elif case == "the CA's key on the robot PC":
+        shutil.copy2(provisioning.ca_key, pki / "ca.key")
+    elif case == "an operator's identity":
+        shutil.copy2(provisioning.folder / "alice.pem", pki / "alice.pem")
+        shutil.copy2(provisioning.folder / "alice.key", pki / "alice.key")
+        zenoh = 'identity = "alice"'
+    elif case == "no serial device":
+        extra = 'port = "/dev/ttyNOSUCH9"'
+    elif case == "a baud rate too slow":
+        extra = "baud = 1200"
+    path = _config(tmp_path, pki, zenoh=zenoh)
+    text = path.read_text()
+    if extra.startswith("port"):
+        text = text.replace('port = "/dev/null"', extra)
+    elif extra:
+        text = text.replace('port = "/dev/null"', f'port = "/dev/null"\n{extra}')
+    if case == "no cell file":
+        text = text.replace('name = "lab"', 'name = "lab"\nlayout = "nosuch.toml"')
+    elif case == "a broken strategy table":
+        (tmp_path / "table.json").write_text("{}")
+        text += '[planner]\nstrategy_table = "table.json"\n'
+    elif case == "a robot the cell lacks":
+        text = text.replace('robot = "r1"', 'robot = "r9"')
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("case", "field", "reason"),
+    [
+        ("pki_dir missing", "zenoh.pki_dir", "no such folder"),
+        ("roles.json missing", "zenoh.pki_dir", "roles.json"),
+        ("another robot's identity", "zenoh.identity", "'r2'"),
+        ("an operator's identity", "zenoh.identity", "'alice'"),
+        ("the CA's key on the robot PC", "zenoh.pki_dir", "holds ca.key"),
+        ("no serial device", "serial.port", "no such device"),
+        ("a baud rate too slow", "serial.baud", "1200"),
+        ("no cell file", "cell.layout", "no such file"),
+        ("a broken strategy table", "planner.strategy_table", "table.json"),
+        ("a robot the cell lacks", "robot", "'r9'"),
+    ],
+)
+def test_config_check_refuses_each_broken_config_naming_the_field(
+    case: str,
+    field: str,
+    reason: str,
+    tmp_path: Path,
+    provisioning: Pki,
+    capsys: pytest.CaptureFixture[str],
+    spp_config_cli: Callable[[list[str]], int],
+) -> None:
+    path = _break(case, tmp_path, provisioning)
+    assert spp_config_cli(["config", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    lines = [ln.strip() for ln in err.splitlines() if ln.strip().startswith(f"{field} = ")]
+    assert lines and any(reason in ln for ln in lines), err
+    # mended, the same config passes: the refusal was that field's
+    mended = _config(tmp_path, _repair(tmp_path, provisioning))
+    assert spp_config_cli(["config", "check", str(mended)]) == 0, capsys.readouterr().err
+
+
+def _repair(tmp_path: Path, provisioning: Pki) -> Path:
+    shutil.rmtree(tmp_path / "pki", ignore_errors=True)
+    return _robot_pc_pki(provisioning, tmp_path / "pki")
+
+
+def test_the_service_refuses_a_missing_pki_folder_before_it_touches_the_arm(
+    tmp_path: Path, sim_controller: Callable[..., SimController]
+) -> None:
+    """``spp service`` runs the same preflight first: no byte to the arm, no journal folder."""
+    with sim_controller(load_cell("paper-1.1"), tmp_path) as sim:
+        path = _config(tmp_path, tmp_path / "nowhere")
+        path.write_text(path.read_text().replace('"/dev/null"', f'"{sim.port}"'))
+        result = subprocess.run(
+            [sys.executable, "-m", "spp_service.cli.main", "service", "--config", str(path)],
+            capture_output=True, text=True, timeout=120, check=False,
+            env={**os.environ, "PYTHONPATH": f"{ROOT}:{ROOT / 'drivers'}"},
+        )  # fmt: skip
+        assert result.returncode == 2, result.stderr
+        assert "zenoh.pki_dir = " in result.stderr and "no such folder" in result.stderr
+        assert sim.bytes_in == 0 and sim.command_log() == []
+    assert not (tmp_path / "state").exists()
+    events = [json.loads(ln)["event"] for ln in result.stderr.splitlines() if ln.startswith("{")]
+    assert not [e for e in events if e.startswith(("driver.", "zenoh.", "journal."))], events
