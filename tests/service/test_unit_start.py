@@ -417,7 +417,14 @@ class Sandbox:
                 out.append(prefix)
         return sorted(out)
 
-    def script(self, cache: Path, env: dict[str, str], argv: list[str], as_user: bool) -> str:
+    def script(
+        self,
+        cache: Path,
+        env: dict[str, str],
+        argv: list[str],
+        as_user: bool,
+        gid: int | None = None,
+    ) -> str:
         """The shell commands (as root, in the new namespace) that build the sandbox and exec."""
         u = self.unit
         q = shlex.quote
@@ -459,7 +466,7 @@ class Sandbox:
             return "\n".join(lines)
         lines.append(f"umask {u.one('UMask', '0022')}")
         priv = [
-            "setpriv", f"--reuid={self.uid}", f"--regid={self.uid}",
+            "setpriv", f"--reuid={self.uid}", f"--regid={self.uid if gid is None else gid}",
             "--groups=" + ",".join(str(g) for g in self.supplementary) if self.supplementary
             else "--clear-groups",
         ]  # fmt: skip
@@ -506,12 +513,13 @@ class Sandbox:
         argv: list[str],
         extra_env: dict[str, str] | None = None,
         timeout: float = 60,
+        gid: int | None = None,
     ) -> subprocess.CompletedProcess[str]:
         env = {**self.environment(None), **(extra_env or {})}
         for name in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "INVOCATION_ID"):
             env.pop(name, None)
         return subprocess.run(
-            self.argv(self.script(cache, env, argv, as_user=True)),
+            self.argv(self.script(cache, env, argv, as_user=True, gid=gid)),
             capture_output=True, text=True, timeout=timeout, check=False,
             env={"PATH": "/usr/bin:/bin"},
         )  # fmt: skip
@@ -609,10 +617,19 @@ def _warm_cache(box: Sandbox) -> Path:
 
 
 def _config_check(box: Sandbox, cache: Path) -> None:
-    """The unit's ``ExecStartPre=`` in the sandbox, as the user: must pass."""
-    result = box.run_as_user(cache, box.unit.command("ExecStartPre"))
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert f"robot {INSTANCE}" in result.stdout
+    """INSTALL §3's check as written (``sudo -u spp -g dialout ... spp config check``) and the
+    unit's ``ExecStartPre=``, in the sandbox, as the user: both must pass."""
+    words = _install_doc_command("config check")
+    assert words[:3] == ["sudo", "-u", box.user], words
+    gid = None
+    if words[3] == "-g":
+        gid = grp.getgrnam(words[4]).gr_gid
+        words = words[2:]
+    assert words[3:] == box.unit.command("ExecStartPre"), "INSTALL §3 and the unit differ"
+    for argv, group in ((words[3:], gid), (box.unit.command("ExecStartPre"), None)):
+        result = box.run_as_user(cache, argv, gid=group)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert f"robot {INSTANCE}" in result.stdout
 
 
 def _start(
