@@ -24,8 +24,11 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
+import socket
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -276,7 +279,131 @@ def test_the_documented_commands_run_as_written(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_the_long_documented_commands_run_as_written(tmp_path: Path) -> None:
+    if not _port_free(7447):
+        pytest.skip("the README's cells listen on 127.0.0.1:7447, which is in use here")
     work, env = _checkout_folder(tmp_path)
     for command in _commands_of("slow"):
         _run(command, work, env, 900)
     assert (work / "run.jsonl").is_file() and (work / "closest.png").is_file()
+
+
+def _tracked_copy(target: Path) -> None:
+    """The checkout's tracked files as they are now (a fresh clone of this tree)."""
+    listed = subprocess.run(
+        ["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True, timeout=60
+    ).stdout.decode()
+    for name in filter(None, listed.split("\0")):
+        source = ROOT / name
+        if source.is_file() and not source.is_symlink():
+            (target / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, target / name)
+
+
+def _install_line(needle: str) -> Command:
+    install = documented_commands(ROOT / "deploy" / "INSTALL.md")
+    return next(c for c in install if c.text.startswith(needle))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(2400)
+def test_reproduce_in_a_lean_install(tmp_path: Path) -> None:
+    """INSTALL §1's venv and pip lines as written (no extras), then the robot PC's commands
+    and ``spp reproduce table2 --tasks 2``: each ends by itself, with status 0."""
+    work = tmp_path / "clone"
+    work.mkdir()
+    _tracked_copy(work)
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+    env["HOME"] = str(home)
+    for needle in ("python3 -m venv", ".venv/bin/pip install"):
+        _run(_install_line(needle), work, env, 1500)
+    absent = subprocess.run(
+        [str(work / ".venv" / "bin" / "python"), "-c", "import scipy"],
+        capture_output=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert absent.returncode != 0, "the lean install has scipy"
+    for text in (
+        ".venv/bin/spp --version",
+        ".venv/bin/spp config check --no-host deploy/config/r1.toml",
+        ".venv/bin/spp warm-up",
+        ".venv/bin/spp reproduce table2 --tasks 2",
+    ):
+        _run(Command("lean install", 0, text), work, env, 900)
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
+def _readme_line(prefix: str) -> str:
+    """The README's line (comment removed) that starts with ``prefix``, as written."""
+    for raw in (ROOT / "README.md").read_text().splitlines():
+        if raw.startswith(prefix):
+            return _strip_comment(raw)
+    raise AssertionError(f"README.md has no line starting {prefix!r}")
+
+
+def _bash(script: str, work: Path, env: dict[str, str], timeout_s: float = 300) -> str:
+    result = subprocess.run(
+        ["bash", "-c", script], cwd=work, env=env, capture_output=True, text=True,
+        timeout=timeout_s, check=False, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, f"{script}\nexit {result.returncode}\n{result.stderr[-3000:]}"
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    return result.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_the_readme_operator_session(tmp_path: Path) -> None:
+    """README's idle secured cell, then its second terminal's commands, as written."""
+    if not _port_free(7447):
+        pytest.skip("the README's cell listens on 127.0.0.1:7447, which is in use here")
+    work, env = _checkout_folder(tmp_path)
+    _bash(_readme_line(".venv/bin/spp pki init lab-pki"), work, env)
+    cell = subprocess.Popen(
+        ["bash", "-c", "exec " + _readme_line(".venv/bin/spp cell --jobs 0 --duration 600")],
+        cwd=work, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    z = _readme_line('Z="')
+    try:
+        status = f"{z}\n.venv/bin/spp status $Z"
+        deadline = time.monotonic() + 300
+        while subprocess.run(["bash", "-c", status], cwd=work, env=env, capture_output=True,
+                             timeout=120, check=False).returncode != 0:  # fmt: skip
+            assert cell.poll() is None, f"the cell ended with {cell.returncode}"
+            assert time.monotonic() < deadline, "the README's cell did not answer in 300 s"
+        _bash(f"{z}\n{_readme_line('.venv/bin/spp dispatch $Z')}", work, env)
+        line = _readme_line(".venv/bin/spp status $Z ;")
+        parts = _split_commands(line)
+        assert [p.split()[1] for p in parts] == ["status", "watch", "estop", "estop"], parts
+        assert "r1" in _bash(f"{z}\n{parts[0]}", work, env)
+        watch = subprocess.Popen(
+            ["bash", "-c", f"{z}\nexec {parts[1]}"], cwd=work, env=env,
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        assert watch.stdout is not None
+        first = watch.stdout.readline()  # it runs until stopped: one update is enough
+        watch.send_signal(signal.SIGINT)
+        watch.wait(timeout=60)
+        watch.stdout.close()
+        assert first.strip(), "spp watch printed nothing"
+        _bash(f"{z}\n{parts[2]}", work, env)
+        _bash(f"{z}\n{parts[3]}", work, env)
+    finally:
+        os.killpg(cell.pid, signal.SIGINT)
+        try:
+            cell.wait(timeout=120)  # a runner that hangs after its summary fails here
+        finally:
+            if cell.poll() is None:
+                os.killpg(cell.pid, signal.SIGKILL)
+                cell.wait()
+            assert cell.stdout is not None
+            cell.stdout.close()
