@@ -323,13 +323,18 @@ def test_reproduce_in_a_lean_install(tmp_path: Path) -> None:
         capture_output=True, timeout=60, check=False,
     )  # fmt: skip
     assert absent.returncode != 0, "the lean install has scipy"
+    failed = []
     for text in (
         ".venv/bin/spp --version",
         ".venv/bin/spp config check --no-host deploy/config/r1.toml",
         ".venv/bin/spp warm-up",
         ".venv/bin/spp reproduce table2 --tasks 2",
     ):
-        _run(Command("lean install", 0, text), work, env, 900)
+        try:
+            _run(Command("lean install", 0, text), work, env, 900)
+        except AssertionError as exc:
+            failed.append(str(exc))
+    assert not failed, "\n\n".join(failed)
 
 
 def _port_free(port: int) -> bool:
