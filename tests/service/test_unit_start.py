@@ -248,6 +248,19 @@ def test_every_setting_of_the_unit_is_emulated_or_named() -> None:
     )
 
 
+def test_the_parser_reads_what_systemd_reads() -> None:
+    text = UNIT.read_text()
+    changed = text.replace("PrivateTmp=yes", "PrivateTmp=yes\nPrivateDevices=yes\nDeviceAllow=")
+    settings = parse_unit(changed)["Service"]
+    assert "PrivateDevices" in set(settings) - EMULATED - NOT_EMULATED  # would fail the above
+    assert settings["DeviceAllow"] == []  # an empty assignment resets the list
+    joined = parse_unit("[Service]\nExecStart=/bin/a \\\n  --b c\n# note\n")["Service"]
+    assert joined["ExecStart"] == ["/bin/a  --b c"]
+    assert expand("%C/spp/%i") == "/var/cache/spp/r1"
+    with pytest.raises(AssertionError, match="%h"):
+        expand("%h/x")
+
+
 # --- the host side: user, files, controller, systemd's notify socket ----------------------
 
 
