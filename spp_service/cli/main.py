@@ -78,7 +78,12 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     names = list(_MODULES) if argv is None else _modules_for(argv)
     for name in names:
-        module = importlib.import_module(f"spp_service.cli.{name}")
+        try:
+            module = importlib.import_module(f"spp_service.cli.{name}")
+        except ImportError as exc:
+            if len(names) > 1 and missing_extra(exc) is not None:
+                continue  # --version, --help: a command whose extra is missing is left out
+            raise
         module.register(subparsers)
     return parser
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from spp_service.planner.strategy_table import (
     StrategyEntry,
     StrategyTable,
+    cell_table_path,
     default_table_path,
     load_table,
     lookup,
