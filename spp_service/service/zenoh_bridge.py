@@ -2,11 +2,28 @@
 
 Zenoh (zenoh-python 1.x) calls back on its own threads. The callbacks here do
 nothing but hand the raw data to the asyncio loop with
-``loop.call_soon_threadsafe``; decoding, validation and every Zenoh call
-(replies included) happen on the loop. Peer states go through a bounded
-mailbox (:class:`~spp_service.service.mailbox.LatestMailbox`) that keeps the
-latest sample per robot and schedules one drain at a time, so a slow tick
-never works through a backlog, whatever the peers' rate.
+``loop.call_soon_threadsafe``; decoding, validation and the decisions happen on
+the loop. Peer states go through a bounded mailbox
+(:class:`~spp_service.service.mailbox.LatestMailbox`) that keeps the latest
+sample per robot and schedules one drain at a time, so a slow tick never
+works through a backlog, whatever the peers' rate.
+
+A flood of requests never reaches the loop, and no reply ever blocks it:
+
+- *admission* (:class:`Admission`): a ``jobs`` or ``status`` request beyond
+  its identity's token bucket (the intake's own rate,
+  :data:`~spp_service.service.intake.RATE_PER_S` a second, burst
+  :data:`~spp_service.service.intake.RATE_BURST`, per verb and identity) is
+  answered ``busy`` on the Zenoh thread that delivered it, without waking
+  the loop (:attr:`ZenohBridge.refused_busy` counts them). The loop's intake
+  applies the same limit again, so what passes is unchanged;
+- *replies* (:class:`Replier`): a reply is sent on the bridge's reply thread,
+  never on the loop. A reply takes the query's QoS (Zenoh 1.x: congestion
+  control BLOCK for a ``get``), so a reply to a querier whose link is
+  congested (a flooder that does not read its replies) waits, up to Zenoh's
+  block timeout, before the link is closed; on the loop that wait would delay
+  the e-stop and the tick by as much. A refusal made at admission is sent on
+  the delivering thread itself: it slows down that querier's own link only.
 
 What the bridge declares (keys in :mod:`spp_service.wire.messages`):
 
@@ -41,6 +58,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import queue
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +77,7 @@ from spp_service.security.zenoh_security import (
     robot_estop_key,
 )
 from spp_service.service.config import ZenohConfig
+from spp_service.service.intake import RATE_BURST, RATE_PER_S, RateLimit
 from spp_service.service.mailbox import LatestMailbox
 from spp_service.wire import messages
 
@@ -98,11 +119,19 @@ class Request:
 
     Replies carry ``application/json``; the query is finalized (dropped) after
     the first answer so the querier's ``get`` completes. Further answers are
-    ignored.
+    ignored. With ``sender`` the send itself runs where ``sender`` puts it
+    (the bridge's :class:`Replier`): :attr:`answered` is True at once.
     """
 
-    def __init__(self, query: zenoh.Query, reply_key: str, bound: bool = False) -> None:
+    def __init__(
+        self,
+        query: zenoh.Query,
+        reply_key: str,
+        bound: bool = False,
+        sender: Callable[[Callable[[], None]], None] | None = None,
+    ) -> None:
         self._query: zenoh.Query | None = query
+        self.sender = sender  #: where the send runs (None: on the caller's thread)
         payload = query.payload
         self.payload: bytes = payload.to_bytes() if payload is not None else b""
         self.identity = messages.ANONYMOUS
@@ -120,12 +149,19 @@ class Request:
         query, self._query = self._query, None
         if query is None:
             return
-        try:
-            send(query)
-        except zenoh.ZError as exc:  # the querier went away or the session closed
-            log.error("zenoh.reply_failed", key=self.reply_key, error=str(exc))
-        finally:
-            query.drop()  # type: ignore[no-untyped-call]
+
+        def finish() -> None:
+            try:
+                send(query)
+            except zenoh.ZError as exc:  # the querier went away or the session closed
+                log.error("zenoh.reply_failed", key=self.reply_key, error=str(exc))
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]
+
+        if self.sender is None:
+            finish()
+        else:
+            self.sender(finish)
 
     def reply(self, payload: bytes) -> None:
         """Answer with a data reply (``application/json``)."""
@@ -134,6 +170,70 @@ class Request:
     def reply_err(self, payload: bytes) -> None:
         """Answer with a Zenoh error reply (``application/json``)."""
         self._finish(lambda q: q.reply_err(payload, encoding=messages.ENCODING))
+
+
+class Replier:
+    """Sends replies on a thread of its own (``spp-replies``), in the order given.
+
+    :meth:`send` never blocks. :meth:`close` lets the thread finish what was
+    given (at most ``timeout_s``), then refuses more: a send after it runs at
+    once on the caller's thread (the session is closing; Zenoh refuses fast).
+    """
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="spp-replies", daemon=True)
+        self._thread.start()
+
+    def send(self, fn: Callable[[], None]) -> None:
+        if self._closed:
+            fn()
+        else:
+            self._queue.put(fn)
+
+    def _run(self) -> None:
+        while (fn := self._queue.get()) is not None:
+            try:
+                fn()
+            except Exception:  # a reply that failed must not end the thread
+                log.exception("zenoh.reply_thread_error")
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
+class Admission:
+    """Token buckets per verb and identity, checked on Zenoh's threads (thread-safe).
+
+    :meth:`admit` returns None when a request of ``identity`` on ``verb`` may go
+    on to the loop, else the seconds until that identity has a token again.
+    Verbs not in ``verbs`` are always admitted. ``clock``: monotonic seconds.
+    """
+
+    def __init__(
+        self,
+        verbs: tuple[str, ...] = ("jobs", "status"),
+        rate_per_s: float = RATE_PER_S,
+        burst: float = RATE_BURST,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._limits = {v: RateLimit(rate_per_s, burst) for v in verbs}
+        self._lock = threading.Lock()
+        self._clock = clock
+
+    def admit(self, verb: str, identity: str) -> float | None:
+        limit = self._limits.get(verb)
+        if limit is None:
+            return None
+        with self._lock:
+            if limit.allow(identity, self._clock()):
+                return None
+            return limit.retry_after_s(identity)
 
 
 def _identity_chunk(key: str) -> str:
@@ -210,7 +310,10 @@ class ZenohBridge:
         self._estop_pub: zenoh.Publisher | None = None
         self._closed = False
         self._mailbox: LatestMailbox | None = None
+        self._replier: Replier | None = None
+        self.admission = Admission()
         self.dropped_samples = 0  # samples that arrived after close or were malformed keys
+        self.refused_busy = 0  #: requests answered busy at admission (never reached the loop)
 
     # --- life cycle -----------------------------------------------------------------
 
@@ -219,6 +322,7 @@ class ZenohBridge:
             raise ServiceError("zenoh bridge opened twice")
         self._loop = asyncio.get_running_loop()
         self._mailbox = LatestMailbox(self._loop, self._handlers.peer_state)
+        self._replier = Replier()
         zconf = zenoh_config(self._config, self.cell, self.robot)
         try:
             self._session = await asyncio.to_thread(zenoh.open, zconf)
@@ -287,12 +391,12 @@ class ZenohBridge:
             ):
                 bare = messages.request_key(cell, me, verb)
                 self._declared.append(
-                    session.declare_queryable(bare, self._query_handler(bare, handler))
+                    session.declare_queryable(bare, self._query_handler(bare, verb, handler))
                 )
                 self._declared.append(
                     session.declare_queryable(
                         messages.request_selector(cell, me, verb),
-                        self._query_handler(bare, handler, bound=True),
+                        self._query_handler(bare, verb, handler, bound=True),
                     )
                 )
             self._declared.append(
@@ -316,9 +420,9 @@ class ZenohBridge:
         log.info("zenoh.token_withdrawn")
 
     def _query_handler(
-        self, key: str, handler: Callable[[Request], None], bound: bool = False
+        self, key: str, verb: str, handler: Callable[[Request], None], bound: bool = False
     ) -> Callable[[zenoh.Query], None]:
-        return lambda query: self._on_query(query, key, handler, bound)
+        return lambda query: self._on_query(query, key, verb, handler, bound)
 
     async def close(self) -> None:
         """Undeclare everything (token first: peers see us gone), close the session."""
@@ -336,6 +440,9 @@ class ZenohBridge:
                 entity.undeclare()
             except zenoh.ZError as exc:
                 errors.append(str(exc))
+        replier, self._replier = self._replier, None
+        if replier is not None:
+            await asyncio.to_thread(replier.close)  # the replies given are sent first
         session, self._session = self._session, None
         if session is not None:
             try:
@@ -485,6 +592,7 @@ class ZenohBridge:
         self,
         query: zenoh.Query,
         reply_key: str,
+        verb: str,
         handler: Callable[[Request], None],
         bound: bool = False,
     ) -> None:
@@ -494,6 +602,18 @@ class ZenohBridge:
                 messages.error_reply(messages.ErrorCode.UNAVAILABLE, "service is shutting down")
             )
             return
+        wait = self.admission.admit(verb, request.identity)
+        if wait is not None:
+            self.refused_busy += 1
+            detail = f"more than {RATE_PER_S:g} {verb} requests/s from {request.identity}"
+            refusal = messages.error_reply(
+                messages.ErrorCode.BUSY, f"{detail}: retry in {wait:g} s"
+            )
+            # on this thread: a querier that reads no replies slows its own link only
+            request.reply_err(refusal)
+            return
+        replier = self._replier
+        request.sender = replier.send if replier is not None else None
         try:
             self._loop.call_soon_threadsafe(handler, request)
         except RuntimeError:
