@@ -409,17 +409,26 @@ def _print(result: dict[str, Any]) -> None:
         f"flood {result['flood_s']} s, {len(result['flooders'])} operators x "
         f"{result['rate_per_flooder']:g} jobs/s to r1, {result['trials']} e-stop trials"
     )
-    for who, row in result["abort_latency"].items():
-        print(
-            f"  put -> controller ran A, {who:>3}: "
-            + "  ".join(f"{k} {v}" for k, v in row.items())
-            + f"  (target p99 <= {TARGET_MS:g} ms)"
-        )
+    phases = (
+        (
+            f"without flood ({result['baseline_trials']} trials)",
+            "baseline_abort_latency",
+            "baseline_ticks",
+        ),
+        (f"during the flood ({result['trials']} trials)", "abort_latency", "ticks"),
+    )
+    for phase, key, ticks in phases:
+        print(f" {phase}:")
+        for who, row in result[key].items():
+            print(
+                f"  put -> controller ran A, {who:>3}: "
+                + "  ".join(f"{k} {v}" for k, v in row.items())
+                + f"  (target p99 <= {TARGET_MS:g} ms)"
+            )
+        for robot, row in result[ticks].items():
+            cells = "  ".join(f"{k} {v}" for k, v in row.items())
+            print(f"  {robot}: {cells}  (target 0 overruns)")
     print(f"  robots not estopped within 5 s: {result['not_estopped_in_time']}")
-    for robot, row in result["ticks"].items():
-        print(
-            f"  {robot}: " + "  ".join(f"{k} {v}" for k, v in row.items()) + "  (target 0 overruns)"
-        )
     for report in result["flooders"]:
         print(
             f"  {report['identity']}: {report['jobs_sent']} jobs in {report['seconds']} s "

@@ -246,6 +246,7 @@ async def test_a_ghost_of_r1_holds_r2_and_r3_at_their_next_tick(tmp_path: Path, 
                 assert real is not None
                 turn = -2.5 if real.q[0] > 0 else 2.5
                 alarms: dict[str, m.JobEvent] = {}
+                first_put = time.time()
                 async with asyncio.timeout(30):
                     while set(alarms) != {"r2", "r3"}:
                         real = robots["r1"].service.last_state
@@ -280,7 +281,11 @@ async def test_a_ghost_of_r1_holds_r2_and_r3_at_their_next_tick(tmp_path: Path, 
                     seen[s.robot].append(s)
         for rid in ("r2", "r3"):
             ticks, modes = ticks_to_hold(seen[rid], alarms[rid].stamp)
-            print(f"{rid}: held {ticks} tick(s) after the conflict; then {modes}")
+            from_put, _ = ticks_to_hold(seen[rid], first_put)
+            print(
+                f"{rid}: held {ticks} tick(s) after the conflict was seen, {from_put} after "
+                f"the ghost's first put; then {modes}"
+            )
             assert ticks == 1, (rid, ticks, modes)
             assert modes and set(modes) == {"holding"}, (rid, modes)
 
