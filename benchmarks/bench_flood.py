@@ -270,19 +270,27 @@ def _ticks(client: OperatorClient) -> dict[str, m.TickStats]:
 
 
 def _trial(cell: Cell, client: OperatorClient) -> dict[str, float]:
-    """One e-stop: engage, every abort run, every robot estopped, release. Latencies s."""
+    """One e-stop: engage, every robot estopped, every abort run, release. Latencies s.
+
+    The controllers' command logs are read after the robots said ``estopped``
+    (and then every 50 ms): the times in them are the controllers' own, so
+    reading late changes nothing, and this process stays out of the way of
+    the emulators' threads meanwhile.
+    """
     t_put = time.monotonic()
     client.estop(True, "bench")
+    _, missing = client.wait_states(ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, 5.0)
     latency: dict[str, float] = {}
     deadline = t_put + 5.0
-    while len(latency) < len(ROBOTS) and time.monotonic() < deadline:
-        time.sleep(0.01)
+    while True:
         for rid, sim in cell.sims.items():
             if rid not in latency:
                 t = _abort_after(sim, t_put)
                 if t is not None:
                     latency[rid] = t - t_put
-    _, missing = client.wait_states(ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, 5.0)
+        if len(latency) == len(ROBOTS) or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
     client.estop(False, "bench")
     client.wait_states(
         ROBOTS,
