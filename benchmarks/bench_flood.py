@@ -252,6 +252,29 @@ class Cell:
         )
 
 
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of every thread of process ``pid``, summed by thread
+    name (Linux ``/proc``; empty elsewhere or once the process is gone)."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    with contextlib.suppress(OSError):
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                stat = (task / "stat").read_text()
+                name = stat[stat.index("(") + 1 : stat.rindex(")")]
+                fields = stat[stat.rindex(")") + 2 :].split()
+                cpu = (int(fields[11]) + int(fields[12])) / tick
+                out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
+def _cpu_window(a: dict[str, float], b: dict[str, float]) -> dict[str, float]:
+    """The CPU seconds each thread name used between two :func:`thread_cpu` samples,
+    the largest first (at most 6)."""
+    used = {k: round(b[k] - a.get(k, 0.0), 2) for k in b}
+    return dict(sorted(used.items(), key=lambda kv: -kv[1])[:6])
+
+
 def _abort_after(sim: SimController, t_put: float) -> float | None:
     """When the controller first ran ``A`` at or after ``t_put`` (monotonic s), or None."""
     return next((t for t, line in sim.command_log() if t >= t_put and line == "A"), None)
@@ -338,6 +361,8 @@ def run(
                     quiet.append(_trial(cell, client))
                     time.sleep(max(0.0, t_next - time.monotonic()))
                 before = _ticks(client)
+                pids = {r: p.pid for r, p in cell.processes.items()}
+                cpu_before = {r: thread_cpu(pid) for r, pid in pids.items()}
                 pki = str(cell.pki.folder) if cell.pki is not None else ""
                 for me in FLOODERS:
                     argv = [cell.endpoints["r1"], CELL, "r1", me, pki, str(rate)]
@@ -366,6 +391,7 @@ def run(
                 if left > 0:
                     time.sleep(left)
                 flood_s = time.monotonic() - flood_start
+                cpu_after = {r: thread_cpu(pid) for r, pid in pids.items()}
                 after = _ticks(client)
                 reports = []
                 for f in flooders:
@@ -404,6 +430,7 @@ def run(
         "baseline_ticks": window(quiet_start, before),
         "compute_us_p99_at_end": {r: after[r].compute_us_p99 for r in after},
         "flooders": reports,
+        "thread_cpu_s": {r: _cpu_window(cpu_before[r], cpu_after[r]) for r in ROBOTS},
         "services_ended": {r: c for r, c in ended.items() if c is not None},
         "load_1min": load.stop(),
         "cpu": platform.processor() or platform.machine(),
@@ -443,6 +470,8 @@ def _print(result: dict[str, Any]) -> None:
             f"-> {report['answers']['jobs']}; {report['status_sent']} status -> "
             f"{report['answers']['status']}"
         )
+    for robot, threads in result["thread_cpu_s"].items():
+        print(f"  {robot} CPU s by thread during the flood: {threads}")
     print(f"  services ended: {result['services_ended'] or 'none'}")
     load = result["load_1min"]
     print(

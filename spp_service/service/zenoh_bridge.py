@@ -10,29 +10,20 @@ works through a backlog, whatever the peers' rate.
 
 A flood of requests never reaches the loop, and no reply ever blocks it:
 
-- *rings*: ``jobs`` and ``status`` queries wait in a ring of
-  :data:`INTAKE_RING` queries per queryable inside Zenoh (no Python code, no
-  GIL) until the intake thread (``spp-intake``) takes them, every
-  :data:`INTAKE_PERIOD_S`, and hands the admitted ones to the loop in one
-  callback per pass. Whatever the request rate, the Python work per second is
-  bounded and the loop wakes at most once per pass for them; a flood beyond
-  the ring is dropped inside Zenoh, oldest first (that querier's ``get``
-  ends without a reply). ``reset`` and ``cancel`` (operators only, rare) are
-  taken on Zenoh's thread as they come;
 - *admission* (:class:`Admission`): a ``jobs`` or ``status`` request beyond
   its identity's token bucket (the intake's own rate,
   :data:`~spp_service.service.intake.RATE_PER_S` a second, burst
   :data:`~spp_service.service.intake.RATE_BURST`, per verb and identity) is
-  answered ``busy`` on the thread that took it, without waking the loop
-  (:attr:`ZenohBridge.refused_busy` counts them). The loop's intake applies
-  the same limit again, so what passes is unchanged;
+  answered ``busy`` on the Zenoh thread that delivered it, without waking
+  the loop (:attr:`ZenohBridge.refused_busy` counts them). The loop's intake
+  applies the same limit again, so what passes is unchanged;
 - *replies* (:class:`Replier`): a reply is sent on the bridge's reply thread,
   never on the loop. A reply takes the query's QoS (Zenoh 1.x: congestion
   control BLOCK for a ``get``), so a reply to a querier whose link is
   congested (a flooder that does not read its replies) waits, up to Zenoh's
   block timeout, before the link is closed; on the loop that wait would delay
   the e-stop and the tick by as much. A refusal made at admission is sent on
-  the thread that took the query.
+  the delivering thread itself: it slows down that querier's own link only.
 
 What the bridge declares (keys in :mod:`spp_service.wire.messages`):
 
@@ -91,16 +82,6 @@ from spp_service.service.mailbox import LatestMailbox
 from spp_service.wire import messages
 
 log = structlog.get_logger(__name__)
-
-#: Verbs whose queries wait in a ring in Zenoh (no Python, no GIL) until the intake
-#: thread takes them, every :data:`INTAKE_PERIOD_S`; a flood beyond the ring is
-#: dropped there, oldest first (the querier's ``get`` ends with no reply).
-RING_VERBS = ("jobs", "status")
-#: Queries one ring holds (per queryable).
-INTAKE_RING = 256
-#: The intake thread's pause between two passes over the rings, s (the most a
-#: ``jobs``/``status`` request waits for it).
-INTAKE_PERIOD_S = 0.02
 
 
 def zenoh_config(config: ZenohConfig, cell: str, robot: str) -> zenoh.Config:
@@ -330,9 +311,6 @@ class ZenohBridge:
         self._closed = False
         self._mailbox: LatestMailbox | None = None
         self._replier: Replier | None = None
-        self._rings: list[_Ring] = []
-        self._intake: threading.Thread | None = None
-        self._intake_stop = threading.Event()
         self.admission = Admission()
         self.dropped_samples = 0  # samples that arrived after close or were malformed keys
         self.refused_busy = 0  #: requests answered busy at admission (never reached the loop)
@@ -358,8 +336,6 @@ class ZenohBridge:
         except BaseException:
             await self.close()
             raise
-        self._intake = threading.Thread(target=self._intake_run, name="spp-intake", daemon=True)
-        self._intake.start()
         log.info(
             "zenoh.open",
             zid=str(self._session.zid()),
@@ -414,21 +390,13 @@ class ZenohBridge:
                 ("cancel", self._handlers.cancel),
             ):
                 bare = messages.request_key(cell, me, verb)
-                selector = messages.request_selector(cell, me, verb)
-                if verb in RING_VERBS:
-                    for key, bound in ((bare, False), (selector, True)):
-                        ring = session.declare_queryable(
-                            key, zenoh.handlers.RingChannel(INTAKE_RING)
-                        )
-                        self._declared.append(ring)
-                        self._rings.append(_Ring(ring, bare, verb, handler, bound))
-                    continue
                 self._declared.append(
                     session.declare_queryable(bare, self._query_handler(bare, verb, handler))
                 )
                 self._declared.append(
                     session.declare_queryable(
-                        selector, self._query_handler(bare, verb, handler, bound=True)
+                        messages.request_selector(cell, me, verb),
+                        self._query_handler(bare, verb, handler, bound=True),
                     )
                 )
             self._declared.append(
@@ -462,10 +430,6 @@ class ZenohBridge:
             return
         self.withdraw_token()
         self._closed = True
-        self._intake_stop.set()
-        intake, self._intake = self._intake, None
-        if intake is not None:
-            await asyncio.to_thread(intake.join, 5.0)
         if self._mailbox is not None:
             self._mailbox.close()
         declared, self._declared = self._declared, []
@@ -632,19 +596,12 @@ class ZenohBridge:
         handler: Callable[[Request], None],
         bound: bool = False,
     ) -> None:
-        request = self._admit(query, reply_key, verb, bound)
-        if request is not None:
-            self._to_loop([(handler, request)])
-
-    def _admit(self, query: zenoh.Query, reply_key: str, verb: str, bound: bool) -> Request | None:
-        """The request of ``query`` if it may go on to the loop; else it is answered here
-        (busy beyond its identity's rate, unavailable while closing) and None."""
         request = Request(query, reply_key, bound)
         if self._loop is None or self._closed:
             request.reply_err(
                 messages.error_reply(messages.ErrorCode.UNAVAILABLE, "service is shutting down")
             )
-            return None
+            return
         wait = self.admission.admit(verb, request.identity)
         if wait is not None:
             self.refused_busy += 1
@@ -654,61 +611,12 @@ class ZenohBridge:
             )
             # on this thread: a querier that reads no replies slows its own link only
             request.reply_err(refusal)
-            return None
+            return
         replier = self._replier
         request.sender = replier.send if replier is not None else None
-        return request
-
-    def _to_loop(self, batch: list[tuple[Callable[[Request], None], Request]]) -> None:
-        """Hand admitted requests to the loop in one callback."""
-
-        def deliver() -> None:
-            for handler, request in batch:
-                handler(request)
-
-        loop = self._loop
         try:
-            if loop is None:
-                raise RuntimeError("no loop")
-            loop.call_soon_threadsafe(deliver)
+            self._loop.call_soon_threadsafe(handler, request)
         except RuntimeError:
-            closing = messages.error_reply(
-                messages.ErrorCode.UNAVAILABLE, "service is shutting down"
+            request.reply_err(
+                messages.error_reply(messages.ErrorCode.UNAVAILABLE, "service is shutting down")
             )
-            for _, request in batch:
-                request.reply_err(closing)
-
-    def _intake_run(self) -> None:
-        """The intake thread: every :data:`INTAKE_PERIOD_S`, take what waits in the rings
-        (at most :data:`INTAKE_RING` per ring and pass), admit it, hand the admitted to
-        the loop in one callback."""
-        while not self._intake_stop.wait(INTAKE_PERIOD_S):
-            batch: list[tuple[Callable[[Request], None], Request]] = []
-            for ring in self._rings:
-                for _ in range(INTAKE_RING):
-                    try:
-                        query = ring.queryable.try_recv()
-                    except zenoh.ZError:  # undeclared meanwhile: the bridge is closing
-                        return
-                    if query is None:
-                        break
-                    try:
-                        request = self._admit(query, ring.reply_key, ring.verb, ring.bound)
-                    except Exception:  # one bad query must not end the intake
-                        log.exception("zenoh.intake_error", verb=ring.verb)
-                        continue
-                    if request is not None:
-                        batch.append((ring.handler, request))
-            if batch:
-                self._to_loop(batch)
-
-
-@dataclass(frozen=True)
-class _Ring:
-    """A queryable whose queries wait in a ring for the intake thread."""
-
-    queryable: Any
-    reply_key: str
-    verb: str
-    handler: Callable[[Request], None]
-    bound: bool
