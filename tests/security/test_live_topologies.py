@@ -72,11 +72,11 @@ async def cell_of(
     tmp_path: Path, pki: Pki, zenoh_of: dict[str, dict[str, Any]]
 ) -> AsyncIterator[dict[str, Robot]]:
     """Services of the robots in ``zenoh_of`` (robot -> its ``[zenoh]`` table without the
-    PKI, which each robot gets as its PC's copy), every one ready; stopped at the end."""
+    PKI, which each robot gets as its PC's copy), started in that order, each ready
+    before the next starts; stopped at the end."""
     cell = load_cell("paper-1.1")
     robots: dict[str, Robot] = {}
     async with contextlib.AsyncExitStack() as stack:
-        tasks: list[asyncio.Task[None]] = []
         for rid, zconf in zenoh_of.items():
             start = np.degrees(cell.spot(rid, cell.placement(rid).tables[0]))
             sim = stack.enter_context(
@@ -100,7 +100,6 @@ async def cell_of(
             )
             service = build_service(config)
             task = asyncio.create_task(service.run())
-            tasks.append(task)
 
             async def stop(service: Service = service, task: asyncio.Task[None] = task) -> None:
                 service.request_stop()
@@ -110,10 +109,10 @@ async def cell_of(
             stack.push_async_callback(stop)
             listen = zconf.get("listen") or [None]
             robots[rid] = Robot(service, sim, listen[0])
-        async with asyncio.timeout(60):
-            for rid, robot in robots.items():
-                ready = asyncio.create_task(robot.service.ready.wait())
-                done, _ = await asyncio.wait([ready, *tasks], return_when=asyncio.FIRST_COMPLETED)
+            # in order: a client-mode robot needs the node it connects to listening
+            async with asyncio.timeout(60):
+                ready = asyncio.create_task(service.ready.wait())
+                done, _ = await asyncio.wait([ready, task], return_when=asyncio.FIRST_COMPLETED)
                 assert ready in done, f"{rid} ended before it was ready"
         yield robots
 
