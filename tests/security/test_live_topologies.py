@@ -193,15 +193,23 @@ def _ghost_session(pki: Pki, endpoints: list[str]) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def ticks_to_hold(states: list[m.RobotState], alarm_stamp: float) -> tuple[int | None, list[str]]:
-    """How many ticks after the last state stamped before ``alarm_stamp`` the robot's
-    first holding state came (1: the very next tick), and the modes from then on."""
+def ticks_to_hold(
+    states: list[m.RobotState], alarm_stamp: float
+) -> tuple[int | None, list[str], int]:
+    """From a robot's states: how many ticks after the last state stamped before
+    ``alarm_stamp`` it first held (mode ``holding``, or a tick that commands nothing
+    new: its ``q_cmd`` is the one before; 1: the very next tick), the modes from then
+    on, and how many of those states commanded a ``q_cmd`` other than the last one
+    before ``alarm_stamp``."""
     before = [s for s in states if s.stamp <= alarm_stamp]
     after = [s for s in states if s.stamp > alarm_stamp]
-    held = next((s for s in after if s.mode is m.Mode.HOLDING), None)
-    if not before or held is None:
-        return None, [s.mode.value for s in after]
-    return held.seq - before[-1].seq, [s.mode.value for s in after]
+    modes = [s.mode.value for s in after]
+    if not before:
+        return None, modes, 0
+    last = before[-1].q_cmd
+    held = next((s for s in after if s.mode is m.Mode.HOLDING or s.q_cmd == last), None)
+    moved = sum(s.q_cmd != last for s in after)
+    return (held.seq - before[-1].seq if held else None), modes, moved
 
 
 async def test_a_ghost_of_r1_holds_r2_and_r3_at_their_next_tick(tmp_path: Path, pki: Pki) -> None:
@@ -279,23 +287,28 @@ async def test_a_ghost_of_r1_holds_r2_and_r3_at_their_next_tick(tmp_path: Path, 
                 if s.robot in seen:
                     seen[s.robot].append(s)
         for rid in ("r2", "r3"):
-            ticks, modes = ticks_to_hold(seen[rid], alarms[rid].stamp)
-            from_put, _ = ticks_to_hold(seen[rid], first_put)
+            ticks, modes, moved = ticks_to_hold(seen[rid], alarms[rid].stamp)
+            from_put, _, _ = ticks_to_hold(seen[rid], first_put)
             print(
                 f"{rid}: held {ticks} tick(s) after the conflict was seen, {from_put} after "
                 f"the ghost's first put; then {modes}"
             )
-            assert ticks == 1, (rid, ticks, modes)
-            assert modes and set(modes) == {"holding"}, (rid, modes)
+            # the very next tick commands nothing new, and nothing new is commanded after
+            # (a tick at a table, settling or gripping, says moving but holds the arm)
+            assert ticks == 1 and moved == 0, (rid, ticks, moved, modes)
+            assert len(modes) >= 5 and modes[-1] == "holding", (rid, modes)
 
 
 def test_ticks_to_hold_counts_from_the_last_tick_before_the_alarm() -> None:
-    def state(seq: int, stamp: float, mode: m.Mode) -> m.RobotState:
-        q = (0.0, 0.0, 0.0, 0.0, 0.0)
+    def state(seq: int, stamp: float, mode: m.Mode, x: float) -> m.RobotState:
+        q = (x, 0.0, 0.0, 0.0, 0.0)
         return m.RobotState(robot="r2", seq=seq, stamp=stamp, q=q, q_cmd=q, mode=mode)
 
     moving, holding = m.Mode.MOVING, m.Mode.HOLDING
-    run = [state(10, 1.0, moving), state(11, 1.2, moving), state(12, 1.4, holding)]
-    assert ticks_to_hold(run, 1.1) == (2, ["moving", "holding"])
-    assert ticks_to_hold(run, 1.3) == (1, ["holding"])
-    assert ticks_to_hold(run[:2], 1.1) == (None, ["moving"])
+    run = [state(10, 1.0, moving, 0.0), state(11, 1.2, moving, 0.1), state(12, 1.4, holding, 0.1)]
+    assert ticks_to_hold(run, 1.1) == (2, ["moving", "holding"], 2)
+    assert ticks_to_hold(run, 1.3) == (1, ["holding"], 0)
+    assert ticks_to_hold(run[:2], 1.1) == (None, ["moving"], 1)
+    # a tick that says moving but commands the same pose holds
+    still = [state(10, 1.0, moving, 0.0), state(11, 1.2, moving, 0.0), state(12, 1.4, holding, 0.0)]
+    assert ticks_to_hold(still, 1.1) == (1, ["moving", "holding"], 0)
