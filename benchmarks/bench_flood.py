@@ -16,21 +16,25 @@ a second (default 200) to r1 on ``robots/r1/jobs/<identity>`` for at least
 (``ok``, ``busy``, ``queue_full``, ..., ``timeout`` for a query no robot
 answered in time).
 
-During the flood an operator (identity ``bench``, a peer session linked to
-every robot) tries ``--trials`` e-stops (default 40), one every
-``seconds / trials``: engage, wait until every controller ran ``A`` and
-every robot says ``estopped``, release, wait until none says so. For each
-robot the latency is the time from the engage put to the controller running
-the abort ``A`` (its command log; the same monotonic clock as the put).
+An operator (identity ``bench``, a peer session linked to every robot) first
+tries ``--baseline`` e-stops without the flood (default 10), then
+``--trials`` during it (default 40), one every ``seconds / trials`` at most:
+engage, wait until every robot says ``estopped`` and every controller ran
+``A``, release, wait until none says so. The flood lasts ``--seconds`` or
+until the last trial is done. For each robot the latency is the time from
+the engage put to the controller running the abort ``A`` (its command log;
+the same monotonic clock as the put); ``lost`` counts trials whose ``A``
+did not run within 5 s.
 
-Prints p50/p99/max of that latency per robot and over all, the target (p99
-<= 50 ms), each robot's tick overruns and ticks during the flood (its status
-reply before and after), the answers each flooder got, whether a service
-process ended, and the 1-minute load average sampled every second during the
-run. Usage::
+Prints, for both phases, p50/p99/max of that latency per robot and over all
+beside the target (p99 <= 50 ms) and each robot's ticks and tick overruns
+(its status reply before and after the phase); then the answers each flooder
+got, every service's CPU seconds per thread during the flood (Linux
+``/proc``), whether a service process ended, and the 1-minute load average
+sampled every second during the run. Usage::
 
     .venv/bin/python benchmarks/bench_flood.py [--seconds 20] [--rate 200] [--trials 40]
-        [--insecure] [--json]
+        [--baseline 10] [--status-rate 2] [--insecure] [--keep DIR] [--json]
 
 Numbers only, no pass/fail. The machine's load is printed beside them.
 """
