@@ -121,6 +121,7 @@ class ServiceMetrics:
         for action in ("engaged", "released"):
             self._estop.labels(action=action)  # both series exist from the start
         self._overruns_seen = 0
+        self._admission_busy_seen = 0
 
     def observe_tick(self, compute_s: float, jitter_s: float) -> None:
         """One tick: its work and its wake-up lateness, s (negative or NaN count as 0)."""
@@ -164,6 +165,13 @@ class ServiceMetrics:
     def intake_busy(self) -> None:
         """A request answered ``busy`` (docs/design.md §8)."""
         self._busy.inc()
+
+    def sync_admission_busy(self, total: int) -> None:
+        """Bring the busy counter up by the requests Zenoh's thread refused at admission
+        (``total`` so far, the bridge's own count; they never reached the loop)."""
+        if total > self._admission_busy_seen:
+            self._busy.inc(total - self._admission_busy_seen)
+            self._admission_busy_seen = total
 
     def peer_state(self, peer: str, age_s: float, latency_s: float | None = None) -> None:
         """A peer's latest state is ``age_s`` old; ``latency_s``: a new one's stamp to receipt."""

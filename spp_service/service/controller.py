@@ -53,7 +53,7 @@ from spp_service.service.readings import (
     target_refusal,
 )
 from spp_service.service.safety import Condition, SafetyState, Trigger
-from spp_service.service.status import bounded_status
+from spp_service.service.status import STATUS_QUEUE_MAX, bounded_status
 from spp_service.wire import messages as msg
 
 log = structlog.get_logger(__name__)
@@ -582,8 +582,10 @@ class RobotController:
         self._fire(Trigger.ESTOP)
         self.safety.estop_reason = reason
         self.safety.estop_by = by
-        if self.link_up:
-            self._abort("estop")  # first: nothing goes out before the arm is told to stop
+        if self.link_up and (first or not self.aborting):
+            # first: nothing goes out before the arm is told to stop (an engage repeated
+            # while the abort is on the line, a relay of it, adds no second one)
+            self._abort("estop")
         if relay:
             relayed = msg.EStop(engage=True, reason=f"relay: {reason}", by=by)
             self._out.append(act.RelayEstop(msg.encode(relayed)))
@@ -876,13 +878,14 @@ class RobotController:
             detail = f"too many status requests from {identity}: retry in {wait:g} s"
             self._reply_err(request, msg.ErrorCode.BUSY, detail)
             return self._take()
-        entries = [
+        entries = [  # only what the reply holds: a long queue costs no more
             msg.QueueEntry(job_id=e.job_id, pick=e.pick, place=e.place, status=e.status)
-            for e in self.queue
+            for e in self.queue[:STATUS_QUEUE_MAX]
         ]
         payload = bounded_status(
             state=self.last_state,
             queue=entries,
+            queue_total=len(self.queue),
             estopped=self.estopped,
             estop_reason=self.safety.estop_reason if self.estopped else None,
             tick=tick,

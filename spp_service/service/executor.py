@@ -264,6 +264,8 @@ class Executor:
         metrics.set_mode(str(ctl.mode))
         metrics.serial(usage[0], usage[1], ctl.period_s)
         metrics.set_queue_depth(len(ctl.queue))
+        if self.bridge is not None:
+            metrics.sync_admission_busy(self.bridge.refused_busy)
         for robot, peer in ctl.peers.peers.items():
             if peer.received is not None:
                 metrics.peer_state(robot, now - peer.received)

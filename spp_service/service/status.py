@@ -69,13 +69,16 @@ def bounded_status(
     fault: str | None,
     certificate: Sequence[msg.CertificateRow] = (),
     estop_by: str | None = None,
+    queue_total: int | None = None,
 ) -> bytes:
     """The status reply of fixed maximum size: the first :data:`STATUS_QUEUE_MAX` jobs
     (active first), ``queue_total`` and ``queue_truncated``, texts clipped, at most
     :data:`STATUS_CERTIFICATE_MAX` certificate rows; always under
     :data:`~spp_service.wire.messages.MAX_PAYLOAD_BYTES` (the certificate is left out
-    when it alone would pass that)."""
+    when it alone would pass that). ``queue_total``: the whole queue's length when
+    ``queue`` holds only its head (default: ``len(queue)``)."""
     entries = tuple(queue[:STATUS_QUEUE_MAX])
+    total = len(queue) if queue_total is None else max(queue_total, len(queue))
     active = next((e for e in entries if e.status is msg.JobStatus.ACTIVE), None)
     reply = msg.StatusReply(
         state=state,
@@ -87,8 +90,8 @@ def bounded_status(
         tick=tick,
         fault=_clip(fault),
         certificate=tuple(certificate[:STATUS_CERTIFICATE_MAX]),
-        queue_total=len(queue),
-        queue_truncated=len(queue) > STATUS_QUEUE_MAX,
+        queue_total=total,
+        queue_truncated=total > len(entries),
     )
     payload = msg.encode(reply)
     if len(payload) >= msg.MAX_PAYLOAD_BYTES:

@@ -812,3 +812,21 @@ def test_the_failure_of_an_abort_of_a_replaced_arm_changes_nothing(rig: Rig) -> 
     rig.abort_fails = True  # the current arm's abort fails: that one latches
     rig.estop(True)
     assert rig.ctl.condition is Condition.LATCHED and rig.ctl.estopped
+
+
+def test_an_engage_repeated_while_its_abort_is_on_the_line_adds_no_second_abort(
+    rig: Rig,
+) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: bool(rig.sent))
+    rig.hold_aborts = True  # the stop is still on the line
+    rig.estop(True, identity="op-a")
+    rig.estop(True, identity="op-b")
+    rig.run(rig.ctl.robot_estop("r2", b'{"engage": true, "reason": "relay: x", "by": "op-a"}'))
+    assert rig.aborts == ["estop"]
+    held, rig.held_aborts = rig.held_aborts, []
+    rig.hold_aborts = False
+    for action in held:
+        rig.run(rig.ctl.aborted(rig.now, rig.arm.reading(rig.now), action.generation))
+    rig.estop(True, identity="op-a")  # engaged again once the arm stood: told again
+    assert rig.aborts == ["estop", "estop"]
