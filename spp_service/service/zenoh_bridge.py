@@ -57,7 +57,6 @@ are plain and unauthenticated, which is logged as a warning at every start.
 from __future__ import annotations
 
 import asyncio
-import json
 import queue
 import threading
 import time
@@ -80,6 +79,7 @@ from spp_service.service.config import ZenohConfig
 from spp_service.service.intake import RATE_BURST, RATE_PER_S, RateLimit
 from spp_service.service.mailbox import LatestMailbox
 from spp_service.wire import messages
+from spp_service.wire import zenoh_config as zconfig
 
 log = structlog.get_logger(__name__)
 
@@ -89,29 +89,29 @@ def zenoh_config(config: ZenohConfig, cell: str, robot: str) -> zenoh.Config:
 
     Raises ServiceError if Zenoh refuses a value or the PKI is incomplete.
     """
-    zconf = zenoh.Config()
-    try:
-        zconf.insert_json5("mode", json.dumps(config.mode))
-        zconf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
-        zconf.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
-        zconf.insert_json5(
-            "scouting/multicast/enabled", json.dumps(bool(config.multicast_scouting))
-        )
-    except zenoh.ZError as exc:
-        raise ServiceError(f"zenoh config rejected: {exc}") from exc
+    secure: dict[str, Any] = {}
     if config.pki_dir is None:
         log.warning("zenoh.insecure", detail="no pki_dir: links are plain and unauthenticated")
-        return zconf
+    else:
+        try:
+            # A client-mode service (behind a router) has one link, to a node that
+            # filters for it already (docs/design.md §8).
+            peer = config.mode == "peer"
+            secure = ZenohSecurity(
+                Path(config.pki_dir), config.identity or robot, cell, access_control=peer
+            ).settings()
+        except ConfigError as exc:
+            raise ServiceError(f"zenoh security: {exc}") from exc
     try:
-        # A client-mode service (behind a router) has one link, to a node that
-        # filters for it already (docs/design.md §8).
-        peer = config.mode == "peer"
-        ZenohSecurity(
-            Path(config.pki_dir), config.identity or robot, cell, access_control=peer
-        ).apply(zconf)
+        return zconfig.session_config(
+            config.mode,
+            listen=config.listen,
+            connect=config.connect,
+            multicast_scouting=bool(config.multicast_scouting),
+            extra=secure,
+        )
     except ConfigError as exc:
-        raise ServiceError(f"zenoh security: {exc}") from exc
-    return zconf
+        raise ServiceError(f"zenoh config rejected: {exc}") from exc
 
 
 class Request:
