@@ -77,6 +77,7 @@ from spp_service.model import compiled
 from spp_service.model.geometry import Box, box_set
 from spp_service.model.robot import joint_points
 from spp_service.model.scene import Scene
+from spp_service.sim import compiled_field
 
 Array = NDArray[np.float64]
 
@@ -326,12 +327,37 @@ def _floor(scene: Scene, pts: Array) -> Array:
     return floor
 
 
+@functools.lru_cache(maxsize=16)
+def _limits(lower: tuple[float, ...], upper: tuple[float, ...]) -> tuple[Array, Array]:
+    """The joint limits as arrays (rad), made once per robot."""
+    return np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+
+
 def _motion_clear(scene: Scene, q: Array, q_next: Array) -> bool:
     """Whether the joint-linear motion q -> q_next keeps within the joint limits and keeps
     tool tip and wrist at least :data:`_SURFACE_MARGIN_M` above the working surface at
     :data:`_SAMPLES` points along it (which bounds the whole motion, see the margin); a
-    point that starts within the margin of the surface must not sink below its start."""
+    point that starts within the margin of the surface must not sink below its start.
+    On a compiled scene the test is one compiled call with the same arithmetic
+    (:func:`spp_service.sim.compiled_field.motion_clear`)."""
     p = scene.robot
+    if scene.compiled:
+        robot, site = scene.kernel_inputs()[:2]
+        lower, upper = _limits(p.lower_rad, p.upper_rad)
+        return bool(
+            compiled_field.motion_clear(
+                q,
+                q_next,
+                lower,
+                upper,
+                robot,
+                site,
+                float(scene.table_top_z_m),
+                compiled_field.floor_boxes(scene.boxes),
+                _SAMPLES,
+                _SURFACE_MARGIN_M,
+            )
+        )
     if not (bool((q_next >= p.lower_rad).all()) and bool((q_next <= p.upper_rad).all())):
         return False
     t = np.arange(0, _SAMPLES + 1, dtype=np.float64)[:, None] / _SAMPLES
