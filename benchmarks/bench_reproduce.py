@@ -1,27 +1,30 @@
-"""The simulator's pace: ticks per second and Table III wall time, Python tick vs compiled tick.
+"""The simulator's pace: ticks per second and Table III wall time, before and now.
 
 Usage::
 
     .venv/bin/python benchmarks/bench_reproduce.py [--tasks 300] [--field-tasks 50]
                                                    [--seed 1] [--workers 2] [--rounds 2]
+                                                   [--ticks python,before,compiled]
 
-Two tick loops run the same rows in the same minutes, alternately, ``--rounds``
-times each: ``python`` is the reference tick (every decision through
-``Scene``, ``plan_step`` and the capsules in Python, the simulator as it was
-before its strategy tick was compiled; the potential-field rows always take
-it), ``compiled`` the strategy tick of :mod:`spp_service.sim.compiled_tick`.
-Both give the same outcome bit for bit (tests/sim/test_simulation_speed.py);
-the script checks the task records of each row agree too.
+The simulators (``--ticks``) run the same rows in the same minutes, alternately,
+``--rounds`` times each: ``python`` is the reference tick (every decision through
+``Scene``, ``plan_step`` and the capsules in Python; the potential-field rows
+always take it); ``before`` the simulator before the fields' motion test was
+compiled (the strategy tick of :mod:`spp_service.sim.compiled_tick`, the fields'
+motion test in numpy); ``compiled`` the simulator now (the motion test of
+:mod:`spp_service.sim.compiled_field`). All give the same outcome bit for bit
+(tests/sim/test_simulation_speed.py, tests/sim/test_compiled_field.py); the
+script checks the task records, audits and alone runs of each row agree too.
 
 Printed, as one JSON document:
 
-- ``rows``: per Table III row and tick loop, the median in-process wall time of
-  ``run_batch`` with and without the audit, the simulated cell's ticks per
-  second (simulated ticks over the wall time without the audit) and how much of
-  the row the audit takes;
+- ``rows``: per Table III row and simulator, the median in-process wall time of
+  ``run_batch`` with and without the audit, of the field rows' alone runs
+  (``alone_s``), the simulated cell's ticks per second (simulated ticks over
+  the wall time without the audit) and how much of the row the audit takes;
 - ``table3``: the wall time of the whole table as ``spp reproduce table3``
-  runs it (a process pool of ``--workers``, one row per task, pool start-up
-  included), per tick loop;
+  runs it (every row, then the field rows' alone runs) in-process and through a
+  process pool of ``--workers`` (start-up included), per simulator;
 - the 1-minute load average beside every timing (the machine is shared).
 
 Nothing is asserted.
@@ -39,11 +42,15 @@ from typing import Any
 
 from spp_service.model.cell import load_cell
 from spp_service.offline.executor import open_executor
-from spp_service.sim import simulation
+from spp_service.sim import potential_fields, simulation
+from spp_service.sim.field_time import AloneOutcome, alone_outcomes, with_free_space_rule
 from spp_service.sim.simulation import BatchResult, SimSpec, run_batch
 from spp_service.sim.tables import table3_rows
 
-TICKS = ("python", "compiled")
+TICKS = ("python", "before", "compiled")
+"""The simulators compared: ``python`` the reference tick everywhere; ``before`` the
+simulator before the fields' motion test was compiled (the strategy tick compiled, the
+fields' motion test in numpy); ``compiled`` the simulator now."""
 
 
 def _load() -> float:
@@ -51,25 +58,49 @@ def _load() -> float:
 
 
 def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float]:
-    """``run_batch`` on the named tick loop, timed (the function the pool maps)."""
+    """``run_batch`` on the named simulator, timed (the function the pool maps)."""
     spec, seed, tick = item
-    chosen = simulation._fused
+    chosen, motion = simulation._fused, potential_fields.COMPILED_MOTION_TEST
     if tick == "python":
         simulation._fused = lambda *_: False
+    potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
     try:
         t0 = time.perf_counter()
         result = run_batch(spec, seed)
         return result, time.perf_counter() - t0
     finally:
         simulation._fused = chosen
+        potential_fields.COMPILED_MOTION_TEST = motion
+
+
+def _run_alone(item: tuple[SimSpec, int, str]) -> tuple[tuple[AloneOutcome, ...], float]:
+    """A field row's alone runs (``spp reproduce``'s default) on the named simulator, timed."""
+    spec, seed, tick = item
+    motion = potential_fields.COMPILED_MOTION_TEST
+    potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
+    try:
+        t0 = time.perf_counter()
+        result = alone_outcomes(spec, seed)
+        return result, time.perf_counter() - t0
+    finally:
+        potential_fields.COMPILED_MOTION_TEST = motion
 
 
 def _table(specs: list[SimSpec], seed: int, workers: int, tick: str) -> dict[str, Any]:
+    """The whole table as ``spp reproduce table3`` runs it: every row, then the field rows'
+    alone runs, through ``workers`` processes (1: in-process), pool start-up included."""
     load = _load()
     t0 = time.perf_counter()
     with open_executor(workers=workers) as executor:
         executor.map(_run, [(spec, seed, tick) for spec in specs])
-    return {"tick": tick, "wall_s": round(time.perf_counter() - t0, 3), "load_1min": load}
+        fields = [spec for spec in specs if spec.planner.is_field]
+        executor.map(_run_alone, [(spec, seed, tick) for spec in fields])
+    return {
+        "tick": tick,
+        "workers": workers,
+        "wall_s": round(time.perf_counter() - t0, 3),
+        "load_1min": load,
+    }
 
 
 def main() -> None:
@@ -80,36 +111,50 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--cell", default="paper-1.1")
+    parser.add_argument(
+        "--ticks", default=",".join(TICKS), help=f"the simulators compared (of {', '.join(TICKS)})"
+    )
     args = parser.parse_args()
+    ticks_run = tuple(t for t in args.ticks.split(",") if t)
+    if not ticks_run or any(t not in TICKS for t in ticks_run):
+        parser.error(f"--ticks: a comma-separated choice of {', '.join(TICKS)}")
     cell = load_cell(args.cell)
     rows = table3_rows(cell, args.tasks, field_tasks=args.field_tasks)
-    for row in rows:  # imports and compiled code loaded before any timing
-        for tick in TICKS:
-            _run((dataclasses.replace(row.spec, tasks_per_robot=2), args.seed, tick))
+    specs = [with_free_space_rule(row.spec, args.seed) for row in rows]  # as spp reproduce
+    for spec in specs:  # imports and compiled code loaded before any timing
+        for tick in ticks_run:
+            _run((dataclasses.replace(spec, tasks_per_robot=2), args.seed, tick))
     out: dict[str, Any] = {
         "tasks_per_robot": args.tasks,
         "field_tasks_per_robot": args.field_tasks,
         "seed": args.seed,
         "rounds": args.rounds,
         "cores": os.cpu_count(),
+        "load_1min_start": _load(),
         "rows": [],
     }
-    for row in rows:
-        walls: dict[str, dict[str, list[float]]] = {t: {"audit": [], "no_audit": []} for t in TICKS}
+    for row, row_spec in zip(rows, specs, strict=True):
+        walls: dict[str, dict[str, list[float]]] = {
+            t: {"audit": [], "no_audit": [], "alone": []} for t in ticks_run
+        }
         loads: list[float] = []
         tasks: dict[str, object] = {}
+        alone: dict[str, object] = {}
         ticks = 0
         for _ in range(args.rounds):
-            for tick in TICKS:
+            for tick in ticks_run:
                 for audit in (True, False):
                     loads.append(_load())
-                    spec = dataclasses.replace(row.spec, audit=audit)
+                    spec = dataclasses.replace(row_spec, audit=audit)
                     result, wall = _run((spec, args.seed, tick))
                     walls[tick]["audit" if audit else "no_audit"].append(wall)
-                    tasks[tick] = result.tasks
+                    tasks[tick] = (result.tasks, result.audit) if audit else tasks.get(tick)
                     ticks = result.ticks
+                if row.spec.planner.is_field:
+                    alone[tick], wall = _run_alone((row.spec, args.seed, tick))
+                    walls[tick]["alone"].append(wall)
         entry: dict[str, Any] = {"name": row.name, "ticks": ticks, "load_1min": loads}
-        for tick in TICKS:
+        for tick in ticks_run:
             with_audit = statistics.median(walls[tick]["audit"])
             without = statistics.median(walls[tick]["no_audit"])
             entry[tick] = {
@@ -118,17 +163,23 @@ def main() -> None:
                 "ticks_per_s": round(ticks / without, 1),
                 "audit_share": round(1.0 - without / with_audit, 3),
             }
+            if walls[tick]["alone"]:
+                entry[tick]["alone_s"] = round(statistics.median(walls[tick]["alone"]), 3)
+        first, last = ticks_run[0], ticks_run[-1]
         entry["speedup_no_audit"] = round(
-            entry["python"]["wall_no_audit_s"] / entry["compiled"]["wall_no_audit_s"], 2
+            entry[first]["wall_no_audit_s"] / entry[last]["wall_no_audit_s"], 2
         )
-        entry["speedup_with_audit"] = round(
-            entry["python"]["wall_s"] / entry["compiled"]["wall_s"], 2
-        )
-        entry["identical_tasks"] = tasks["python"] == tasks["compiled"]
+        entry["speedup_with_audit"] = round(entry[first]["wall_s"] / entry[last]["wall_s"], 2)
+        # the task records and the audit (overlaps, distances) of every simulator agree
+        entry["identical_tasks"] = all(tasks[t] == tasks[first] for t in ticks_run)
+        if alone:
+            entry["identical_alone"] = all(alone[t] == alone[first] for t in ticks_run)
         out["rows"].append(entry)
-    specs = [r.spec for r in rows]
     out["table3"] = [
-        _table(specs, args.seed, args.workers, tick) for _ in range(args.rounds) for tick in TICKS
+        _table(specs, args.seed, workers, tick)
+        for _ in range(args.rounds)
+        for workers in sorted({1, args.workers})
+        for tick in ticks_run
     ]
     out["load_1min_end"] = _load()
     print(json.dumps(out, indent=2))

@@ -327,6 +327,11 @@ def _floor(scene: Scene, pts: Array) -> Array:
     return floor
 
 
+COMPILED_MOTION_TEST = True
+"""Whether :func:`_motion_clear` runs compiled on a compiled scene (``False``: the numpy
+reference everywhere, for the tests and ``benchmarks/bench_reproduce.py``)."""
+
+
 @functools.lru_cache(maxsize=16)
 def _limits(lower: tuple[float, ...], upper: tuple[float, ...]) -> tuple[Array, Array]:
     """The joint limits as arrays (rad), made once per robot."""
@@ -341,7 +346,7 @@ def _motion_clear(scene: Scene, q: Array, q_next: Array) -> bool:
     On a compiled scene the test is one compiled call with the same arithmetic
     (:func:`spp_service.sim.compiled_field.motion_clear`)."""
     p = scene.robot
-    if scene.compiled:
+    if scene.compiled and COMPILED_MOTION_TEST:
         robot, site = scene.kernel_inputs()[:2]
         lower, upper = _limits(p.lower_rad, p.upper_rad)
         return bool(
@@ -358,6 +363,12 @@ def _motion_clear(scene: Scene, q: Array, q_next: Array) -> bool:
                 _SURFACE_MARGIN_M,
             )
         )
+    return _motion_clear_numpy(scene, q, q_next)
+
+
+def _motion_clear_numpy(scene: Scene, q: Array, q_next: Array) -> bool:
+    """:func:`_motion_clear` in numpy: the reference the compiled test is held to."""
+    p = scene.robot
     if not (bool((q_next >= p.lower_rad).all()) and bool((q_next <= p.upper_rad).all())):
         return False
     t = np.arange(0, _SAMPLES + 1, dtype=np.float64)[:, None] / _SAMPLES
