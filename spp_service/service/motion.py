@@ -40,6 +40,7 @@ from spp_service.model import compiled
 from spp_service.model.cell import Cell
 from spp_service.model.geometry import Capsules
 from spp_service.model.scene import Scene, robot_obstacles
+from spp_service.planner.neighbours import neighbours
 from spp_service.planner.problems import PeerPose, classify
 from spp_service.planner.step import Behaviour, StepParams
 from spp_service.planner.subspace import Strategy
@@ -108,10 +109,14 @@ class MotionPlanner:
         self.certificate = LiveCertificate.for_lookup(lookup)
         # the scene's constants, built once: a tick only puts in the peers
         self._scene = Scene.in_cell(cell, robot)
+        # only the peers that can reach this robot's workspace count (the neighbour
+        # filter, computed once from the layout): a tick costs with the neighbours, not N
+        self.neighbours: tuple[str, ...] = neighbours(cell, params.h_m).get(robot, ())
+        near = set(self.neighbours)
         self._peer_geometry: dict[str, tuple[Array, float]] = {}
         self._places: dict[tuple[str, ...], tuple[NDArray[np.intp], Array, Array]] = {}
         for other in cell.robots:
-            if other.id != robot:
+            if other.id in near:
                 self._peer_geometry[other.id] = (
                     np.asarray(other.base_m, dtype=np.float64),
                     float(other.yaw_rad),
@@ -126,6 +131,9 @@ class MotionPlanner:
     def obstacles(self, view: PeerView) -> Capsules:
         """Capsules of the peers at every configuration in ``view`` (q and q_cmd each).
 
+        Only the robot's neighbours count (:attr:`neighbours`,
+        :func:`spp_service.planner.neighbours.neighbours` with the planner's h): a
+        peer whose reach envelope stays more than h away can never decide a step.
         Peers that are not in the cell are skipped (the tick loop logs them).
         """
         rows, bases, yaws = self._obstacle_places(view.obstacle_robots)
@@ -214,7 +222,8 @@ class MotionPlanner:
         )
 
     def classify(self, leg: Leg, q: Array, view: PeerView) -> tuple[Problem, str]:
-        """The leg's motion problem and sub-case, as the off-line stage defines them.
+        """The leg's motion problem and sub-case, as the off-line stage defines them,
+        among the robot's neighbours.
 
         A task whose tables the cell does not name (a hand-made leg) falls back to
         the count of moving peers, with any sub-case.
@@ -222,6 +231,8 @@ class MotionPlanner:
         start, _, end = leg.task.partition("->")
         peers: dict[str, PeerPose] = {}
         for rid in dict.fromkeys(view.obstacle_robots):
+            if rid not in self._peer_geometry:  # not a neighbour: never in the way
+                continue
             rows = view.obstacles[[r == rid for r in view.obstacle_robots]]
             peers[rid] = PeerPose(rows[0], rows[-1], moving=rid in view.moving)
         try:
