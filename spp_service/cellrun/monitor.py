@@ -8,7 +8,8 @@ computes with the planning core's own FK and capsule distance
 opinion of their clearance.
 
 On every state it receives, the clearance between that robot and every other
-robot is evaluated at their latest measured configurations ``q``. The
+robot that can reach its workspace (its neighbours, when the runner gives them)
+is evaluated at their latest measured configurations ``q``. The
 smallest value seen (and the configurations of all robots at that moment, for
 the snapshot) is kept; an *overlap* is an episode in which a pair's clearance
 is negative (counted once per episode, not per sample; the samples are
@@ -79,13 +80,30 @@ class CellMonitor:
 
     ``params`` is the arm model shared by all robots, ``placements`` every
     robot's base; ``period_s`` the services' tick period (for the jitter).
+    ``neighbours`` (robot -> peers, :func:`spp_service.planner.neighbours.neighbours`):
+    the pairs to evaluate; a pair that is not neighbours can never come within the
+    margin the relation was computed with, so it can neither overlap nor be the
+    cell's closest pair once a neighbour pair is within that margin. A state then
+    costs in proportion to its robot's neighbours, not to the cell's size. Default:
+    every pair.
     """
 
     def __init__(
-        self, params: RobotParams, placements: Sequence[Placement], period_s: float
+        self,
+        params: RobotParams,
+        placements: Sequence[Placement],
+        period_s: float,
+        neighbours: Mapping[str, Sequence[str]] | None = None,
     ) -> None:
         self._params = params
         self._placements = {p.robot: p for p in placements}
+        robots = list(self._placements)
+        self._peers: dict[str, tuple[str, ...]] = {
+            r: tuple(
+                o for o in robots if o != r and (neighbours is None or o in neighbours.get(r, ()))
+            )
+            for r in robots
+        }
         self._radii = np.asarray(params.radii_m, dtype=np.float64)
         self._period_s = period_s
         self._tracks: dict[str, _RobotTrack] = {p.robot: _RobotTrack() for p in placements}
@@ -136,8 +154,8 @@ class CellMonitor:
         self._capsules[state.robot] = capsules(
             self._params, np.asarray(place.base_m), place.yaw_rad, np.asarray(state.q)
         )
-        for other in self._placements:
-            if other != state.robot and other in self._capsules:
+        for other in self._peers[state.robot]:
+            if other in self._capsules:
                 self._evaluate(state.robot, other, state.stamp)
 
     def _evaluate(self, a: str, b: str, stamp: float) -> None:

@@ -61,6 +61,7 @@ from spp_service.ops.client import (
     RobotStatus,
 )
 from spp_service.planner import static_run
+from spp_service.planner.neighbours import neighbours
 from spp_service.security.pki import Pki, Role
 from spp_service.sim.simulation import trace_header
 from spp_service.sim.trace import TraceWriter
@@ -271,7 +272,13 @@ class CellRun:
             )
         self.robot_ids = all_ids[: options.robots]
         self.placements = _placements(self.cell, self.robot_ids)
-        self.monitor = CellMonitor(self.cell.robot, self.placements, options.tick_period_s)
+        # only pairs that can meet are evaluated: a state costs with its robot's neighbours
+        self.monitor = CellMonitor(
+            self.cell.robot,
+            self.placements,
+            options.tick_period_s,
+            neighbours=neighbours(self.cell),
+        )
         tables = {r: list(self.cell.placement(r).tables) for r in self.robot_ids}
         self.plan = job_plan(tables, options.jobs_per_robot, options.seed, options.max_delay_s)
         self.summary = CellSummary(
