@@ -151,16 +151,18 @@ def service_config(
     connect: Sequence[str],
     tick_period_s: float = 0.2,
     pki_dir: Path | None = None,
+    mode: str = "peer",
 ) -> ServiceConfig:
     """The validated config of one robot's service in the simulated cell.
 
     ``listen`` is this service's own endpoint, ``connect`` the runner's and
-    the other services' endpoints; ``pki_dir`` the cell's PKI folder (mutual
-    TLS and access control; the endpoints are then ``tls/``), None for plain
-    links. Paths (the PKI folder, a cell file) are made absolute here, from
-    the working directory: the config is read from the run folder, where a
-    relative path would name another place. Raises ConfigError naming any
-    bad field.
+    the other services' endpoints; ``mode`` ``"client"``: a client of the router
+    at ``connect`` (``listen`` empty, nothing else to connect to); ``pki_dir``
+    the cell's PKI folder (mutual TLS and access control; the endpoints are
+    then ``tls/``), None for plain links. Paths (the PKI folder, a cell file)
+    are made absolute here, from the working directory: the config is read
+    from the run folder, where a relative path would name another place.
+    Raises ConfigError naming any bad field.
     """
     if "/" in layout or layout.endswith(".toml"):
         layout = str(Path(layout).expanduser().resolve())
@@ -172,8 +174,8 @@ def service_config(
         "cell": {"name": cell_name, "layout": layout},
         "serial": {"port": str(files.link)},
         "zenoh": {
-            "mode": "peer",
-            "listen": [listen],
+            "mode": mode,
+            "listen": [listen] if listen else [],
             "connect": list(connect),
             "multicast_scouting": False,
             "pki_dir": str(pki_dir) if pki_dir is not None else None,

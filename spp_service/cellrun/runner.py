@@ -63,6 +63,7 @@ from spp_service.ops.client import (
 from spp_service.planner import static_run
 from spp_service.planner.neighbours import neighbours
 from spp_service.security.pki import Pki, Role
+from spp_service.security.router import DEFAULT_ROUTER_IDENTITY
 from spp_service.sim.simulation import trace_header
 from spp_service.sim.trace import TraceWriter
 from spp_service.wire import messages as msg
@@ -110,6 +111,10 @@ class CellRunOptions:
     console: str | None = None  # HOST:PORT of the operator console (loopback only), or None
     #: the robots to run by id (None: the layout's first ``robots``), e.g. an inventory's
     robot_ids: tuple[str, ...] | None = None
+    #: run the cell through a Zenoh router (``spp router``, a child like the others)
+    #: listening on ``listen``: the services and the runner connect to it as clients,
+    #: as robots, operators and observers do to a cell's router (docs/scale.md)
+    router: bool = False
     #: the people of a fresh PKI (None: operators ``identity`` and ``operator``, observer
     #: ``observer``); the runner's own ``identity`` is added as an operator when absent
     people: tuple[tuple[str, Role], ...] | None = None
@@ -224,6 +229,20 @@ class _TickStatsTrack:
             "busy_fraction_max": float(max(all_s)) / period_s if all_s else None,
             "per_robot": per_robot,
         }
+
+
+ROUTER_IDENTITY = DEFAULT_ROUTER_IDENTITY
+"""The router's identity in the cell's PKI (an observer, docs/scale.md)."""
+
+ROUTER_READY = "spp router: ready:"
+"""The line `spp router` prints once it listens (its READY_PREFIX)."""
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
 
 
 def _placements(cell: Cell, robots: list[str]) -> list[Placement]:
@@ -382,6 +401,31 @@ class CellRun:
                     raise ServiceError(f"{child.spec.name} made no pty link {files.link} in time")
                 await asyncio.sleep(0.02)
 
+    async def _start_router(self, folder: Path) -> None:
+        """Start ``spp router`` on the ``--listen`` endpoint and wait until it listens
+        (its ready line in its log); ServiceError when it exits or does not in time."""
+        assert self.supervisor is not None
+        argv = ["router", "--cell", self.options.name, "--listen", self.options.endpoint]
+        if self.pki is None:
+            argv.append("--insecure")
+        else:
+            argv += ["--pki", str(self.pki.folder), "--as", ROUTER_IDENTITY]
+        log_path = folder / "router.log"
+        child = await self.supervisor.start(
+            ChildSpec(name="router", argv=spp_command(*argv), log=log_path)
+        )
+        deadline = time.monotonic() + self.options.startup_timeout_s
+        # the child's log is a file; no cheap event for a line in it: look every 20 ms
+        while ROUTER_READY not in _read_text(log_path):
+            if not child.running:
+                raise ServiceError(
+                    self.supervisor.failure
+                    or f"spp router exited at start: {_read_text(log_path)[-500:]}"
+                )
+            if time.monotonic() > deadline:
+                raise ServiceError(f"spp router did not listen on {self.options.endpoint} in time")
+            await asyncio.sleep(0.02)
+
     async def _start_services(self, folder: Path) -> None:
         assert self.supervisor is not None
         ports = lay.free_tcp_ports(len(self.robot_ids))
@@ -393,17 +437,20 @@ class CellRun:
             files = lay.RobotFiles(rid, folder / rid)
             files.state_dir.mkdir(parents=True, exist_ok=True)
             connect = [self.options.endpoint, *(endpoints[o] for o in self.robot_ids if o != rid)]
+            if self.options.router:  # one link each, to the router
+                connect = [self.options.endpoint]
             config = lay.service_config(
                 rid,
                 self.options.name,
                 self.options.layout,
                 files,
-                endpoints[rid],
+                "" if self.options.router else endpoints[rid],
                 connect,
                 self.options.tick_period_s,
                 pki_dir=(
                     lay.robot_pki(self.pki.folder, rid, files.pki) if self.pki is not None else None
                 ),
+                mode="client" if self.options.router else "peer",
             )
             lay.write_service_config(config, files.config)
             await self.supervisor.start(
@@ -555,6 +602,8 @@ class CellRun:
                 people = list(opts.people)
                 if opts.identity not in {n for n, _ in people}:
                     people.insert(0, (opts.identity, Role.OPERATOR))
+            if opts.router and ROUTER_IDENTITY not in {n for n, _ in people}:
+                people.append((ROUTER_IDENTITY, Role.OBSERVER))  # docs/scale.md: an observer
             # the runner's own node forwards the requests of clients that join through it
             return Pki.init(folder / "pki", opts.name, robots + people, relays=[opts.identity])
         # absolute: the services' configs live in the run folder, elsewhere
@@ -563,6 +612,8 @@ class CellRun:
             raise ConfigError(f"--pki {opts.pki} is for cell {pki.cell!r}, not {opts.name!r}")
         for rid in self.robot_ids:
             pki.identity(rid)  # ConfigError naming what is missing
+        if opts.router:
+            pki.identity(ROUTER_IDENTITY)
         if pki.identity(opts.identity).role is not Role.OPERATOR:
             raise ConfigError(f"--as {opts.identity!r}: the cell runner must be an operator")
         relays = pki.relays()
@@ -583,14 +634,22 @@ class CellRun:
             stack.callback(self._remove_folder)
             _log.info("run folder", folder=str(self._folder))
             pki = self.pki = self._open_pki(self._folder)
+            supervisor = self.supervisor = Supervisor(on_exit=self._on_child_exit)
+            if self.options.router:
+                # the router first, listening where outside clients connect; stopped last
+                stack.push_async_callback(
+                    supervisor.stop_all, 5.0, [("service-",), ("controller-",), ("router",)]
+                )
+                await self._start_router(self._folder)
             # The listening session before any process: a taken --listen port
-            # fails at once.
+            # fails at once. Behind a router: a client of it.
+            router = self.options.router
             client = self._client = OperatorClient(
                 self.options.name,
                 ConnectOptions(
-                    endpoints=(),
-                    listen=(self.options.endpoint,),
-                    mode="peer",
+                    endpoints=(self.options.endpoint,) if router else (),
+                    listen=() if router else (self.options.endpoint,),
+                    mode="client" if router else "peer",
                     timeout_s=2.0,
                     pki=pki.folder if pki is not None else None,
                     identity=self.options.identity if pki is not None else None,
@@ -601,8 +660,10 @@ class CellRun:
                 # closed after the subscriptions and the children: it gets every state
                 # the monitor counts
                 self.recording = stack.enter_context(self._open_recording(self.options.record))
-            supervisor = self.supervisor = Supervisor(on_exit=self._on_child_exit)
-            stack.push_async_callback(supervisor.stop_all, 5.0, [("service-",), ("controller-",)])
+            if not self.options.router:
+                stack.push_async_callback(
+                    supervisor.stop_all, 5.0, [("service-",), ("controller-",)]
+                )
             stack.enter_context(client.subscribe_states(lambda s, t: self._on_state(loop, s, t)))
             stack.enter_context(client.subscribe_events(lambda e, t: self._on_event(loop, e, t)))
             stack.enter_context(client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)))

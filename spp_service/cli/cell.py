@@ -148,6 +148,7 @@ def _cell(args: argparse.Namespace) -> int:
         pki=args.pki,
         identity=args.identity,
         insecure=args.insecure,
+        router=args.router,
         duration_s=args.duration,
         trace=args.trace,
         record=args.record,
@@ -246,6 +247,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--insecure",
         action="store_true",
         help="plain TCP, no authentication or access control (debugging only; said at start)",
+    )
+    p.add_argument(
+        "--router",
+        action="store_true",
+        help="run the cell through a Zenoh router (spp router on --listen, its identity "
+        "'router' an observer in the PKI); services and the runner are its clients",
     )
     p.add_argument(
         "--duration",
