@@ -5,16 +5,20 @@ simulations of the paper's cell (r1, r2, r3 with the paper's strategies),
 one batch = one simulation of ``--batch-tasks`` tasks per robot, seeds from
 ``batch_seeds(seed, i)``. The same batches run in-process, on the local
 process pool (2 workers) and on a Dask ``LocalCluster`` with 1 and 2
-single-threaded worker processes (loopback, dashboard off). For each
-executor the script prints the median wall time of ``--repeats`` maps (the
-executor is started once, before timing; its start-up is printed apart —
-the local pool starts its processes lazily, inside the untimed warm-up),
+single-threaded worker processes (loopback, dashboard off). Every executor
+is started and warmed up first (its start-up printed apart — the local pool
+starts its processes lazily, inside the untimed warm-up); then the maps are
+timed in turns, one of each executor per repeat, so that every repeat compares
+them within the same minute of a shared machine. For each executor the script
+prints the median wall time of ``--repeats`` maps,
 the throughput in batches per second, and the Dask 2-worker / 1-worker
 ratio. It also checks that every executor returned bit-identical results.
 
 ``--size`` first measures what a batch costs on this machine and sizes the
-batches with :func:`spp_service.offline.executor.batch_units` so that
-scheduling stays under 5 % of a batch: the compute per simulated task
+batches: :func:`spp_service.offline.executor.batch_units` with a batch's own
+cost (its serialisation; the round trip is paid per chunk), then as many
+batches as fill whole chunks, a multiple of ``CHUNKS_PER_WORKER`` x 2 workers,
+so both workers get the same work. It measures the compute per simulated task
 (one task per robot, in-process), the Dask round trip of an empty task
 (a map of ``CHUNKS_PER_WORKER`` items on one worker, one task each, submitted
 together: submit, schedule, run, gather, per task) and the pickled size and time
@@ -44,6 +48,7 @@ cores shared with other work); nothing here is asserted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -76,33 +81,58 @@ def _specs(batches: int, batch_tasks: int) -> list[SimSpec]:
     return [spec] * batches
 
 
-def _measure(
-    name: str, dask: str | None, workers: int, specs: list[SimSpec], repeats: int, seed: int
-) -> tuple[dict[str, Any], list[BatchOutcome]]:
-    load = round(os.getloadavg()[0], 2)
-    began = time.perf_counter()
-    with open_executor(dask=dask, workers=workers) as executor:
-        startup_s = time.perf_counter() - began
-        # every worker started and its imports and kernels loaded before timing (a pool
-        # sized for one item would be started again, larger, inside the first timed map)
-        map_seeded(executor, evaluate_batch, specs[:1] * workers, seed)
-        walls, results = [], []
+EXECUTORS: tuple[tuple[str, str | None, int], ...] = (
+    ("in-process", None, 1),
+    ("local pool", None, 2),
+    ("dask LocalCluster", "local", 1),
+    ("dask LocalCluster", "local", 2),
+)
+
+
+def _measure_all(
+    specs: list[SimSpec], repeats: int, seed: int
+) -> tuple[list[dict[str, Any]], list[list[BatchOutcome]]]:
+    """Every executor of :data:`EXECUTORS` started and warmed up first, then the maps timed
+    in turns (in-process, pool, Dask 1, Dask 2, in-process, ...): each repeat compares
+    the executors within the same minute of a shared machine."""
+    with contextlib.ExitStack() as stack:
+        opened = []
+        for _name, dask, workers in EXECUTORS:
+            began = time.perf_counter()
+            executor = open_executor(dask=dask, workers=workers)
+            stack.enter_context(executor)
+            startup_s = time.perf_counter() - began
+            # every worker started and its imports and kernels loaded before timing (a
+            # pool sized for one item would be started again, larger, inside a timed map)
+            map_seeded(executor, evaluate_batch, specs[:1] * workers, seed)
+            opened.append((executor, startup_s))
+        walls: list[list[float]] = [[] for _ in EXECUTORS]
+        loads: list[list[float]] = [[] for _ in EXECUTORS]
+        results: list[list[BatchOutcome]] = [[] for _ in EXECUTORS]
         for _ in range(repeats):
-            t0 = time.perf_counter()
-            results = map_seeded(executor, evaluate_batch, specs, seed)
-            walls.append(time.perf_counter() - t0)
-    median = statistics.median(walls)
-    row = {
-        "executor": name,
-        "workers": workers,
-        "startup_s": round(startup_s, 3),
-        "median_s": round(median, 3),
-        "walls_s": [round(w, 3) for w in walls],
-        "batches_per_s": round(len(specs) / median, 3),
-        "load_1min": load,
-        "load_1min_end": round(os.getloadavg()[0], 2),
-    }
-    return row, results
+            for i, (executor, _startup) in enumerate(opened):
+                loads[i].append(round(os.getloadavg()[0], 2))
+                t0 = time.perf_counter()
+                results[i] = map_seeded(executor, evaluate_batch, specs, seed)
+                walls[i].append(time.perf_counter() - t0)
+    rows = []
+    for (name, _dask, workers), (_executor, startup_s), w, ld in zip(
+        EXECUTORS, opened, walls, loads, strict=True
+    ):
+        median = statistics.median(w)
+        rows.append(
+            {
+                "executor": name,
+                "workers": workers,
+                "startup_s": round(startup_s, 3),
+                "median_s": round(median, 3),
+                "walls_s": [round(x, 3) for x in w],
+                "batches_per_s": round(len(specs) / median, 3),
+                "load_1min": ld[0],
+                "load_1min_end": ld[-1],
+            }
+        )
+    return rows, results
 
 
 def _noop(x: int) -> int:
@@ -129,8 +159,19 @@ def _sizing(tasks: int, workers: int) -> dict[str, Any]:
             executor.map(_noop, list(range(CHUNKS_PER_WORKER)))
             rounds.append((time.perf_counter() - t0) / CHUNKS_PER_WORKER)
     sched_s = statistics.median(rounds)
-    per_batch = batch_units(tasks, unit_s, sched_s + ser_s, workers)
+    # The executors send a chunk of batches per task (CHUNKS_PER_WORKER a worker): the
+    # round trip is paid per chunk, a batch's own cost is its serialisation. So: the
+    # smallest batch whose serialisation stays under the share, then as many batches
+    # as make whole chunks (a multiple of CHUNKS_PER_WORKER x workers, so every worker
+    # gets the same work), and the share of the chunks' round trips in a worker's work.
+    per_batch = batch_units(tasks, unit_s, ser_s, workers)
+    chunks = CHUNKS_PER_WORKER * workers
+    batches = max(chunks, -(-max(1, tasks // per_batch) // chunks) * chunks)
+    per_batch = max(1, tasks // batches)
+    worker_work = batches * per_batch * unit_s / workers
     return {
+        "batches": batches,
+        "chunk_round_trips_share": round(CHUNKS_PER_WORKER * sched_s / worker_work, 4),
         "unit_s": round(unit_s, 5),
         "sched_s_per_task": round(sched_s, 5),
         "ser_s_per_task": round(ser_s, 5),
@@ -193,18 +234,9 @@ def main() -> None:
     if args.size:
         sizing = _sizing(args.tasks, 2)
         args.batch_tasks = sizing["batch_tasks"]
-        args.batches = max(1, args.tasks // args.batch_tasks)
+        args.batches = sizing["batches"]
     specs = _specs(args.batches, args.batch_tasks)
-    rows, outputs = [], []
-    for name, dask, workers in (
-        ("in-process", None, 1),
-        ("local pool", None, 2),
-        ("dask LocalCluster", "local", 1),
-        ("dask LocalCluster", "local", 2),
-    ):
-        row, results = _measure(name, dask, workers, specs, args.repeats, args.seed)
-        rows.append(row)
-        outputs.append(results)
+    rows, outputs = _measure_all(specs, args.repeats, args.seed)
     identical = all(o == outputs[0] for o in outputs)
     inline = rows[0]["median_s"]
     dask1, dask2 = rows[2]["median_s"], rows[3]["median_s"]
