@@ -29,7 +29,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Literal, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar, cast
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
@@ -339,6 +339,14 @@ def _timed_alone(item: tuple[SimSpec, int]) -> tuple[tuple[AloneOutcome, ...], f
     return result, time.perf_counter() - t0
 
 
+def _timed_item(
+    item: tuple[str, SimSpec, int],
+) -> tuple[BatchResult, float] | tuple[tuple[AloneOutcome, ...], float]:
+    """A row's run (``"row"``) or a field row's alone runs (``"alone"``), timed."""
+    kind, spec, seed = item
+    return _timed_run((spec, seed)) if kind == "row" else _timed_alone((spec, seed))
+
+
 DirectTime = Literal["free-space", "m-line"]
 """What a field row's tasks are measured against: the field's own free-space time (the
 default, :mod:`spp_service.sim.field_time`) or the M-line time, as the strategy planner's."""
@@ -458,9 +466,13 @@ def run_rows(
         specs = [with_free_space_rule(spec, seed) for spec in specs]
     alone_at = [i for i, r in enumerate(rows) if alone and r.spec.planner.is_field]
     runner = mapper if mapper is not None else InlineMapper()
-    items: list[tuple[SimSpec, int]] = [(spec, seed) for spec in specs]
-    runs = runner.map(_timed_run, items)
-    alone_runs = runner.map(_timed_alone, [(rows[i].spec, seed) for i in alone_at])
+    # one map of every run, the rows first and the alone runs after them: a pool takes
+    # the next one as soon as a worker is free (no wait for the rows' slowest one)
+    items: list[tuple[str, SimSpec, int]] = [("row", spec, seed) for spec in specs]
+    items += [("alone", rows[i].spec, seed) for i in alone_at]
+    done = runner.map(_timed_item, items)
+    runs = [cast(tuple[BatchResult, float], r) for r in done[: len(specs)]]
+    alone_runs = [cast(tuple[tuple[AloneOutcome, ...], float], r) for r in done[len(specs) :]]
     alone_of = dict(zip(alone_at, alone_runs, strict=True))
     out = []
     for i, (row, (result, wall)) in enumerate(zip(rows, runs, strict=True)):
