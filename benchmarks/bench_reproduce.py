@@ -57,31 +57,32 @@ def _load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
-def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float]:
-    """``run_batch`` on the named simulator, timed (the function the pool maps)."""
+def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float, float]:
+    """``run_batch`` on the named simulator: result, wall and CPU seconds (the function the
+    pool maps)."""
     spec, seed, tick = item
     chosen, motion = simulation._fused, potential_fields.COMPILED_MOTION_TEST
     if tick == "python":
         simulation._fused = lambda *_: False
     potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = run_batch(spec, seed)
-        return result, time.perf_counter() - t0
+        return result, time.perf_counter() - t0, time.process_time() - c0
     finally:
         simulation._fused = chosen
         potential_fields.COMPILED_MOTION_TEST = motion
 
 
-def _run_alone(item: tuple[SimSpec, int, str]) -> tuple[tuple[AloneOutcome, ...], float]:
+def _run_alone(item: tuple[SimSpec, int, str]) -> tuple[tuple[AloneOutcome, ...], float, float]:
     """A field row's alone runs (``spp reproduce``'s default) on the named simulator, timed."""
     spec, seed, tick = item
     motion = potential_fields.COMPILED_MOTION_TEST
     potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = alone_outcomes(spec, seed)
-        return result, time.perf_counter() - t0
+        return result, time.perf_counter() - t0, time.process_time() - c0
     finally:
         potential_fields.COMPILED_MOTION_TEST = motion
 
@@ -92,13 +93,15 @@ def _table(specs: list[SimSpec], seed: int, workers: int, tick: str) -> dict[str
     load = _load()
     t0 = time.perf_counter()
     with open_executor(workers=workers) as executor:
-        executor.map(_run, [(spec, seed, tick) for spec in specs])
+        runs = executor.map(_run, [(spec, seed, tick) for spec in specs])
         fields = [spec for spec in specs if spec.planner.is_field]
-        executor.map(_run_alone, [(spec, seed, tick) for spec in fields])
+        alone = executor.map(_run_alone, [(spec, seed, tick) for spec in fields])
     return {
         "tick": tick,
         "workers": workers,
         "wall_s": round(time.perf_counter() - t0, 3),
+        # CPU of the runs themselves (in their processes; start-up not counted)
+        "runs_cpu_s": round(sum(r[2] for r in runs) + sum(a[2] for a in alone), 3),
         "load_1min": load,
     }
 
@@ -137,6 +140,9 @@ def main() -> None:
         walls: dict[str, dict[str, list[float]]] = {
             t: {"audit": [], "no_audit": [], "alone": []} for t in ticks_run
         }
+        cpus: dict[str, dict[str, list[float]]] = {
+            t: {"audit": [], "no_audit": [], "alone": []} for t in ticks_run
+        }
         loads: list[float] = []
         tasks: dict[str, object] = {}
         alone: dict[str, object] = {}
@@ -146,13 +152,15 @@ def main() -> None:
                 for audit in (True, False):
                     loads.append(_load())
                     spec = dataclasses.replace(row_spec, audit=audit)
-                    result, wall = _run((spec, args.seed, tick))
+                    result, wall, cpu = _run((spec, args.seed, tick))
                     walls[tick]["audit" if audit else "no_audit"].append(wall)
+                    cpus[tick]["audit" if audit else "no_audit"].append(cpu)
                     tasks[tick] = (result.tasks, result.audit) if audit else tasks.get(tick)
                     ticks = result.ticks
                 if row.spec.planner.is_field:
-                    alone[tick], wall = _run_alone((row.spec, args.seed, tick))
+                    alone[tick], wall, cpu = _run_alone((row.spec, args.seed, tick))
                     walls[tick]["alone"].append(wall)
+                    cpus[tick]["alone"].append(cpu)
         entry: dict[str, Any] = {"name": row.name, "ticks": ticks, "load_1min": loads}
         for tick in ticks_run:
             with_audit = statistics.median(walls[tick]["audit"])
@@ -162,14 +170,18 @@ def main() -> None:
                 "wall_no_audit_s": round(without, 3),
                 "ticks_per_s": round(ticks / without, 1),
                 "audit_share": round(1.0 - without / with_audit, 3),
+                "cpu_s": round(statistics.median(cpus[tick]["audit"]), 3),
+                "cpu_no_audit_s": round(statistics.median(cpus[tick]["no_audit"]), 3),
             }
             if walls[tick]["alone"]:
                 entry[tick]["alone_s"] = round(statistics.median(walls[tick]["alone"]), 3)
+                entry[tick]["alone_cpu_s"] = round(statistics.median(cpus[tick]["alone"]), 3)
         first, last = ticks_run[0], ticks_run[-1]
         entry["speedup_no_audit"] = round(
             entry[first]["wall_no_audit_s"] / entry[last]["wall_no_audit_s"], 2
         )
         entry["speedup_with_audit"] = round(entry[first]["wall_s"] / entry[last]["wall_s"], 2)
+        entry["cpu_speedup_with_audit"] = round(entry[first]["cpu_s"] / entry[last]["cpu_s"], 2)
         # the task records and the audit (overlaps, distances) of every simulator agree
         entry["identical_tasks"] = all(tasks[t] == tasks[first] for t in ticks_run)
         if alone:
