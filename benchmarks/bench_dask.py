@@ -16,13 +16,15 @@ ratio. It also checks that every executor returned bit-identical results.
 
 ``--size`` first measures what a batch costs on this machine and sizes the
 batches: :func:`spp_service.offline.executor.batch_units` with a batch's own
-cost (its serialisation; the round trip is paid per chunk), then as many
-batches as fill whole chunks, a multiple of ``CHUNKS_PER_WORKER`` x 2 workers,
-so both workers get the same work. It measures the compute per simulated task
-(one task per robot, in-process), the Dask round trip of an empty task
-(a map of ``CHUNKS_PER_WORKER`` items on one worker, one task each, submitted
-together: submit, schedule, run, gather, per task) and the pickled size and time
-of one batch's arguments and result (serialisation). The executors cut a map
+cost (its fixed part — workload, scenes, subspaces, result — and its
+serialisation; the round trip is paid per chunk), then the batches rounded
+down to whole chunks, a multiple of ``CHUNKS_PER_WORKER`` x 2 workers, so
+both workers get the same work. It measures the compute per simulated task
+and a batch's fixed part (batches of 1 and 4 tasks per robot, in-process),
+the Dask round trip of an empty task (a map of ``CHUNKS_PER_WORKER`` items
+on one worker, one task each, submitted together: submit, schedule, run,
+gather, per task) and the pickled size and time of one batch's arguments and
+result (serialisation). The executors cut a map
 into chunks (about ``CHUNKS_PER_WORKER`` per worker, one Dask task each), so
 the round trip is paid per chunk, not per batch. From those it prints a model
 of the wall time of B batches on N single-threaded workers, C = min(B, 4 N)
@@ -143,9 +145,16 @@ def _sizing(tasks: int, workers: int) -> dict[str, Any]:
     """Measure unit cost, scheduling and serialisation; size the batches; the model."""
     probe = _specs(1, 4)[0]
     evaluate_batch(probe, 0)  # imports and compiled code loaded
+    one = _specs(1, 1)[0]
+    t0 = time.perf_counter()
+    evaluate_batch(one, 1)
+    t_one = time.perf_counter() - t0
     t0 = time.perf_counter()
     outcome = evaluate_batch(probe, 1)
-    unit_s = (time.perf_counter() - t0) / 4
+    t_four = time.perf_counter() - t0
+    # a batch costs a fixed part (its workload, scenes, subspaces, result) plus its tasks
+    unit_s = max((t_four - t_one) / 3, 1e-6)
+    fixed_s = max(t_one - unit_s, 0.0)
     batch = SeededBatch(evaluate_batch, probe, batch_seed(1, 0))
     t0 = time.perf_counter()
     payload = pickle.dumps(batch) + pickle.dumps(outcome)
@@ -164,12 +173,13 @@ def _sizing(tasks: int, workers: int) -> dict[str, Any]:
     # smallest batch whose serialisation stays under the share, then as many batches
     # as make whole chunks (a multiple of CHUNKS_PER_WORKER x workers, so every worker
     # gets the same work), and the share of the chunks' round trips in a worker's work.
-    per_batch = batch_units(tasks, unit_s, ser_s, workers)
+    per_batch = batch_units(tasks, unit_s, fixed_s + ser_s, workers)
     chunks = CHUNKS_PER_WORKER * workers
-    batches = max(chunks, -(-max(1, tasks // per_batch) // chunks) * chunks)
+    batches = max(chunks, (max(1, tasks // per_batch) // chunks) * chunks)
     per_batch = max(1, tasks // batches)
     worker_work = batches * per_batch * unit_s / workers
     return {
+        "batch_fixed_s": round(fixed_s, 5),
         "batches": batches,
         "chunk_round_trips_share": round(CHUNKS_PER_WORKER * sched_s / worker_work, 4),
         "unit_s": round(unit_s, 5),
@@ -177,14 +187,15 @@ def _sizing(tasks: int, workers: int) -> dict[str, Any]:
         "ser_s_per_task": round(ser_s, 5),
         "ser_bytes_per_task": len(payload),
         "batch_tasks": per_batch,
-        "scheduling_share": round((sched_s + ser_s) / (per_batch * unit_s), 4),
+        # a batch's own overhead (fixed part and serialisation) over its tasks' compute
+        "batch_overhead_share": round((fixed_s + ser_s) / (per_batch * unit_s), 4),
         "target_share": MAX_SCHEDULING_SHARE,
     }
 
 
 def _model(sizing: dict[str, Any], batches: int, workers: int) -> dict[str, Any]:
     """T(N) = C t_task + ceil(C / N) (B / C) (t_batch + t_ser), C = min(B, 4 N) chunks."""
-    t_batch = sizing["batch_tasks"] * sizing["unit_s"]
+    t_batch = sizing["batch_fixed_s"] + sizing["batch_tasks"] * sizing["unit_s"]
     task, ser = sizing["sched_s_per_task"], sizing["ser_s_per_task"]
     chunks = min(batches, CHUNKS_PER_WORKER * workers)
     per_chunk = batches / chunks
@@ -208,7 +219,7 @@ def _model(sizing: dict[str, Any], batches: int, workers: int) -> dict[str, Any]
 
 def _scaling_limit(sizing: dict[str, Any], batches: int) -> dict[str, Any]:
     """Where more workers stop paying: the chunks' scheduling as long as the compute share."""
-    t_batch = sizing["batch_tasks"] * sizing["unit_s"]
+    t_batch = sizing["batch_fixed_s"] + sizing["batch_tasks"] * sizing["unit_s"]
     total = batches * t_batch
     task = max(sizing["sched_s_per_task"], 1e-9)
     n_star = math.sqrt(total / (CHUNKS_PER_WORKER * task))
