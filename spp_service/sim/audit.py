@@ -38,9 +38,11 @@ header (the cell's tables), with the exact segment–box distance.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
@@ -210,11 +212,67 @@ def segment_box_distance(p0: Array, p1: Array, box: TraceBox) -> Array:
     a_flat = np.broadcast_to(a_all, shape).reshape(-1, 3)
     b_flat = np.broadcast_to(b_all, shape).reshape(-1, 3)
     out = np.empty(a_flat.shape[0])
-    for lo in range(0, a_flat.shape[0], _BOX_CHUNK):  # chunks small enough to stay in cache
-        chunk = slice(lo, lo + _BOX_CHUNK)
-        out[chunk] = _local_box_distance(a_flat[chunk], b_flat[chunk], half)
+    if COMPILED_BOX_DISTANCE:
+        _compiled_box_distance(
+            np.ascontiguousarray(a_flat), np.ascontiguousarray(b_flat), half, out
+        )
+    else:
+        for lo in range(0, a_flat.shape[0], _BOX_CHUNK):  # chunks that stay in cache
+            chunk = slice(lo, lo + _BOX_CHUNK)
+            out[chunk] = _local_box_distance(a_flat[chunk], b_flat[chunk], half)
     result: Array = out.reshape(shape[:-1])
     return result
+
+
+COMPILED_BOX_DISTANCE = True
+"""Whether :func:`segment_box_distance` runs :func:`_compiled_box_distance` (``False``:
+the numpy routine :func:`_local_box_distance`, the reference it is held to)."""
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
+    """:func:`_local_box_distance` compiled, segment by segment, into ``out`` (k,).
+
+    The audit's own routine, not the model's: the same pieces, knots and clipped
+    stationary points in the same arithmetic order as the numpy routine (its
+    three-term dot products summed as numpy's ``einsum`` sums them here, first
+    and third term first), so the distances are the same bit for bit
+    (tests/sim/test_audit_compiled.py holds it to the numpy routine).
+    """
+    knots = np.empty(8)
+    alpha = np.empty(3)
+    beta = np.empty(3)
+    for r in range(a.shape[0]):
+        knots[0] = 0.0
+        knots[1] = 1.0
+        for side_index in range(2):
+            for i in range(3):
+                face = -half[i] if side_index == 0 else half[i]
+                c = (face - a[r, i]) / b[r, i]
+                knots[2 + 3 * side_index + i] = min(max(c, 0.0), 1.0) if math.isfinite(c) else 0.0
+        knots.sort()
+        best = np.inf
+        for piece in range(7):
+            lo, hi = knots[piece], knots[piece + 1]
+            middle_t = 0.5 * (lo + hi)
+            for i in range(3):
+                middle = a[r, i] + middle_t * b[r, i]
+                side = (1.0 if middle > half[i] else 0.0) - (1.0 if middle < -half[i] else 0.0)
+                alpha[i] = side * a[r, i] - abs(side) * half[i]
+                beta[i] = side * b[r, i]
+            bb = (beta[0] * beta[0] + beta[2] * beta[2]) + beta[1] * beta[1]
+            if bb > 0.0:
+                t = -((alpha[0] * beta[0] + alpha[2] * beta[2]) + alpha[1] * beta[1]) / bb
+            else:
+                t = lo
+            t = min(max(t, lo), hi)
+            g0 = alpha[0] + beta[0] * t
+            g1 = alpha[1] + beta[1] * t
+            g2 = alpha[2] + beta[2] * t
+            squared = (g0 * g0 + g2 * g2) + g1 * g1
+            if squared < best:
+                best = squared
+        out[r] = math.sqrt(best)
 
 
 _BOX_CHUNK = 2048  # segments per chunk of :func:`segment_box_distance`
