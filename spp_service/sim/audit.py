@@ -34,6 +34,11 @@ collision-free under the capsule model.
 
 Boxes: every capsule of every robot is checked against every box of the
 header (the cell's tables), with the exact segment–box distance.
+
+The distances run compiled (numba, this module's own kernels, not the model's):
+the same routines in the same arithmetic order as their numpy versions, which
+stay as the reference (:data:`COMPILED_BOX_DISTANCE`); the results are the
+same bit for bit.
 """
 
 from __future__ import annotations
@@ -225,8 +230,10 @@ def segment_box_distance(p0: Array, p1: Array, box: TraceBox) -> Array:
 
 
 COMPILED_BOX_DISTANCE = True
-"""Whether :func:`segment_box_distance` runs :func:`_compiled_box_distance` (``False``:
-the numpy routine :func:`_local_box_distance`, the reference it is held to)."""
+"""Whether the audit's distances run compiled — :func:`segment_box_distance` through
+:func:`_compiled_box_distance`, a robot pair's through :func:`_compiled_pair_distance`
+(``False``: the numpy routines :func:`_local_box_distance` and :func:`segment_distance`,
+the references they are held to)."""
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -366,18 +373,92 @@ def _pair_distance(
     if ib is not None and qb is not None:
         rb = header.robots[ib]
         sb, eb = segments_b if segments_b is not None else _segments(rb, qb)
-        rad_b = np.asarray(rb.radii_m)
+        rad_b = np.asarray(rb.radii_m, dtype=np.float64)
+        out: Array = np.empty(sa.shape[0])
+        if COMPILED_BOX_DISTANCE:
+            _compiled_pair_distance(
+                np.ascontiguousarray(sa),
+                np.ascontiguousarray(ea),
+                np.ascontiguousarray(sb),
+                np.ascontiguousarray(eb),
+                np.asarray(rad_a, dtype=np.float64),
+                rad_b,
+                out,
+            )
+            return out
         d = segment_distance(
             sa[:, :, None, :], ea[:, :, None, :], sb[:, None, :, :], eb[:, None, :, :]
         )
         d = d - rad_a[None, :, None] - rad_b[None, None, :]
-        out: Array = d.reshape(d.shape[0], -1).min(axis=1)
+        out[:] = d.reshape(d.shape[0], -1).min(axis=1)
         return out
     assert box is not None
     links = list(pair.links)
     d = segment_box_distance(sa[:, links], ea[:, links], box) - rad_a[None, links]
-    out = d.min(axis=1)
-    return out
+    result: Array = d.min(axis=1)
+    return result
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _dot3(x0: float, x1: float, x2: float, y0: float, y1: float, y2: float) -> float:
+    """A three-term dot product summed as numpy's ``einsum`` sums it (first and third first)."""
+    return (x0 * y0 + x2 * y2) + x1 * y1
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compiled_segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> float:
+    """:func:`segment_distance` of one pair of segments (3,), the same arithmetic."""
+    d10, d11, d12 = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+    d20, d21, d22 = q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2]
+    r0, r1, r2 = p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2]
+    a = _dot3(d10, d11, d12, d10, d11, d12)
+    e = _dot3(d20, d21, d22, d20, d21, d22)
+    b = _dot3(d10, d11, d12, d20, d21, d22)
+    c = _dot3(d10, d11, d12, r0, r1, r2)
+    f = _dot3(d20, d21, d22, r0, r1, r2)
+    inv_a = 1.0 / a if a > _EPS else 0.0
+    inv_e = 1.0 / e if e > _EPS else 0.0
+    denom = a * e - b * b
+    interior_ok = denom > _PARALLEL * a * e
+    inv_d = 1.0 / denom if interior_ok else 0.0
+    si = (b * f - c * e) * inv_d
+    ti = (a * f - b * c) * inv_d
+    inside = interior_ok and si >= 0 and si <= 1 and ti >= 0 and ti <= 1
+    best = np.inf
+    for k in range(5):
+        if k == 0:
+            s_, t_ = 0.0, min(max(f * inv_e, 0.0), 1.0)
+        elif k == 1:
+            s_, t_ = 1.0, min(max((f + b) * inv_e, 0.0), 1.0)
+        elif k == 2:
+            s_, t_ = min(max(-c * inv_a, 0.0), 1.0), 0.0
+        elif k == 3:
+            s_, t_ = min(max((b - c) * inv_a, 0.0), 1.0), 1.0
+        else:
+            s_, t_ = (si, ti) if inside else (0.0, 0.0)
+        x0 = r0 + s_ * d10 - t_ * d20
+        x1 = r1 + s_ * d11 - t_ * d21
+        x2 = r2 + s_ * d12 - t_ * d22
+        dist = math.sqrt(_dot3(x0, x1, x2, x0, x1, x2))
+        best = dist if k == 0 else min(best, dist)
+    return best
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compiled_pair_distance(
+    sa: Array, ea: Array, sb: Array, eb: Array, rad_a: Array, rad_b: Array, out: Array
+) -> None:
+    """The robot-pair branch of :func:`_pair_distance` compiled into ``out`` (n,): every
+    capsule of a (n, 4, 3) against every one of b, less both radii, the smallest."""
+    for n in range(sa.shape[0]):
+        best = np.inf
+        for i in range(sa.shape[1]):
+            for j in range(sb.shape[1]):
+                d = _compiled_segment_distance(sa[n, i], ea[n, i], sb[n, j], eb[n, j])
+                d = d - rad_a[i] - rad_b[j]
+                if d < best:
+                    best = d
+        out[n] = best
 
 
 def audit_trace(

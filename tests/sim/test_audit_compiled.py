@@ -1,4 +1,5 @@
-"""The audit's compiled segment-box distance against its numpy routine, bit for bit."""
+"""The audit's compiled distances (segment-box, robot pair) against its numpy routines,
+bit for bit."""
 
 from __future__ import annotations
 
@@ -10,8 +11,12 @@ import pytest
 from spp_service.model.cell import load_cell
 from spp_service.sim import audit
 from spp_service.sim.audit import _compiled_box_distance, _local_box_distance
-from spp_service.sim.simulation import run_batch
+from spp_service.sim.simulation import run_batch, trace_header
 from spp_service.sim.tables import table3_rows
+
+
+def audit_header(cell: object) -> audit.TraceHeader:
+    return trace_header(cell, ("r1", "r2", "r3"))  # type: ignore[arg-type]
 
 
 def test_the_compiled_box_distance_is_the_numpy_routines_bit_for_bit() -> None:
@@ -41,3 +46,20 @@ def test_a_rows_audit_is_the_same_with_the_compiled_distance(
     assert fast == slow
     assert float(fast.min_box_distance_m).hex() == float(slow.min_box_distance_m).hex()
     assert float(fast.min_lower_bound_m).hex() == float(slow.min_lower_bound_m).hex()
+
+
+@pytest.mark.parametrize("n", [1, 7, 63, 4000])
+def test_the_compiled_robot_pair_distance_is_numpys_bit_for_bit(
+    n: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell = load_cell("paper-1.1")
+    header = audit_header(cell)
+    rng = np.random.default_rng(n)
+    lower, upper = np.asarray(cell.robot.lower_rad), np.asarray(cell.robot.upper_rad)
+    qa = rng.uniform(lower, upper, (n, 5))
+    qb = rng.uniform(lower, upper, (n, 5))
+    pair = audit._Pair(0, 1, None, "r1", "r2")
+    got = audit._pair_distance(header, pair, qa, qb)
+    monkeypatch.setattr(audit, "COMPILED_BOX_DISTANCE", False)
+    want = audit._pair_distance(header, pair, qa, qb)
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
