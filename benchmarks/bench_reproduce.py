@@ -9,11 +9,13 @@ Usage::
 The simulators (``--ticks``) run the same rows in the same minutes, alternately,
 ``--rounds`` times each: ``python`` is the reference tick (every decision through
 ``Scene``, ``plan_step`` and the capsules in Python; the potential-field rows
-always take it); ``before`` the simulator before the fields' motion test was
-compiled (the strategy tick of :mod:`spp_service.sim.compiled_tick`, the fields'
-motion test in numpy); ``compiled`` the simulator now (the motion test of
-:mod:`spp_service.sim.compiled_field`). All give the same outcome bit for bit
-(tests/sim/test_simulation_speed.py, tests/sim/test_compiled_field.py); the
+always take it); ``before`` the simulator before the fields' motion test and the
+audit's distances were compiled (the strategy tick of
+:mod:`spp_service.sim.compiled_tick`, those two in numpy); ``compiled`` the
+simulator now (the motion test of :mod:`spp_service.sim.compiled_field`, the
+audit's compiled distances). All give the same outcome bit for bit
+(tests/sim/test_simulation_speed.py, tests/sim/test_compiled_field.py,
+tests/sim/test_audit_compiled.py); the
 script checks the task records, audits and alone runs of each row agree too.
 
 Printed, as one JSON document:
@@ -42,6 +44,7 @@ from typing import Any
 
 from spp_service.model.cell import load_cell
 from spp_service.offline.executor import open_executor
+from spp_service.sim import audit as sim_audit
 from spp_service.sim import potential_fields, simulation
 from spp_service.sim.field_time import AloneOutcome, alone_outcomes, with_free_space_rule
 from spp_service.sim.simulation import BatchResult, SimSpec, run_batch
@@ -49,8 +52,8 @@ from spp_service.sim.tables import table3_rows
 
 TICKS = ("python", "before", "compiled")
 """The simulators compared: ``python`` the reference tick everywhere; ``before`` the
-simulator before the fields' motion test was compiled (the strategy tick compiled, the
-fields' motion test in numpy); ``compiled`` the simulator now."""
+simulator before the fields' motion test and the audit's distances were compiled (the
+strategy tick compiled, those two in numpy); ``compiled`` the simulator now."""
 
 
 def _load() -> float:
@@ -62,9 +65,11 @@ def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float, float]:
     pool maps)."""
     spec, seed, tick = item
     chosen, motion = simulation._fused, potential_fields.COMPILED_MOTION_TEST
+    distances = sim_audit.COMPILED_BOX_DISTANCE
     if tick == "python":
         simulation._fused = lambda *_: False
     potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
+    sim_audit.COMPILED_BOX_DISTANCE = tick == "compiled"
     try:
         t0, c0 = time.perf_counter(), time.process_time()
         result = run_batch(spec, seed)
@@ -72,6 +77,7 @@ def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float, float]:
     finally:
         simulation._fused = chosen
         potential_fields.COMPILED_MOTION_TEST = motion
+        sim_audit.COMPILED_BOX_DISTANCE = distances
 
 
 def _run_alone(item: tuple[SimSpec, int, str]) -> tuple[tuple[AloneOutcome, ...], float, float]:
