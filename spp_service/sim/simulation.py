@@ -65,7 +65,7 @@ from spp_service.planner.params import TICK_S, default_step_params
 from spp_service.planner.step import _COMPILED_BEHAVIOUR as COMPILED_BEHAVIOUR
 from spp_service.planner.step import StepParams, StepResult
 from spp_service.planner.subspace import Strategy
-from spp_service.sim import compiled_tick
+from spp_service.sim import compiled_loop, compiled_tick
 from spp_service.sim.audit import AuditReport, audit_trace
 from spp_service.sim.fault_rule import (
     CAUSE_DEADLINE,
@@ -333,6 +333,10 @@ class _Placed:
             starts, ends = caps
             low = float(min(starts[1, 2], starts[2, 2], ends[1, 2], ends[2, 2]))
             near = tuple(low - top <= self.margin_m for top in self.arm_box_tops_m)
+        return self.empty_for(near)
+
+    def empty_for(self, near: tuple[bool, ...]) -> Scene:
+        """The scene without obstacles with the arm boxes ``near`` marks."""
         empty = self._scenes.get(near)
         if empty is None:
             boxes = self.valid_boxes + tuple(
@@ -459,7 +463,14 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     caps_now = [placed[i].capsules(robots[i].q) for i in range(n)]
     gaps = _pairwise_clearance(caps_now, radii)
     if _fused(spec, placed, robots):
-        k = _run_fused(spec, robots, placed, order_rng, reach, radii, caps_now, records, trajectory)
+        run = _run_fused
+        if (
+            COMPILED_LOOP
+            and spec.start is StartMode.STAGGERED
+            and len({len(p.arm_boxes) for p in placed}) == 1
+        ):
+            run = _run_compiled
+        k = run(spec, robots, placed, order_rng, reach, radii, caps_now, records, trajectory)
     else:
         k = _run_reference(
             spec, robots, placed, order_rng, reach, radii, caps_now, gaps, records, trajectory
@@ -594,6 +605,181 @@ def _run_fused(
         trajectory.append(np.array(q_next))
         k += 1
     return k
+
+
+_ORDERS_AHEAD = 4096  # decision orders drawn at a time for the compiled tick loop
+COMPILED_LOOP = True
+"""Whether the strategy planner's ticks without a task's event run as one compiled call
+(:mod:`.compiled_loop`); ``False``: every tick through :func:`_run_fused`'s Python loop."""
+
+
+def _run_compiled(
+    spec: SimSpec,
+    robots: list[_Robot],
+    placed: list[_Placed],
+    order_rng: np.random.Generator,
+    reach: float,
+    radii: Array,
+    caps_now: list[tuple[Array, Array]],
+    records: list[TaskRecord],
+    trajectory: list[Array],
+) -> int:
+    """:func:`_run_fused` with its eventless ticks in :func:`.compiled_loop.run_ticks`; the
+    ticks with a task's start or expiry, and the arrivals' records, in Python with the
+    very code of :func:`_run_fused`. Returns the ticks run (the trajectory is appended)."""
+    n = len(robots)
+    caps = np.empty((4, n, *caps_now[0][0].shape))
+    caps[0] = np.stack([c[0] for c in caps_now])
+    caps[1] = np.stack([c[1] for c in caps_now])
+    flags = np.zeros((2, n), dtype=np.bool_)
+    gaps = np.array(_pairwise_clearance(caps_now, radii))
+    peers_min = gaps.min(axis=1)
+    fused = [_Fused(caps, flags, radii, i) for i in range(n)]
+    tables = _scene_tables(placed)
+    robot_packed, sites, boxes, counts, tops, margins = tables
+    q = np.stack([r.q for r in robots]).astype(np.float64)
+    ints = np.zeros((4, n), dtype=np.int64)  # waiting, planned, direct, local direction
+    waiting, planned, direct, local_dir = ints
+    bools = np.zeros((8, n), dtype=np.bool_)
+    moving, done, barrier, arrived, went_around, dir_changed, fault_dir, fault_slow = bools
+    sub = np.zeros((n, 22))
+    min_clear = np.full(n, math.inf)
+
+    def to_arrays() -> None:
+        for i, rob in enumerate(robots):
+            q[i] = rob.q
+            waiting[i] = rob.waiting
+            moving[i], done[i], barrier[i] = rob.moving, rob.done, rob.at_barrier
+            arrived[i] = rob.arrived
+            min_clear[i] = rob.min_clearance
+            leg = rob.leg
+            if leg is None:
+                planned[i], direct[i], local_dir[i] = 0, 1, 1
+                went_around[i] = dir_changed[i] = fault_dir[i] = fault_slow[i] = False
+                continue
+            planned[i], direct[i], local_dir[i] = leg.planned, leg.direct, leg.local_direction
+            went_around[i], dir_changed[i] = leg.went_around, leg.direction_changed
+            fault_dir[i] = CAUSE_DIRECTION in leg.faults
+            fault_slow[i] = CAUSE_SLOW in leg.faults
+            if leg.subspace is not None:
+                sub[i] = leg.subspace.packed
+
+    def to_objects() -> None:
+        for i, rob in enumerate(robots):
+            rob.q = q[i].copy()
+            rob.waiting = int(waiting[i])
+            rob.arrived = bool(arrived[i])
+            rob.min_clearance = float(min_clear[i])
+            fused[i].scene = None
+            leg = rob.leg
+            if leg is None:
+                continue
+            leg.planned, leg.local_direction = int(planned[i]), int(local_dir[i])
+            leg.went_around, leg.direction_changed = bool(went_around[i]), bool(dir_changed[i])
+            if fault_dir[i]:
+                leg.faults.add(CAUSE_DIRECTION)
+            if fault_slow[i]:
+                leg.faults.add(CAUSE_SLOW)
+
+    def draw() -> NDArray[np.int64]:
+        # the same orders as permutation(n) called once a tick (and the generator then
+        # where those calls would leave it)
+        out: NDArray[np.int64] = order_rng.permuted(
+            np.tile(np.arange(n, dtype=np.int64), (_ORDERS_AHEAD, 1)), axis=1
+        )
+        return out
+
+    perms, p = draw(), 0
+    traj = np.empty((max(64, 16 * n), n, q.shape[1]))
+    traj[0] = trajectory[0]
+    k = 0
+    to_arrays()
+    rule = spec.faults
+    while True:
+        code, k, p = compiled_loop.run_ticks(
+            k, p, perms, traj, q, waiting, moving, done, barrier, arrived, planned, direct,
+            went_around, dir_changed, local_dir, fault_dir, fault_slow, sub, min_clear,
+            peers_min, gaps, caps, flags, radii, robot_packed, sites, boxes, counts, tops,
+            margins, reach, spec.step.delta_rad, spec.step.h_m, float(rule.slow_factor),
+            float(rule.deadline_factor),
+        )  # fmt: skip
+        if code == compiled_loop.DONE:
+            break
+        if code == compiled_loop.NO_ORDER:
+            perms, p = draw(), 0
+            continue
+        if code == compiled_loop.FULL:
+            bigger = np.empty((2 * traj.shape[0], *traj.shape[1:]))
+            bigger[: k + 1] = traj[: k + 1]
+            traj = bigger
+            continue
+        to_objects()
+        if code == compiled_loop.ARRIVED:
+            for rob in robots:
+                if rob.arrived:
+                    _finish_task(spec, rob, k, arrived=True, records=records)
+            to_arrays()
+            continue
+        # a tick with a task's start or expiry: _run_fused's tick, in Python
+        has_next, near = flags
+        q_now = [r.q for r in robots]
+        q_next: list[Array] = [qq.copy() for qq in q_now]
+        for i in perms[p].tolist():
+            np.less_equal(gaps[i], reach, out=near)
+            near[i] = False
+            q_next[i] = _decide(spec, robots[i], k, placed[i], i, [], [], [], [], records, fused[i])
+        p += 1
+        moved = has_next.nonzero()[0].tolist()
+        for i, rob in enumerate(robots):
+            rob.q = q_next[i]
+        if moved:
+            for i in moved:
+                caps[0, i] = caps[2, i]
+                caps[1, i] = caps[3, i]
+            has_next[:] = False
+            gaps[:] = compiled.pairwise_clearance(caps[0], caps[1], radii)
+            peers_min[:] = gaps.min(axis=1)
+        for i, rob in enumerate(robots):
+            if rob.moving or rob.arrived:
+                rob.min_clearance = min(rob.min_clearance, float(peers_min[i]))
+            if rob.arrived:
+                _finish_task(spec, rob, k + 1, arrived=True, records=records)
+        traj[k + 1] = np.array(q_next)
+        k += 1
+        to_arrays()
+    trajectory[1:] = list(traj[1 : k + 1])
+    return k
+
+
+def _scene_tables(
+    placed: list[_Placed],
+) -> tuple[Array, Array, Array, NDArray[np.int64], Array, Array]:
+    """Every robot's pruned scenes for :func:`.compiled_loop.run_ticks`: the packed robot,
+    the sites (n, 8), the boxes of every choice of arm boxes (n, 2^m, rows, 9) with
+    their counts (n, 2^m), the arm boxes' tops (n, m) and the pruning margins (n,)."""
+    n = len(placed)
+    m = max(len(p.arm_boxes) for p in placed)
+    if any(len(p.arm_boxes) != m for p in placed):
+        raise ValueError("compiled loop: every robot needs as many arm boxes")
+    scenes = [
+        [p.empty_for(tuple(bool(c >> j & 1) for j in range(m))) for c in range(1 << m)]
+        for p in placed
+    ]
+    inputs = [[sc.kernel_inputs() for sc in row] for row in scenes]
+    robot_packed = inputs[0][0][0]
+    rows = max(1, max(ki[5].shape[0] for row in inputs for ki in row))
+    boxes = np.zeros((n, 1 << m, rows, 9))
+    counts = np.zeros((n, 1 << m), dtype=np.int64)
+    sites = np.stack([inputs[i][0][1] for i in range(n)])
+    for i, row in enumerate(inputs):
+        for c, ki in enumerate(row):
+            if not np.array_equal(ki[0], robot_packed) or not np.array_equal(ki[1], sites[i]):
+                raise ValueError("compiled loop: the scenes differ in robot or site")
+            counts[i, c] = ki[5].shape[0]
+            boxes[i, c, : ki[5].shape[0]] = ki[5]
+    tops = np.array([p.arm_box_tops_m for p in placed], dtype=np.float64).reshape(n, m)
+    margins = np.array([p.margin_m for p in placed], dtype=np.float64)
+    return robot_packed, sites, boxes, counts, tops, margins
 
 
 @dataclass

@@ -59,7 +59,7 @@ def test_the_strategy_row_takes_the_compiled_tick_and_the_fields_do_not(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     calls: list[str] = []
-    fused, reference = simulation._run_fused, simulation._run_reference
+    fused, reference = simulation._run_compiled, simulation._run_reference
 
     def counted_fused(*args: Any) -> int:
         calls.append("fused")
@@ -69,7 +69,7 @@ def test_the_strategy_row_takes_the_compiled_tick_and_the_fields_do_not(
         calls.append("reference")
         return reference(*args)
 
-    monkeypatch.setattr(simulation, "_run_fused", counted_fused)
+    monkeypatch.setattr(simulation, "_run_compiled", counted_fused)
     monkeypatch.setattr(simulation, "_run_reference", counted_reference)
     for row in _rows():
         run_batch(dataclasses.replace(row.spec, tasks_per_robot=1, audit=False), 1)
@@ -106,3 +106,18 @@ def test_the_compiled_tick_equals_the_python_tick_beyond_the_fixture(
     fused = outcome(run_batch(spec, 11))
     monkeypatch.setattr(simulation, "_fused", lambda *a: False)
     assert fused == outcome(run_batch(spec, 11))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_compiled_loop_equals_the_python_loop_around_the_compiled_tick(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # 40 tasks per robot: beyond the orders drawn at a time and the first trajectory buffer
+    monkeypatch.setattr(simulation, "_ORDERS_AHEAD", 97)
+    spec = dataclasses.replace(_rows()[0].spec, tasks_per_robot=40, keep_trajectory=True)
+    fast = run_batch(spec, seed)
+    monkeypatch.setattr(simulation, "COMPILED_LOOP", False)
+    slow = run_batch(spec, seed)
+    assert fast.ticks > 97 and fast.tasks == slow.tasks and fast.audit == slow.audit
+    assert fast.trajectory is not None and slow.trajectory is not None
+    assert fast.trajectory.tobytes() == slow.trajectory.tobytes()
