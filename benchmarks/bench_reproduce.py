@@ -9,11 +9,12 @@ Usage::
 The simulators (``--ticks``) run the same rows in the same minutes, alternately,
 ``--rounds`` times each: ``python`` is the reference tick (every decision through
 ``Scene``, ``plan_step`` and the capsules in Python; the potential-field rows
-always take it); ``before`` the simulator before the fields' motion test and the
-audit's distances were compiled (the strategy tick of
-:mod:`spp_service.sim.compiled_tick`, those two in numpy); ``compiled`` the
-simulator now (the motion test of :mod:`spp_service.sim.compiled_field`, the
-audit's compiled distances). All give the same outcome bit for bit
+always take it); ``before`` the simulator before its strategy tick loop, the
+fields' motion test and the audit's distances were compiled (each decision of
+:mod:`spp_service.sim.compiled_tick` in a Python loop, the other two in numpy);
+``compiled`` the simulator now (the loop of :mod:`spp_service.sim.compiled_loop`,
+the motion test of :mod:`spp_service.sim.compiled_field`, the audit's compiled
+distances). All give the same outcome bit for bit
 (tests/sim/test_simulation_speed.py, tests/sim/test_compiled_field.py,
 tests/sim/test_audit_compiled.py); the
 script checks the task records, audits and alone runs of each row agree too.
@@ -52,8 +53,9 @@ from spp_service.sim.tables import table3_rows
 
 TICKS = ("python", "before", "compiled")
 """The simulators compared: ``python`` the reference tick everywhere; ``before`` the
-simulator before the fields' motion test and the audit's distances were compiled (the
-strategy tick compiled, those two in numpy); ``compiled`` the simulator now."""
+simulator before its tick loop, the fields' motion test and the audit's distances were
+compiled (the strategy decision compiled, its loop Python, the other two numpy);
+``compiled`` the simulator now."""
 
 
 def _load() -> float:
@@ -65,7 +67,8 @@ def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float, float]:
     pool maps)."""
     spec, seed, tick = item
     chosen, motion = simulation._fused, potential_fields.COMPILED_MOTION_TEST
-    distances = sim_audit.COMPILED_BOX_DISTANCE
+    distances, loop = sim_audit.COMPILED_BOX_DISTANCE, simulation.COMPILED_LOOP
+    simulation.COMPILED_LOOP = tick == "compiled"
     if tick == "python":
         simulation._fused = lambda *_: False
     potential_fields.COMPILED_MOTION_TEST = tick == "compiled"
@@ -78,6 +81,7 @@ def _run(item: tuple[SimSpec, int, str]) -> tuple[BatchResult, float, float]:
         simulation._fused = chosen
         potential_fields.COMPILED_MOTION_TEST = motion
         sim_audit.COMPILED_BOX_DISTANCE = distances
+        simulation.COMPILED_LOOP = loop
 
 
 def _run_alone(item: tuple[SimSpec, int, str]) -> tuple[tuple[AloneOutcome, ...], float, float]:
