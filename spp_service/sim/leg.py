@@ -20,7 +20,11 @@ same :class:`LegRunner`, so what the EPF certifies is what the arm runs:
   direction, a go-around, the planning ticks used, the faults first seen this
   step (``direction-changed``, ``slow``), each once. A caller that runs the
   same compiled step inside a larger compiled call (the simulator's tick,
-  :mod:`spp_service.sim.compiled_tick`) hands its result to ``record``;
+  :mod:`spp_service.sim.compiled_tick`) hands its result to ``record``; the
+  simulator's compiled tick loop (:mod:`spp_service.sim.compiled_loop`) runs
+  this bookkeeping in its compiled form between a task's events and is held to
+  ``record`` by tests/sim/test_simulation_speed.py (the same records and
+  trajectory as the loop that calls ``record``);
 - :meth:`LegRunner.causes`: the faults of a finished leg.
 
 Pure: no I/O, no clock; the caller owns the scene and the tick count.
