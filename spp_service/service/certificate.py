@@ -53,7 +53,7 @@ class LiveCertificate:
     def __init__(self, table: StrategyTable | None, level: float = DEFAULT_LEVEL) -> None:
         self.table = table
         self.level = level
-        self._counts: dict[tuple[str, str, str, str], _Count] = {}
+        self._counts: dict[tuple[str, str, str, str, str], _Count] = {}
 
     @classmethod
     def for_lookup(cls, chooser: object) -> LiveCertificate:
@@ -62,16 +62,26 @@ class LiveCertificate:
         return cls(table)
 
     def record(
-        self, problem: Problem, robot: str, task: str, strategy: Strategy, faulted: bool
+        self,
+        problem: Problem,
+        robot: str,
+        task: str,
+        strategy: Strategy,
+        faulted: bool,
+        case: str = "*",
     ) -> str | None:
         """Count one finished task; the breach message when this task starts a breach, else None.
 
         ``task`` is "<from>-><to>"; ``faulted``: the task had any fault
-        (the fault rule's causes, or given up at its deadline).
+        (the fault rule's causes, or given up at its deadline); ``case``: the
+        leg's sub-case (the table's entry for it is the certificate).
         """
-        entry = lookup(self.table, str(problem), robot, task) if self.table is not None else None
+        entry = (
+            lookup(self.table, str(problem), robot, task, case) if self.table is not None else None
+        )
         pattern = entry.task if entry is not None else "*"
-        key = (str(problem), robot, pattern, strategy.name)
+        # one count per table entry: entries of one task differ by their sub-case
+        key = (str(problem), robot, pattern, strategy.name, entry.case if entry else "*")
         count = self._counts.get(key)
         if count is None:
             count = _Count(str(problem), robot, pattern, strategy.name, entry)

@@ -41,7 +41,7 @@ from spp_service.model.cell import Cell
 from spp_service.model.geometry import Capsules
 from spp_service.model.scene import Scene, robot_obstacles
 from spp_service.planner.neighbours import neighbours
-from spp_service.planner.problems import PeerPose, classify
+from spp_service.planner.problems import PeerPose, classify, interacting_peers
 from spp_service.planner.step import Behaviour, StepParams
 from spp_service.planner.subspace import Strategy
 from spp_service.service.certificate import LiveCertificate
@@ -122,6 +122,8 @@ class MotionPlanner:
                     float(other.yaw_rad),
                 )
         self.leg: Leg | None = None
+        self.leg_case = "*"  #: the current leg's sub-case (its certificate's row)
+        interacting_peers(cell)  # computed (and cached) now, not in a leg's first tick
         # load (or, with no cache yet, compile) the planner's compiled kernels now, not
         # inside the first tick
         compiled.warm_up()
@@ -175,6 +177,7 @@ class MotionPlanner:
     def start_leg(self, goal: Array, task: str, tick: int, q: Array) -> Leg:
         """Begin a move from ``q`` to ``goal``; the subspace is anchored at the first step."""
         self.leg = self.runner.start(np.asarray(q, dtype=np.float64), goal, tick, task)
+        self.leg_case = "*"
         return self.leg
 
     def cancel_leg(self) -> None:
@@ -205,6 +208,7 @@ class MotionPlanner:
                     q, self.clearance(q, view), Behaviour.GOAL, True, (), False, False
                 )
             problem, case = self.classify(leg, q, view)
+            self.leg_case = case
             self.runner.anchor(leg, q, self._strategy(problem, leg.task, case), problem)
             reanchored = True
         step = self.runner.step(leg, q, self.scene(view))
@@ -253,4 +257,6 @@ class MotionPlanner:
         if leg.strategy is None or leg.problem is None:
             return None
         problem = Problem(leg.problem)
-        return self.certificate.record(problem, self.robot, leg.task, leg.strategy, faulted)
+        return self.certificate.record(
+            problem, self.robot, leg.task, leg.strategy, faulted, case=self.leg_case
+        )

@@ -20,6 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from spp_service.planner.strategy_table import load_default_table, lookup
+from spp_service.service.certificate import LiveCertificate
+from spp_service.service.strategies import strategy_of
+from spp_service.wire.messages import Problem
 from tests.service.test_controller import Rig, make_rig, parts  # noqa: F401  (fixture)
 
 # r2's arm held across r1's way from L1 to L2 (rad); an idle peer, so r1's legs are
@@ -100,3 +103,16 @@ def test_normal_legs_are_counted_and_fire_no_breach(
     assert all(r["certified_p_fault"] is not None for r in rows), rows
     steps = np.linalg.norm(np.diff(np.asarray(rig.sent), axis=0), axis=1)
     assert float(steps.max()) <= rig.ctl.waypoints.delta_rad + 1e-9
+
+
+def test_each_sub_case_is_counted_against_its_own_entry() -> None:
+    table = load_default_table()
+    certified = {e.case: e for e in table.entries if (e.problem, e.robot) == ("p1", "r1")}
+    assert {"*", "r2", "r3"} <= set(certified)
+    live = LiveCertificate(table)
+    fold = strategy_of(certified["r2"])
+    live.record(Problem.P1, "r1", "L1->L2", fold, False, case="r2")
+    live.record(Problem.P1, "r1", "L1->L2", fold, False, case="r3")
+    rows = live.report()
+    assert len(rows) == 2
+    assert {r.certified_n for r in rows} == {certified["r2"].n, certified["r3"].n}
