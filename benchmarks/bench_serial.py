@@ -528,6 +528,77 @@ async def _stop_latency(
     return {"n": n, "lost": lost, **(_triples_ms(latencies) if latencies else {})}
 
 
+async def _stop_latency_link(sim: SimController, n: int, seed: int) -> dict[str, Any]:
+    """The e-stop through the service's own path (``ArmLink`` over ``AclArm``) after an
+    outage: the cable is pulled while streaming, the e-stop comes in the gap (half the
+    trials before the service tried to reconnect -- the dead arm is still its arm --,
+    half after its reconnect failed), the line comes back 0.1-0.3 s later while the
+    service's reconnect backs off. The latency is from the line's return to ``A`` run
+    by the controller (its command log)."""
+    import numpy as np
+
+    from spp_service.service.acl_arm import AclArm
+    from spp_service.service.arm import ArmFaultError
+    from spp_service.service.arm_link import ArmLink
+    from spp_service.service.config import SerialConfig
+
+    rng = random.Random(seed)
+    serial = SerialConfig(port=sim.port, timeout_s=0.5)
+    link = ArmLink(lambda: AclArm(serial, TICK_S))
+    latencies: list[float] = []
+    lost = 0
+    async with asyncio.TaskGroup() as tasks:
+        await link.connect(servo_on=True, home=True)
+        for k in range(n):
+            reading = await link.exchange(lambda arm: arm.read())
+            assert reading is not None
+            path = _leg([float(v) for v in reading.q], _random_target(rng), 0.05)
+
+            async def stream(path: list[list[float]] = path) -> None:
+                for q in path:
+                    await link.exchange(lambda arm, q=q: arm.move(np.asarray(q), TICK_S))
+                    await asyncio.sleep(TICK_S)
+
+            async def reconnect() -> None:  # the service's reconnect, backing off
+                while True:
+                    try:
+                        await link.connect(servo_on=False, home=False)
+                        return
+                    except ArmFaultError:
+                        await asyncio.sleep(0.2)
+
+            streamer = asyncio.create_task(stream(), name="bench-stream")
+            await asyncio.sleep(rng.uniform(0.3, 0.9))
+            sim.unplug()
+            await asyncio.sleep(0.02)
+            reconnecting: asyncio.Task[None] | None = None
+            if k % 2:
+                reconnecting = asyncio.create_task(reconnect(), name="bench-reconnect")
+                await asyncio.sleep(0.03)
+            link.abort_soon(tasks, "bench e-stop", lambda r: None, lambda e: None)
+            await asyncio.sleep(rng.uniform(0.1, 0.3))
+            sim.replug()
+            t_from = time.monotonic()
+            await asyncio.to_thread(sim.wait_for, _ran_a_since(t_from), 3.0)
+            ran = _a_run_at(sim, t_from)
+            if ran is None:
+                lost += 1
+            else:
+                latencies.append(1000.0 * (ran - t_from))
+            for task in (streamer, reconnecting):
+                if task is not None:
+                    task.cancel()
+                    with contextlib.suppress(ArmFaultError, asyncio.CancelledError):
+                        await task
+            for _ in range(100):
+                if not link.aborting:
+                    break
+                await asyncio.sleep(0.02)
+            await link.connect(servo_on=True, home=False)  # an operator's reset
+        await link.close()
+    return {"n": n, "lost": lost, **(_triples_ms(latencies) if latencies else {})}
+
+
 async def _read_retry(arm: ScorbotDriver) -> Any:
     for _ in range(10):
         try:
@@ -549,18 +620,25 @@ async def _faults_main(args: argparse.Namespace) -> dict[str, Any]:
     sim_config = SimConfig(baud=args.baud, homing_s=0.05)
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        with SimController(sim_config, link=Path(tmp) / "scorbot-restarts") as sim:
-            sim.wait_for(lambda s: s.idle, 5.0)
-            results["restarts"] = await _restarts(sim, args.restarts, 1, args.delta)
+        if not args.only_stop:
+            with SimController(sim_config, link=Path(tmp) / "scorbot-restarts") as sim:
+                sim.wait_for(lambda s: s.idle, 5.0)
+                results["restarts"] = await _restarts(sim, args.restarts, 1, args.delta)
         results["stop"] = {}
         for name, rate, gap in (
             ("healthy", 0.0, False),
             ("noisy_1pct", 0.01, False),
             ("after_gap", 0.0, True),
+            ("gap_service", 0.0, True),
         ):
             with SimController(sim_config, link=Path(tmp) / f"scorbot-stop-{name}") as sim:
                 sim.wait_for(lambda s: s.idle, 5.0)
-                results["stop"][name] = await _stop_latency(sim, args.aborts, 7, rate, gap)
+                if name == "gap_service":
+                    results["stop"][name] = await _stop_latency_link(sim, args.aborts, 11)
+                else:
+                    results["stop"][name] = await _stop_latency(sim, args.aborts, 7, rate, gap)
+        if args.only_stop:
+            return results
         results["noise"] = {}
         for rate in (0.01, 0.05):
             with SimController(sim_config, link=Path(tmp) / f"scorbot-noise-{rate}") as sim:
@@ -577,7 +655,7 @@ def _print_faults(results: dict[str, Any], args: argparse.Namespace) -> None:
         f"(Δ = {args.delta} rad):"
     )
     print(f"{'variant':<12} {'trials':>6} {'moves before home':>18} {'trials with moves':>18}")
-    for name, r in results["restarts"].items():
+    for name, r in results.get("restarts", {}).items():
         print(
             f"{name:<12} {r['trials']:>6} {r['moves_before_home']:>18} {r['trials_with_moves']:>18}"
         )
@@ -586,6 +664,8 @@ def _print_faults(results: dict[str, Any], args: argparse.Namespace) -> None:
     for name, r in results["stop"].items():
         cells = " ".join(f"{r[k]:>7.1f}" if k in r else f"{'-':>7}" for k in ("p50", "p99", "max"))
         print(f"{name:<12} {r['n']:>4} {cells} {r['lost']:>5}")
+    if "noise" not in results:
+        return
     print("\nnoise, garbling both ways (a leg = a job's motion between two random poses):")
     print(
         f"{'rate':<5} {'legs':>5} {'done':>5} {'calls':>6} {'failed':>6} {'moves':>6} "
@@ -624,6 +704,9 @@ def main() -> int:
         "--noise-minutes", type=float, default=2.0, help="--faults: minutes per noise level"
     )
     parser.add_argument("--delta", type=float, default=0.05, help="--faults: Δ per tick (rad)")
+    parser.add_argument(
+        "--only-stop", action="store_true", help="--faults: only the e-stop latency cases"
+    )
     args = parser.parse_args()
     if args.faults:
         faults = asyncio.run(_faults_main(args))

@@ -134,6 +134,14 @@ class DriverConfig(BaseModel):
     reconnect_attempts: int = Field(default=5, ge=1, le=1000, description="per reconnect")
     backoff_initial_s: float = Field(default=0.1, gt=0, le=60, description="first retry delay")
     backoff_max_s: float = Field(default=2.0, gt=0, le=600, description="backoff cap")
+    owed_abort_retry_s: float = Field(
+        default=0.01,
+        gt=0,
+        le=1.0,
+        description="while an abort is owed (the link down), a reconnect tries the port "
+        "again after this long instead of backing off: the A goes out the moment the "
+        "port opens (a failed open of a missing device costs microseconds)",
+    )
 
     @field_validator("point_name", "move_point")
     @classmethod

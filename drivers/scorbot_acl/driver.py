@@ -243,6 +243,7 @@ class ScorbotDriver(ArmDriver):
         self._abort_pending = False  # an A must reach the controller before anything else
         self._abort_requested_at = 0.0
         self._connecting = False  # connect()/reconnect() holds the lock
+        self._retry_now = asyncio.Event()  # an abort cuts a reconnect's backoff short
         self._points_defined_here = False  # this driver defined the ring on this controller
         self.points_created = False
         self._joints: JointReading | None = None
@@ -987,6 +988,7 @@ class ScorbotDriver(ArmDriver):
         self._abort_requested_at = requested
         transport = self._transport
         if transport is None and self._connecting:
+            self._retry_now.set()  # a reconnect backing off tries the port again now
             return  # the port is opening: the A is its first write, confirmed by the connect
         if transport is None or self._link_error is not None:
             self._set_fault(
@@ -1652,7 +1654,11 @@ class ScorbotDriver(ArmDriver):
         last: AclError | None = None
         for attempt in range(cfg.reconnect_attempts):
             if attempt:
-                await asyncio.sleep(delay)
+                # an owed abort does not back off: the A goes out when the port opens
+                wait = cfg.owed_abort_retry_s if self._abort_pending else delay
+                self._retry_now.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._retry_now.wait(), wait)
                 delay = min(2.0 * delay, cfg.backoff_max_s)
             if self._closed:
                 raise DriverUnavailable("the driver was closed", self.history)

@@ -6,7 +6,11 @@ The port is opened only with ``serial.serial_for_url`` (a device path, a pty,
 every chunk to the event loop with ``call_soon_threadsafe``; writes, the
 open and the close run on one worker thread of our own (``scorbot-acl-io``),
 so the loop never blocks and writes keep their order. :meth:`close` stops
-and joins the threads.
+and joins the threads. A device path (a tty, a pty: no ``scheme://``) is
+opened on the loop itself: pyserial opens it ``O_NONBLOCK`` (well under a
+millisecond), and a hand-off to a thread and back costs several
+milliseconds on a loaded machine -- time an abort owed across an outage
+must not wait (and a port polled while it is missing costs no thread).
 
 Writes are paced at the line's rate: at most ``write_ahead_bytes`` are ever
 handed to the OS ahead of what the line has carried (bytes take ``10/baud``
@@ -17,7 +21,10 @@ not in the kernel's or the UART's buffer, where nothing could take it back.
 thread: it runs on a thread of its own (``scorbot-acl-urgent``), drops the
 ordinary writes not yet made, discards what the OS has not sent yet
 (``reset_output_buffer``, i.e. ``tcflush``), and writes at once; it waits
-for an ordinary write in progress at most ``_URGENT_LOCK_S``.
+for an ordinary write in progress at most ``_URGENT_LOCK_S``. When no
+ordinary write holds the line and the port is a plain device or pty, the
+urgent bytes are written on the loop's own thread, non-blocking (what the
+OS does not take at once goes on the urgent thread): no hand-off delays them.
 
 A write times out when the line takes nothing for ``write_timeout_s`` (held
 by XOFF, say), not counting a time the process stood still: pyserial's own
@@ -126,7 +133,10 @@ class SerialTransport:
             )
 
         try:
-            port = await loop.run_in_executor(executor, _open)
+            if "://" in url:
+                port = await loop.run_in_executor(executor, _open)  # may connect a socket
+            else:
+                port = _open()  # O_NONBLOCK: no wait (module docstring)
         except (serial.SerialException, OSError, ValueError) as exc:
             executor.shutdown(wait=False)
             raise DriverUnavailable(f"cannot open serial port {url!r}: {exc}") from exc
@@ -249,6 +259,12 @@ class SerialTransport:
             raise AclIOError("write on a closed port")
         self._generation += 1
         self._urgent_flag.set()
+        inline = self._write_inline(data)
+        if inline is not None:
+            written_at, flush_error, rest = inline
+            if not rest:
+                return written_at, flush_error
+            data = rest  # the OS took part of it: the rest waits on the urgent thread
 
         def _urgent() -> tuple[float, str | None]:
             locked = self._write_lock.acquire(timeout=_URGENT_LOCK_S)
@@ -273,6 +289,39 @@ class SerialTransport:
             raise AclIOError(f"serial write failed: {exc}") from exc
         self.bytes_written += len(data)
         return result
+
+    def _write_inline(self, data: bytes) -> tuple[float, str | None, bytes] | None:
+        """Flush and write ``data`` on the calling thread, non-blocking, if no ordinary
+        write holds the line and the port is a plain device or pty.
+
+        Returns None when it could not try (the urgent thread writes it all), else
+        when it returned, why the flush failed (or None), and what the OS did not
+        take.
+
+        Raises:
+            AclIOError: the write failed.
+        """
+        if type(self._port) is not serial.Serial or not self._write_lock.acquire(blocking=False):
+            return None
+        try:
+            self._urgent_flag.clear()
+            flush_error: str | None = None
+            try:
+                self._port.reset_output_buffer()
+            except Exception as exc:  # e.g. termios.error; reported to the caller
+                flush_error = f"{type(exc).__name__}: {exc}"
+            try:
+                taken = os.write(self._port.fd, data)
+            except BlockingIOError:
+                taken = 0
+            except OSError as exc:
+                raise AclIOError(f"serial write failed: {exc}") from exc
+            now = time.monotonic()
+            self._line_free_at = now + taken * self._byte_s  # what was queued is gone
+            self.bytes_written += taken
+            return now, flush_error, data[taken:]
+        finally:
+            self._write_lock.release()
 
     async def close(self) -> None:
         """Stop the reader, close the port, end the I/O thread (idempotent)."""

@@ -7,8 +7,9 @@ that lock: :meth:`ArmLink.abort_soon` abandons the exchange in flight (its
 task is cancelled, which frees the driver) and sends the abort in a task of
 its own, so ``A`` goes out at once. With no arm at all (a reconnect gap: the
 old one closed, no new one yet) the abort is owed: a task of its own opens
-the line as soon as it can (every arm writes ``A`` first when it opens) and
-reports where the arm stopped; an arm being opened is aborted without
+the line as soon as it can (every arm writes ``A`` first when it opens; the
+port is tried every 10 ms, never backing off) and reports where the arm
+stopped; an arm being opened is aborted without
 waiting for its open.
 
 Reconnects are bounded: every exchange that fails counts, a good one resets
@@ -44,11 +45,13 @@ class ArmLink:
         max_failures: int = 6,
         backoff_initial_s: float = 0.2,
         backoff_max_s: float = 5.0,
+        owed_abort_poll_s: float = 0.01,
     ) -> None:
         self._factory = factory
         self._max_failures = max_failures
         self._backoff_initial_s = backoff_initial_s
         self._backoff_max_s = backoff_max_s
+        self._owed_abort_poll_s = owed_abort_poll_s
         self._failures = 0  # failed exchanges and opens since the last good exchange
         self._courier: asyncio.Task[None] | None = None  # delivers an abort owed in a gap
         self._arm: Arm | None = None
@@ -199,7 +202,9 @@ class ArmLink:
                     self._deliver_owed_abort(why, stopped), name="abort-owed"
                 )
             return
-        self._aborting = tasks.create_task(self._abort(arm, why, stopped, failed), name="abort")
+        self._aborting = tasks.create_task(
+            self._abort(arm, why, stopped, failed, tasks), name="abort"
+        )
 
     async def _abort_opening(self, arm: Arm, why: str) -> None:
         try:
@@ -210,16 +215,26 @@ class ArmLink:
         finally:
             self._aborting = None
 
-    async def _deliver_owed_abort(self, why: str, stopped: Callable[[Reading], None]) -> None:
+    async def _deliver_owed_abort(
+        self, why: str, stopped: Callable[[Reading], None], dead: Arm | None = None
+    ) -> None:
         """No arm (a reconnect gap): open one as soon as the line lets us (its first
         write is ``A``), then report where the arm stopped. Ends when an arm is open
-        (this one or the service's own reconnect: every open aborts first)."""
-        delay = 0.02
+        (this one or the service's own reconnect: every open aborts first).
+
+        The port is tried every ``owed_abort_poll_s`` (10 ms), with no backoff: the
+        stop must reach the arm within a poll of the line's return, however long the
+        outage (a failed open of a missing device costs microseconds). ``dead``: the
+        current arm, whose line failed: it is closed and replaced, as a reconnect
+        would."""
         try:
             while True:
                 async with self._lock:
-                    if self._arm is not None:
+                    if self._arm is not None and self._arm is not dead:
                         return  # opened meanwhile: its open wrote the A first
+                    if self._arm is not None:
+                        old, self._arm = self._arm, None
+                        await old.close()
                     arm = self._factory()
                     self._opening = arm
                     try:
@@ -235,8 +250,7 @@ class ArmLink:
                         log.info("driver.aborted", why=why, during="reconnect gap")
                         stopped(opened.reading)
                         return
-                await asyncio.sleep(delay)
-                delay = min(2.0 * delay, 0.5)
+                await asyncio.sleep(self._owed_abort_poll_s)
         finally:
             self._courier = None
 
@@ -246,6 +260,7 @@ class ArmLink:
         why: str,
         stopped: Callable[[Reading], None],
         failed: Callable[[ArmFaultError], None],
+        tasks: asyncio.TaskGroup,
     ) -> None:
         try:
             await arm.stop()
@@ -255,6 +270,12 @@ class ArmLink:
                     stopped(await arm.read())
         except ArmFaultError as exc:
             failed(exc)
+            if exc.kind == "link_lost" and self._courier is None and self._arm is arm:
+                # the arm's line is gone (a reconnect not tried yet): the abort is owed
+                # to whichever arm opens next, and a courier opens one the moment it can
+                self._courier = tasks.create_task(
+                    self._deliver_owed_abort(why, stopped, dead=arm), name="abort-owed"
+                )
         finally:
             self._aborting = None
 

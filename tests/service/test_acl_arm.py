@@ -95,6 +95,41 @@ async def test_an_abort_in_a_reconnect_gap_goes_out_when_the_line_is_back(
         await link.close()
 
 
+async def test_an_abort_to_an_arm_whose_line_just_failed_goes_out_when_the_line_is_back(
+    sim: SimController,
+) -> None:
+    sim.power_cycle()
+    assert sim.wait_for(lambda s: s.idle, 5.0)
+    link = ArmLink(lambda: _arm(sim))
+    await link.connect(servo_on=True, home=True)
+    sim.unplug()  # the line fails; the service has not tried to reconnect yet
+    with pytest.raises(ArmFaultError):
+        await link.exchange(lambda arm: arm.read())
+    assert link.connected  # the dead arm is still the link's arm
+    stopped: list[Reading] = []
+    failed: list[ArmFaultError] = []
+    failing = asyncio.Event()
+
+    def on_failed(exc: ArmFaultError) -> None:
+        failed.append(exc)
+        failing.set()
+
+    async with asyncio.TaskGroup() as tasks:
+        link.abort_soon(tasks, "test", stopped.append, on_failed)
+        async with asyncio.timeout(10):
+            await failing.wait()  # the dead arm's abort fails at once
+        assert [f.kind for f in failed] == ["link_lost"]
+        assert link.aborting  # owed: a courier waits for the line
+        before = len(sim.command_log())
+        sim.replug()
+    try:
+        assert stopped  # where the arm stopped, read on the new line
+        assert [c for _, c in sim.command_log()][before] == "A"  # the first thing heard
+        assert link.connected and not link.aborting
+    finally:
+        await link.close()
+
+
 async def test_a_move_of_unknown_fate_is_reported_skipped_by_the_next_move(
     sim: SimController,
 ) -> None:
