@@ -290,7 +290,12 @@ async def _tick_sleep(deadline: float) -> float:
 
 
 async def _noise_run(
-    sim: SimController, rate: float, seconds: float, seed: int, delta: float
+    sim: SimController,
+    rate: float,
+    seconds: float,
+    seed: int,
+    delta: float,
+    read_every: int = 2,
 ) -> dict[str, Any]:
     """Legs between random poses at ``rate`` garbling both ways for ``seconds``.
 
@@ -301,9 +306,11 @@ async def _noise_run(
     unchecked move.
     """
     rng = random.Random(seed)
-    config = DriverConfig(tick_period_s=TICK_S, timeout_s=1.0, connect_timeout_s=5.0)
+    config = DriverConfig(
+        tick_period_s=TICK_S, timeout_s=1.0, connect_timeout_s=5.0, read_every=read_every
+    )
     intended: set[tuple[int, ...]] = set()
-    legs = done = calls = failed_calls = 0
+    legs = done = calls = failed_calls = late_ticks = 0
     latched: str | None = None
     latched_after_s: float | None = None
     errors: list[str] = []
@@ -336,6 +343,8 @@ async def _noise_run(
                     ok = False
                     break
                 here = q
+                if loop.time() > deadline + TICK_S:
+                    late_ticks += 1  # the call ended after the next tick was due
                 deadline = await _tick_sleep(deadline)
             if latched is None and arm.fault is not None and arm.fault.latched:
                 latched = f"{arm.fault.kind}: {arm.fault.detail}"
@@ -388,6 +397,15 @@ async def _noise_run(
         "errors": errors[:5],
         "call_s_mean": stats.mean_seconds,
         "call_s_max": stats.max_seconds,
+        "ticks": stats.ticks,
+        "bytes_in_per_call": stats.total_bytes_in / max(1, calls),
+        "bytes_out_per_call": stats.total_bytes_out / max(1, calls),
+        "bytes_in_mean": stats.mean_bytes_in,
+        "bytes_out_mean": stats.mean_bytes_out,
+        "bytes_in_max": stats.max_bytes_in,
+        "over_budget_ticks": stats.over_budget_ticks,
+        "slow_ticks": stats.slow_ticks,
+        "late_ticks": late_ticks,
     }
 
 

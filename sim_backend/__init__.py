@@ -10,7 +10,7 @@ May import ``scorbot_acl`` (units), never ``spp_service``.
 """
 
 from sim_backend.config import SimConfig
-from sim_backend.controller import ControllerModel
+from sim_backend.controller import ControllerModel, TraceEvent
 from sim_backend.errors import SimConfigError, SimError, SimLinkError
 from sim_backend.faults import LineFaults
 from sim_backend.pty_controller import SimController
@@ -23,4 +23,5 @@ __all__ = [
     "SimController",
     "SimError",
     "SimLinkError",
+    "TraceEvent",
 ]

@@ -28,7 +28,10 @@ Behaviour (what a driver sees):
   ``config.require_home``, ``*** HOME NOT DONE`` for MOVE/MOVED before HOME.
 * :attr:`command_log` keeps the last command lines with the time each ran
   (for measuring when a command reached the controller); :attr:`move_log`
-  the target (counts) of every move it queued, with the time.
+  the target (counts) of every move it queued, with the time; :attr:`trace`
+  (a tap on the line for long soaks, the last million events) every move
+  queued with where the arm was and whether it stood, every ``A`` run, every
+  homing completed and every power-up (:class:`TraceEvent`).
 * MOVE copies the point's counts when it is queued (later SETPVs do not
   change a queued move).
 
@@ -55,6 +58,28 @@ CRLF = b"\r\n"
 BS = (0x08, 0x7F)
 XON = 0x11
 XOFF = 0x13
+
+#: Events kept in :attr:`ControllerModel.trace`.
+_TRACE = 1_000_000
+
+
+@dataclass(frozen=True)
+class TraceEvent:
+    """One event of :attr:`ControllerModel.trace`.
+
+    ``kind``: ``"move"`` (a MOVE/MOVED queued: ``target`` its counts,
+    ``position`` the true joint counts when it was queued, ``standing`` no
+    move was running or queued then), ``"abort"`` (an ``A`` ran), ``"homed"``
+    (a HOME completed), ``"power_up"`` (the controller was switched on). ``t``:
+    the clock time (s).
+    """
+
+    t: float
+    kind: str
+    target: tuple[int, ...] = ()
+    position: tuple[float, ...] = ()
+    standing: bool = False
+
 
 #: Command lines kept in :attr:`ControllerModel.command_log`.
 _COMMAND_LOG = 2000
@@ -112,6 +137,7 @@ class ControllerModel:
         self.errors_answered = 0
         self.command_log: deque[tuple[float, str]] = deque(maxlen=_COMMAND_LOG)
         self.move_log: deque[tuple[float, tuple[int, ...]]] = deque(maxlen=_COMMAND_LOG)
+        self.trace: deque[TraceEvent] = deque(maxlen=_TRACE)
         self._input: deque[int] = deque()
         self._line = bytearray()
         self._line_overflow = False
@@ -153,6 +179,7 @@ class ControllerModel:
     def power_up(self, now: float) -> None:
         """Print the banner and the prompt (call once at start and on a power cycle)."""
         self._now = now
+        self.trace.append(TraceEvent(now, "power_up"))
         for line in self.config.banner:
             self._emit(line)
         self._out += b">"
@@ -321,6 +348,7 @@ class ControllerModel:
 
         def homed() -> None:
             self.homed = True
+            self.trace.append(TraceEvent(self._now, "homed"))
 
         self._busy = _Busy(end, [HOMED], homed)
         return None
@@ -410,8 +438,11 @@ class ControllerModel:
             raise _CommandError(ERR_DISABLED)
         if self.motion.queued() >= self.config.max_queue:
             raise _CommandError(ERR_BUFFER_FULL)
+        position = self.motion.position(self._now)
+        standing = not self.motion.moving(self._now)
         self.motion.enqueue(target, self._now, duration_s, self.speed_percent / 100.0)
         self.move_log.append((self._now, tuple(target)))
+        self.trace.append(TraceEvent(self._now, "move", tuple(target), position, standing))
         return self.motion.finish_time(self._now)
 
     def _cmd_move(self, args: list[str]) -> list[str]:
@@ -431,6 +462,7 @@ class ControllerModel:
     def _cmd_abort(self, args: list[str]) -> list[str]:
         self._no_args(args)
         self.motion.stop(self._now)
+        self.trace.append(TraceEvent(self._now, "abort"))
         return [DONE]
 
     def _cmd_speed(self, args: list[str]) -> list[str]:

@@ -6,8 +6,9 @@ go on the (paced) line and decides whether incoming bytes are heard:
 * ``split_bytes`` -- send output in pieces of at most this many bytes, each a
   separate write ``split_gap_s`` apart (a driver must reassemble lines).
 * ``delay_s`` -- hold every output chunk this long before sending it.
-* ``drop_rate`` / ``garble_rate`` -- lose / replace each output byte with
-  this probability (seeded ``random.Random(seed)``: reproducible).
+* ``drop_rate`` / ``garble_rate`` / ``repeat_rate`` -- lose / replace /
+  send twice each output byte with this probability (seeded
+  ``random.Random(seed)``: reproducible).
 * ``mute`` -- stop answering: input is read and thrown away, nothing is sent
   (a hung controller or a cut TX wire).
 * one-shot rules: :meth:`drop_next` / :meth:`garble_next` remove or replace
@@ -20,7 +21,8 @@ go on the (paced) line and decides whether incoming bytes are heard:
   probability before the controller hears it (a seeded generator of its own,
   so output faults do not shift input faults), and the one-shot
   :meth:`garble_next_input` (``b"SETPV W[11] 1 5"`` -> ``b"SETPV W[11] 1 6"``:
-  the controller stores a digit the host never sent); ``input_manipulator``,
+  the controller stores a digit the host never sent); ``input_repeat_rate``
+  (a byte heard twice); ``input_manipulator``,
   any ``Callable[[bytes], bytes]`` applied last to what the host sent.
 
 A garbled byte is replaced by a printable ASCII character (32..126) other
@@ -58,11 +60,13 @@ class LineFaults:
     delay_s: float = 0.0
     drop_rate: float = 0.0
     garble_rate: float = 0.0
+    repeat_rate: float = 0.0
     mute: bool = False
     seed: int = 0
     manipulator: Manipulator | None = None
     input_drop_rate: float = 0.0
     input_garble_rate: float = 0.0
+    input_repeat_rate: float = 0.0
     input_manipulator: Callable[[bytes], bytes] | None = None
     _one_shots: list[_OneShot] = field(default_factory=list)
     _input_shots: list[_OneShot] = field(default_factory=list)
@@ -88,7 +92,14 @@ class LineFaults:
             value = getattr(self, name)
             if not 0.0 <= value <= 60.0:
                 raise SimConfigError(f"{name} = {value} must be within 0..60 s")
-        for name in ("drop_rate", "garble_rate", "input_drop_rate", "input_garble_rate"):
+        for name in (
+            "drop_rate",
+            "garble_rate",
+            "repeat_rate",
+            "input_drop_rate",
+            "input_garble_rate",
+            "input_repeat_rate",
+        ):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise SimConfigError(f"{name} = {value} must be within 0..1")
@@ -99,10 +110,12 @@ class LineFaults:
         self.delay_s = 0.0
         self.drop_rate = 0.0
         self.garble_rate = 0.0
+        self.repeat_rate = 0.0
         self.mute = False
         self.manipulator = None
         self.input_drop_rate = 0.0
         self.input_garble_rate = 0.0
+        self.input_repeat_rate = 0.0
         self.input_manipulator = None
         self._one_shots.clear()
         self._input_shots.clear()
@@ -153,7 +166,7 @@ class LineFaults:
                 if at >= 0:
                     data = data[:at] + rule.replacement + data[at + len(rule.pattern) :]
                     self._input_shots.remove(rule)
-        if self.input_drop_rate or self.input_garble_rate:
+        if self.input_drop_rate or self.input_garble_rate or self.input_repeat_rate:
             out = bytearray()
             for byte in data:
                 if self._input_rng.random() < self.input_drop_rate:
@@ -161,6 +174,8 @@ class LineFaults:
                 if self._input_rng.random() < self.input_garble_rate:
                     byte = _other_printable(self._input_rng, byte)
                 out.append(byte)
+                if self.input_repeat_rate and self._input_rng.random() < self.input_repeat_rate:
+                    out.append(byte)
             data = bytes(out)
         if self.input_manipulator is not None:
             data = self.input_manipulator(data)
@@ -175,7 +190,7 @@ class LineFaults:
             if at >= 0:
                 data = data[:at] + rule.replacement + data[at + len(rule.pattern) :]
                 self._one_shots.remove(rule)
-        if self.drop_rate or self.garble_rate:
+        if self.drop_rate or self.garble_rate or self.repeat_rate:
             out = bytearray()
             for byte in data:
                 if self._rng.random() < self.drop_rate:
@@ -183,6 +198,8 @@ class LineFaults:
                 if self._rng.random() < self.garble_rate:
                     byte = _other_printable(self._rng, byte)
                 out.append(byte)
+                if self.repeat_rate and self._rng.random() < self.repeat_rate:
+                    out.append(byte)
             data = bytes(out)
         if self.split_bytes is not None:
             chunks = [data[i : i + self.split_bytes] for i in range(0, len(data), self.split_bytes)]

@@ -53,6 +53,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import math
 import os
 import select
 import termios
@@ -68,7 +69,7 @@ from typing import Any
 import structlog
 
 from sim_backend.config import SimConfig
-from sim_backend.controller import ControllerModel
+from sim_backend.controller import ControllerModel, TraceEvent
 from sim_backend.errors import SimLinkError
 from sim_backend.faults import LineFaults, Manipulator
 
@@ -243,6 +244,13 @@ class SimController:
         with self._lock:
             return list(self._model.move_log)
 
+    def trace(self, since: float = -math.inf) -> list[TraceEvent]:
+        """The tap on the line: the controller's moves (with where the arm stood),
+        aborts, homings and power-ups from clock time ``since`` on (kept across power
+        cycles; the last million events)."""
+        with self._lock:
+            return [e for e in self._model.trace if e.t >= since]
+
     def _input_waiting(self) -> int:
         """Bytes the host wrote that have not crossed the line yet (lock held)."""
         master = self._master
@@ -340,6 +348,7 @@ class SimController:
             # the logs are the emulator's, not the controller's memory: they go on
             self._model.command_log.extend(old.command_log)
             self._model.move_log.extend(old.move_log)
+            self._model.trace.extend(old.trace)
             self._tx.clear()
             self._model.power_up(now)
             self._powered = True

@@ -63,7 +63,7 @@ class DriverConfig(BaseModel):
         "False waits for each prompt",
     )
     retries: int = Field(
-        default=1,
+        default=3,
         ge=0,
         le=10,
         description="retries of idempotent exchanges after a timeout or "

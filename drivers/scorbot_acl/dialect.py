@@ -416,9 +416,30 @@ def parse_position(lines: Sequence[str]) -> Position:
     position. (A digit garbled into another digit cannot be seen here: the
     caller compares readings with each other and with its commands.)
 
+    A reply of two lines whose first line alone is such a position (the
+    joints, read strictly) and whose second line is garbled (the Cartesian
+    line: a byte changed in it) gives the joints without Cartesian values:
+    the joints are read from their own line only, so a byte changed in the
+    other line cannot change them.
+
     Raises:
         AclIOError: the reply is not such a position (garbled or incomplete).
     """
+    try:
+        return _parse_position(lines)
+    except AclIOError:
+        if len(lines) != 2:
+            raise
+        try:
+            joints = _parse_position(lines[:1])
+        except AclIOError:
+            raise AclIOError(f"garbled LISTPV reply: {list(lines)!r}") from None
+        if joints.cartesian:
+            raise
+        return joints
+
+
+def _parse_position(lines: Sequence[str]) -> Position:
     text = " ".join(lines).replace("\t", " ")
     if not text.isascii() or not text.isprintable():
         raise AclIOError(f"LISTPV reply with non-printable bytes: {list(lines)!r}")

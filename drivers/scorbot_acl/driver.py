@@ -120,6 +120,10 @@ _WAKE_S = 0.1
 #: Errors that are the controller's state, never a garbled byte: a streamed exchange
 #: raises them at once instead of trying again.
 _NOT_GARBLING = frozenset({ErrorKind.IMPACT, ErrorKind.CONTROL_DISABLED, ErrorKind.NOT_HOMED})
+#: An idempotent command without parameters refused with one of these was heard garbled.
+_REFUSED_AS_GARBLED = frozenset(
+    {ErrorKind.NOT_DEFINED, ErrorKind.BAD_PARAMETER, ErrorKind.UNKNOWN_COMMAND}
+)
 #: A MOVE refused with one of these was not queued and may be sent again: a byte of it
 #: was changed on the way (the point it names is always defined and verified).
 _MOVE_REFUSED_AS_GARBLED = frozenset(
@@ -1285,7 +1289,7 @@ class ScorbotDriver(ArmDriver):
                 continue
             self._consecutive_timeouts = 0
             self._clear_unlatched("no_answer")
-            garbled = self._garbled(replies)
+            garbled = self._garbled(replies, errors_are_garbling=retry)
             if garbled is not None:
                 self._session.lose_step("garbled reply")
                 self._note_garbled(garbled)
@@ -1300,11 +1304,24 @@ class ScorbotDriver(ArmDriver):
         assert last is not None
         raise last
 
-    def _garbled(self, replies: list[Reply]) -> AclIOError | None:
+    def _garbled(
+        self, replies: list[Reply], *, errors_are_garbling: bool = False
+    ) -> AclIOError | None:
+        """The first reply that is neither its success nor a controller error, as an error.
+
+        ``errors_are_garbling``: the commands are idempotent ones that name no point of
+        the caller's and take no parameter a caller can get wrong (``LISTPV POSITION``,
+        ``CON``, ``OPEN``, ...): an ``UNKNOWN COMMAND``, ``BAD PARAMETER`` or ``POSITION
+        NOT DEFINED`` to one of them means a byte of it was changed on the way.
+        """
         for reply in replies:
             try:
                 check_reply(reply, self._session.history)
-            except ControllerError:
+            except ControllerError as exc:
+                if errors_are_garbling and exc.kind in _REFUSED_AS_GARBLED:
+                    return AclIOError(
+                        f"{reply.command.text!r} heard garbled: {exc.message}", exc.lines
+                    )
                 continue
             except AclIOError as exc:
                 return exc
@@ -1382,6 +1399,13 @@ class ScorbotDriver(ArmDriver):
         stall_s = None if extra_s else cfg.stall_s + cfg.write_ahead_bytes * cfg.byte_s
         rx_at_write = self._rx_count
         written_at = loop.time()
+        # the first command's own reply: its line time each way (the rest may queue)
+        silent_s = 2 * _REPLY_BYTES_PER_COMMAND * cfg.byte_s
+        nudge = (
+            stall_s is not None
+            and not sync
+            and all(c.expect is not dialect.Expect.DONE_OR_PROMPT for c in commands)
+        )
         replies: list[Reply] = []
         while True:
             self._check_not_aborted(aborts)
@@ -1397,6 +1421,18 @@ class ScorbotDriver(ArmDriver):
                     f"the reply to {commands[len(replies)].text!r} stopped without its prompt",
                     self._session.history,
                 )
+            if (
+                nudge
+                and self._rx_count == rx_at_write
+                and loop.time() - written_at > stall_s + silent_s  # type: ignore[operator]
+            ):
+                # not a byte back: the command's line end may have been lost or garbled,
+                # the controller waiting for the rest of a line that never comes. A lone
+                # CR ends that line (answered by an error, which the caller retries); if
+                # the command was whole, the CR only adds a bare prompt, which is skipped.
+                nudge = False
+                self._stats.nudges += 1
+                await self._write_quietly(b"\r")
             reason = self._session.out_of_step_reason
             if reason is not None and not sync:
                 raise _OutOfStepError(f"the exchange lost step: {reason}", self._session.history)

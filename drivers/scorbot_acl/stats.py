@@ -47,7 +47,8 @@ class LinkStats:
     or unreadable); ``gaps``: waypoint calls refused because a waypoint before
     them did not reach the arm (``WaypointGap``); ``resent_moves``: MOVEs the
     controller refused as garbled and that were sent again; ``aborts_sent``:
-    ``A`` commands written (urgent and confirming ones).
+    ``A`` commands written (urgent and confirming ones); ``nudges``: lone CRs
+    sent when no byte of a reply came back (a command's line end lost).
     """
 
     baud: int
@@ -82,6 +83,7 @@ class LinkStats:
     gaps: int = 0
     resent_moves: int = 0
     aborts_sent: int = 0
+    nudges: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
@@ -123,6 +125,7 @@ class StatsRecorder:
         self.gaps = 0
         self.resent_moves = 0
         self.aborts_sent = 0
+        self.nudges = 0
 
     def record(self, tick: TickStats) -> None:
         """Add one streamed tick."""
@@ -183,4 +186,5 @@ class StatsRecorder:
             gaps=self.gaps,
             resent_moves=self.resent_moves,
             aborts_sent=self.aborts_sent,
+            nudges=self.nudges,
         )

@@ -314,7 +314,7 @@ def test_parse_position_accepts_axes_and_cartesian_only(lines: tuple[str, ...]) 
         (" 1:1 2:-2 3;3 4:4 5:5",),  # a broken token
         (" 1:1 2:-2 3:3 4:4",),  # an axis missing
         (" 1:1 2:-2 3:3 4:4 5:5 3:9",),  # an axis twice
-        (" 1:1 2:-2 3:3 4:4 5:5", " X:1.00 Y:2 Z:3 P:4 R:.5 X:2"),  # a value twice
+        (" 1:1 2:-2 3:3 4:4 5:5", " X:1.00", " 3:9"),  # a third line
         (" 1:1 2:-2 3:3 4:4 5:5 Done.",),  # other text
         (" 1:1 2:-2 3:3 4:4 5:5\x01",),  # a non-printable byte
         (" 1:1 2:-2 3:3.5 4:4 5:5",),  # not an integer

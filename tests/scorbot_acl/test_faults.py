@@ -46,7 +46,7 @@ async def test_short_delay_is_transparent(arm: ScorbotDriver, sim: SimController
 
 
 async def test_long_delay_times_out_then_recovers(sim: SimController, config: DriverConfig) -> None:
-    quick = config.model_copy(update={"timeout_s": 0.4})  # the delay: five timeouts
+    quick = config.model_copy(update={"timeout_s": 0.4, "retries": 1})  # the delay: timeouts
     async with ScorbotDriver(sim.port, config=quick) as arm:
         await arm.connect()
         sim.set_faults(delay_s=2.0)

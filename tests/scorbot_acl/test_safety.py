@@ -227,7 +227,7 @@ async def test_repeated_garbling_latches(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("pattern", "replacement"),
-    [(b"3:", b"3;"), (b" 5:", b" 5:5:"), (b" 4:", b" "), (b"X:", b"X\x01")],
+    [(b"3:", b"3;"), (b" 5:", b" 5:5:"), (b" 4:", b" "), (b"2:", b"2\x01:")],
     ids=["broken-token", "twice", "missing-axis", "non-printable"],
 )
 async def test_a_garbled_reading_is_refused_and_counted(
@@ -237,6 +237,21 @@ async def test_a_garbled_reading_is_refused_and_counted(
     reading = await arm.read_joints()  # the retry reads cleanly
     assert reading.counts == (0, 0, 0, 0, 0)
     assert arm.stats.read_errors == 1 and arm.stats.retries == 1
+    assert sim.faults.pending_one_shots == 0
+
+
+@pytest.mark.parametrize(
+    ("pattern", "replacement"),
+    [(b"X:", b"X\x01"), (b"Y:", b"4:"), (b" Z:", b"Z"), (b"P:", b"P;")],
+    ids=["non-printable", "an-axis-token", "merged", "broken"],
+)
+async def test_a_garbled_cartesian_line_still_gives_the_joints_of_their_own_line(
+    arm: ScorbotDriver, sim: SimController, pattern: bytes, replacement: bytes
+) -> None:
+    sim.garble_next(pattern, replacement)
+    reading = await arm.read_joints()  # no retry: the joints' line is whole
+    assert reading.counts == (0, 0, 0, 0, 0) and reading.cartesian == ()
+    assert arm.stats.read_errors == 0 and arm.stats.retries == 0
     assert sim.faults.pending_one_shots == 0
 
 
