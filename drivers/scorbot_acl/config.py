@@ -55,7 +55,19 @@ class DriverConfig(BaseModel):
     )
     move_point: str = Field(default="SPPM", pattern=_NAME, description="ACL point used by move_to")
     read_every: int = Field(
-        default=2, ge=1, le=10, description="LISTPV POSITION every n-th streamed tick"
+        default=2,
+        ge=1,
+        le=10,
+        description="LISTPV POSITION every n-th streamed tick when the tick reads no slot "
+        "back (the arm stands or the ring holds the waypoint)",
+    )
+    read_every_verifying: int = Field(
+        default=4,
+        ge=1,
+        le=10,
+        description="LISTPV POSITION at least every n-th streamed tick while the ticks read "
+        "their slots back (five SETPVs and a read-back fill most of the line towards the "
+        "host: a reading every other tick would overfill it)",
     )
     pipeline: bool = Field(
         default=True,

@@ -44,10 +44,11 @@ returns, and the rest of the tick runs as the replies come: the ``MOVE W[i]
 dur`` goes out only once a read-back shows the slot holding exactly the
 waypoint (axes that differ are sent again) -- so no garbled byte, in either
 direction, can send the arm to a target it was not given. Every
-``read_every``-th tick a ``LISTPV POSITION`` follows the MOVE in the same
-write; its ~90-byte reply is read in the background and returned by the next
-call (and kept in ``joints``). A garbled acknowledgement of the MOVE does not
-fail the tick; a MOVE refused as garbled is sent again.
+``read_every``-th tick (every ``read_every_verifying``-th while the ticks
+read their slots back: the read-backs fill the line) a ``LISTPV POSITION``
+follows the MOVE in the same write; its ~90-byte reply is read in the
+background and returned by the next call (and kept in ``joints``). A
+garbled acknowledgement of the MOVE does not fail the tick; a MOVE refused as garbled is sent again.
 
 What shows a restart (the controller is then not homed, and nothing moves
 before :meth:`home`): its banner, at connect or later; commands echoed again
@@ -120,10 +121,28 @@ _WAKE_S = 0.1
 #: Errors that are the controller's state, never a garbled byte: a streamed exchange
 #: raises them at once instead of trying again.
 _NOT_GARBLING = frozenset({ErrorKind.IMPACT, ErrorKind.CONTROL_DISABLED, ErrorKind.NOT_HOMED})
-#: An idempotent command without parameters refused with one of these was heard garbled.
-_REFUSED_AS_GARBLED = frozenset(
-    {ErrorKind.NOT_DEFINED, ErrorKind.BAD_PARAMETER, ErrorKind.UNKNOWN_COMMAND}
-)
+#: The refusals of a command heard garbled, as the controller prints them.
+_GARBLED_REFUSALS = ("*** UNKNOWN COMMAND", "*** POSITION NOT DEFINED", "*** BAD PARAMETER")
+
+
+def _one_char_off(a: str, b: str) -> bool:
+    """Whether ``a`` is ``b`` with at most one character changed, dropped or added."""
+    if abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        return sum(x != y for x, y in zip(a, b, strict=True)) <= 1
+    short, long_ = (a, b) if len(a) < len(b) else (b, a)
+    return any(long_[:i] + long_[i + 1 :] == short for i in range(len(long_)))
+
+
+def _refused_as_garbled(exc: ControllerError) -> bool:
+    """An error line saying (perhaps one character off) that a command was heard garbled."""
+    if exc.kind in (ErrorKind.NOT_DEFINED, ErrorKind.BAD_PARAMETER, ErrorKind.UNKNOWN_COMMAND):
+        return True
+    line = " ".join(exc.line.split()).upper() if exc.line else ""
+    return any(_one_char_off(line, known) for known in _GARBLED_REFUSALS)
+
+
 #: A MOVE refused with one of these was not queued and may be sent again: a byte of it
 #: was changed on the way (the point it names is always defined and verified).
 _MOVE_REFUSED_AS_GARBLED = frozenset(
@@ -248,6 +267,7 @@ class ScorbotDriver(ArmDriver):
         self._abort_requested_at = 0.0
         self._connecting = False  # connect()/reconnect() holds the lock
         self._retry_now = asyncio.Event()  # an abort cuts a reconnect's backoff short
+        self._last_read_tick = -1_000_000  # the streamed tick that last asked for the joints
         self._points_defined_here = False  # this driver defined the ring on this controller
         self.points_created = False
         self._joints: JointReading | None = None
@@ -470,8 +490,9 @@ class ScorbotDriver(ArmDriver):
         read-back of the slot (``LISTPV W[i]``) in one write; the ``MOVE`` is
         sent only once a read-back shows the slot holding exactly these counts
         (axes that differ are sent again, ``verify_attempts`` tries in all).
-        Every ``read_every``-th call also asks for the joints (LISTPV, not
-        waited for); the call returns the newest reading that arrived since
+        Every ``read_every``-th call (``read_every_verifying``-th while the calls
+        read their slots back) also asks for the joints (LISTPV, not waited for);
+        the call returns the newest reading that arrived since
         the previous call, else None. A MOVE acknowledged by a line one
         garbled character away from ``Done.`` ran (the controller's only other
         answers are ``***`` lines); a MOVE the controller refused as garbled
@@ -508,7 +529,13 @@ class ScorbotDriver(ArmDriver):
             tick = self._tick
             self._tick += 1
             plan = self._ring.plan(counts, duration_cs)
-            read = tick % cfg.read_every == 0
+            since_read = tick - self._last_read_tick
+            every = (
+                cfg.read_every if plan.verified else max(cfg.read_every, cfg.read_every_verifying)
+            )
+            read = since_read >= every
+            if read:
+                self._last_read_tick = tick
             if self._open_tick is None:
                 self._rx_mark = self._rx_count  # earlier bytes belong to other calls
             t0 = loop.time()
@@ -1312,13 +1339,14 @@ class ScorbotDriver(ArmDriver):
         ``errors_are_garbling``: the commands are idempotent ones that name no point of
         the caller's and take no parameter a caller can get wrong (``LISTPV POSITION``,
         ``CON``, ``OPEN``, ...): an ``UNKNOWN COMMAND``, ``BAD PARAMETER`` or ``POSITION
-        NOT DEFINED`` to one of them means a byte of it was changed on the way.
+        NOT DEFINED`` to one of them (also such a line one character off: the error
+        line itself garbled) means a byte was changed on the way.
         """
         for reply in replies:
             try:
                 check_reply(reply, self._session.history)
             except ControllerError as exc:
-                if errors_are_garbling and exc.kind in _REFUSED_AS_GARBLED:
+                if errors_are_garbling and _refused_as_garbled(exc):
                     return AclIOError(
                         f"{reply.command.text!r} heard garbled: {exc.message}", exc.lines
                     )

@@ -48,13 +48,13 @@ async def test_streamed_ticks_follow_the_waypoints_within_budget(
     last = arm.calibration.to_counts(_waypoint(TICKS))
     assert tuple(round(c) for c in sim.joint_counts()) == last
 
-    # Joints were asked for every other tick and every answer but the last one's was
-    # read (a starved process may read two answers between two ticks: the newer is
-    # returned) ...
-    assert [t.read for t in arm.tick_history()] == [k % 2 == 0 for k in range(TICKS)]
-    assert arm.stats.readings >= TICKS // 2 - 1
+    # Joints were asked for every fourth tick (every tick reads its slot back) and every
+    # answer but the last one's was read (a starved process may read two answers between
+    # two ticks: the newer is returned) ...
+    assert [t.read for t in arm.tick_history()] == [k % 4 == 0 for k in range(TICKS)]
+    assert arm.stats.readings >= TICKS // 4 - 1
     assert arm.stats.read_errors == 0
-    assert len(readings) >= TICKS // 4
+    assert len(readings) >= TICKS // 8
     # ... and each measurement lies on the commanded path, a few ticks behind at most.
     for k, reading in readings.items():
         nearest = min(
@@ -66,14 +66,14 @@ async def test_streamed_ticks_follow_the_waypoints_within_budget(
 
     # Every tick fit the line. What a tick sends is the driver's to keep: at most 80 % of
     # the 192 bytes per tick. What it receives is counted when it is read, and a starved
-    # process reads two ticks' replies at once: the mean must fit the line (each slot's
-    # read-back is ~85 bytes, so a five-joint tick with a LISTPV of the joints takes more
-    # than a tick's share of the line back; the tick after it less).
+    # process reads two ticks' replies at once: the mean must fit the line with room for
+    # noise (each slot's read-back is ~85 bytes, so a five-joint tick with a LISTPV of the
+    # joints takes more than a tick's share of the line back; the ticks after it less).
     stats = arm.stats
     assert stats.ticks == TICKS
     assert stats.capacity_bytes_per_tick == 192.0
     assert stats.max_bytes_out <= 0.8 * 192
-    assert sum(t.bytes_in for t in arm.tick_history()) <= 192 * TICKS
+    assert sum(t.bytes_in for t in arm.tick_history()) <= 0.85 * 192 * TICKS
     assert stats.last is not None and stats.last.commands >= 2
     assert stats.timeouts == 0 and stats.retries == 0
     # Every MOVE went to a slot whose read-back matched, and none was sent again.
