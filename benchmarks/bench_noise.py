@@ -286,7 +286,16 @@ async def _noise(soak: Soak, rate: float, seconds: float, seed: int) -> dict[str
         if latched_at is None and soak.mode is m.Mode.FAULTED:
             latched_at = time.monotonic()
         await asyncio.sleep(0.5)
+    t1 = time.monotonic()
     sim.clear_faults()
+    # what the controller heard per tick, by command (the last 2000 commands at most)
+    heard = [c for t, c in sim.command_log() if t0 <= t <= t1]
+    span_ticks = (t1 - max(t0, min((t for t, _ in sim.command_log()), default=t0))) / 0.2
+    per_tick: dict[str, float] = {}
+    for command in heard:
+        verb = " ".join(command.split()[:2]) if command.startswith("LISTPV") else command.split()[0]
+        verb = "LISTPV W[..]" if verb.startswith("LISTPV W[") else verb
+        per_tick[verb] = per_tick.get(verb, 0.0) + 1.0 / max(1.0, span_ticks)
     aborts_after = (
         sum(1 for e in sim.trace(latched_at + 5.0) if e.kind == "abort")
         if latched_at is not None
@@ -303,8 +312,9 @@ async def _noise(soak: Soak, rate: float, seconds: float, seed: int) -> dict[str
         "faulted_after_s": None if latched_at is None else latched_at - t0,
         "aborts_heard_5s_after_fault": aborts_after,
         "failures": soak.failures[-3:],
+        "commands_per_tick": {k: round(v, 2) for k, v in sorted(per_tick.items())},
         "t0": t0,
-        "t1": time.monotonic(),
+        "t1": t1,
     }
     await _recover(soak)
     return result

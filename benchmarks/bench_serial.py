@@ -295,7 +295,7 @@ async def _noise_run(
     seconds: float,
     seed: int,
     delta: float,
-    read_every: int = 2,
+    read_every_verifying: int = 4,
 ) -> dict[str, Any]:
     """Legs between random poses at ``rate`` garbling both ways for ``seconds``.
 
@@ -307,7 +307,10 @@ async def _noise_run(
     """
     rng = random.Random(seed)
     config = DriverConfig(
-        tick_period_s=TICK_S, timeout_s=1.0, connect_timeout_s=5.0, read_every=read_every
+        tick_period_s=TICK_S,
+        timeout_s=1.0,
+        connect_timeout_s=5.0,
+        read_every_verifying=read_every_verifying,
     )
     intended: set[tuple[int, ...]] = set()
     legs = done = calls = failed_calls = late_ticks = 0

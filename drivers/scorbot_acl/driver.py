@@ -121,6 +121,8 @@ _WAKE_S = 0.1
 #: Errors that are the controller's state, never a garbled byte: a streamed exchange
 #: raises them at once instead of trying again.
 _NOT_GARBLING = frozenset({ErrorKind.IMPACT, ErrorKind.CONTROL_DISABLED, ErrorKind.NOT_HOMED})
+#: Rounds of ``read_joints`` (each with ``retries``) before a garbled line is raised.
+_READ_ROUNDS = 3
 #: The refusals of a command heard garbled, as the controller prints them.
 _GARBLED_REFUSALS = ("*** UNKNOWN COMMAND", "*** POSITION NOT DEFINED", "*** BAD PARAMETER")
 
@@ -168,6 +170,7 @@ class _TickStart:
     tx: int
     t0: float
     read: bool
+    waited_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -177,6 +180,7 @@ class _OpenTick:
     seconds: float
     commands: int
     read: bool
+    waited_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -437,8 +441,10 @@ class ScorbotDriver(ArmDriver):
         reply -- else send ``LISTPV POSITION`` now.
 
         The reply must parse strictly to axes 1-5 (:func:`dialect.parse_position`);
-        a garbled one is counted (``stats.read_errors``), retried once, then raised
-        as :class:`AclIOError` -- never returned as a reading.
+        a garbled one is counted (``stats.read_errors``) and asked for again (up to
+        three rounds of ``1 + retries`` tries, until a fault latches), then raised
+        as :class:`AclIOError` -- never returned as a reading. A reading beyond the
+        joints' reach of the last one is held and asked for again once.
         """
         aborts = self._aborts
         last = self._joints
@@ -448,17 +454,33 @@ class ScorbotDriver(ArmDriver):
             streamed = await self._streamed_reading(aborts)
             if streamed is not None:
                 return streamed
-            for attempt in range(2):
-                replies = await self._transact(
-                    [dialect.listpv_position()], retry=True, aborts=aborts
-                )
+            jumps = 0
+            for attempt in range(_READ_ROUNDS):
+                try:
+                    replies = await self._transact(
+                        [dialect.listpv_position()], retry=True, aborts=aborts
+                    )
+                except (AclTimeout, AclIOError) as exc:
+                    # a garbled line: a reading is harmless to ask for again, while the
+                    # garbled count (which latches ``garbled``) and the link allow it
+                    if self._link_error is not None or attempt == _READ_ROUNDS - 1:
+                        raise
+                    self._refuse_if_latched_for_read(exc)
+                    continue
                 try:
                     return self._reading(replies[0])
                 except _JumpError:
                     self._stats.read_errors += 1
-                    if attempt:
+                    jumps += 1
+                    if jumps == 2 or attempt == _READ_ROUNDS - 1:
                         raise
             raise AssertionError("unreachable")
+
+    def _refuse_if_latched_for_read(self, exc: AclError) -> None:
+        """Stop asking again once the line latched a fault (``garbled``, ``no_answer``)."""
+        fault = self._fault
+        if fault is not None and fault.latched:
+            raise exc
 
     async def _streamed_reading(self, aborts: int) -> JointReading | None:
         """Wait for the streamed LISTPV in flight (lock held); its reading, or None."""
@@ -517,6 +539,7 @@ class ScorbotDriver(ArmDriver):
         counts = self.calibration.to_counts(q_rad)
         cfg = self.config
         loop = asyncio.get_running_loop()
+        entered = loop.time()
         async with self._exclusive():
             try:
                 self._refuse_motion("waypoint")
@@ -539,7 +562,7 @@ class ScorbotDriver(ArmDriver):
             if self._open_tick is None:
                 self._rx_mark = self._rx_count  # earlier bytes belong to other calls
             t0 = loop.time()
-            start = _TickStart(tick, self._tx_count, t0, read)
+            start = _TickStart(tick, self._tx_count, t0, read, t0 - entered)
             listpv = [dialect.listpv_position()] if read else []
             if plan.verified or not cfg.pipeline:
                 moved = False
@@ -624,6 +647,7 @@ class ScorbotDriver(ArmDriver):
             seconds=call_s,
             commands=commands,
             read=start.read,
+            waited_s=start.waited_s,
         )
         if start.read and self._session.background_pending:
             self._open_tick = done
@@ -906,6 +930,7 @@ class ScorbotDriver(ArmDriver):
                 line_s=max(tick.bytes_out, bytes_in) * self.config.byte_s,
                 commands=tick.commands,
                 read=tick.read,
+                waited_s=tick.waited_s,
             )
         )
 

@@ -20,8 +20,10 @@ class TickStats:
     ``bytes_out``: written by the tick's call; ``bytes_in``: received from the
     end of the previous tick to the last reply of this one (its background
     LISTPV included); ``seconds``: how long the call took (what the caller
-    waited); ``line_s``: how long the line was busy with the tick, the larger
-    direction at ``baud/10`` bytes per second.
+    waited, from when it held the driver); ``line_s``: how long the line was
+    busy with the tick, the larger direction at ``baud/10`` bytes per second;
+    ``waited_s``: how long the call waited before it held the driver (for the
+    rest of the tick before: a line that cannot carry a tick in a tick's time).
     """
 
     tick: int
@@ -31,6 +33,7 @@ class TickStats:
     line_s: float
     commands: int
     read: bool
+    waited_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -38,8 +41,9 @@ class LinkStats:
     """A snapshot of the driver's line statistics (``as_dict`` for publishing).
 
     ``over_budget_ticks``: ticks that used more than the budget (80 % of the
-    line's capacity) in either direction; ``slow_ticks``: ticks whose exchange
-    took longer than the tick period; means are over the last 250 ticks.
+    line's capacity) in either direction; ``slow_ticks``: ticks whose call
+    (waiting for the tick before included) took longer than the tick period;
+    means are over the last 250 ticks.
     ``readbacks``: slot read-backs sent; ``resent_axes``: SETPVs sent again
     because a read-back showed another value; ``unverified``: waypoints given
     up without a MOVE (the slot could not be shown to hold them);
@@ -137,7 +141,7 @@ class StatsRecorder:
         self.max_line_s = max(self.max_line_s, tick.line_s)
         if max(tick.bytes_out, tick.bytes_in) > self.budget:
             self.over_budget += 1
-        if tick.seconds > self.tick_period_s:
+        if tick.seconds + tick.waited_s > self.tick_period_s:
             self.slow += 1
 
     def recent(self) -> tuple[TickStats, ...]:
