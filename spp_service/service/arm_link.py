@@ -227,6 +227,7 @@ class ArmLink:
         outage (a failed open of a missing device costs microseconds). ``dead``: the
         current arm, whose line failed: it is closed and replaced, as a reconnect
         would."""
+        tries = 0
         try:
             while True:
                 async with self._lock:
@@ -241,13 +242,15 @@ class ArmLink:
                         opened = await arm.open(servo_on=False, home=False)
                     except ArmFaultError as exc:
                         await arm.close()
-                        log.info("driver.abort_owed", why=why, error=str(exc))
+                        if not tries:  # once per gap: the port is tried every 10 ms
+                            log.info("driver.abort_owed", why=why, error=str(exc))
+                        tries += 1
                         opened = None
                     finally:
                         self._opening = None
                     if opened is not None:
                         self._arm = arm
-                        log.info("driver.aborted", why=why, during="reconnect gap")
+                        log.info("driver.aborted", why=why, during="reconnect gap", tries=tries)
                         stopped(opened.reading)
                         return
                 await asyncio.sleep(self._owed_abort_poll_s)
