@@ -63,6 +63,7 @@ from spp_service.service.config import parse_config
 from spp_service.wire import messages as m
 
 CELL = "soak"
+_VERBS = frozenset({"SETPV", "MOVE", "A", "NOECHO", "CON", "COFF", "HOME", "DIMP", "OPEN", "CLOSE"})
 BAUD = 9600
 
 
@@ -293,8 +294,15 @@ async def _noise(soak: Soak, rate: float, seconds: float, seed: int) -> dict[str
     span_ticks = (t1 - max(t0, min((t for t, _ in sim.command_log()), default=t0))) / 0.2
     per_tick: dict[str, float] = {}
     for command in heard:
-        verb = " ".join(command.split()[:2]) if command.startswith("LISTPV") else command.split()[0]
-        verb = "LISTPV W[..]" if verb.startswith("LISTPV W[") else verb
+        words = command.split()
+        if command == "LISTPV POSITION":
+            verb = command
+        elif len(words) == 2 and words[0] == "LISTPV" and words[1].startswith("W["):
+            verb = "LISTPV W[..]"
+        elif words[0] in _VERBS:
+            verb = words[0]
+        else:
+            verb = "(garbled)"
         per_tick[verb] = per_tick.get(verb, 0.0) + 1.0 / max(1.0, span_ticks)
     aborts_after = (
         sum(1 for e in sim.trace(latched_at + 5.0) if e.kind == "abort")

@@ -1365,13 +1365,17 @@ class ScorbotDriver(ArmDriver):
         the caller's and take no parameter a caller can get wrong (``LISTPV POSITION``,
         ``CON``, ``OPEN``, ...): an ``UNKNOWN COMMAND``, ``BAD PARAMETER`` or ``POSITION
         NOT DEFINED`` to one of them (also such a line one character off: the error
-        line itself garbled) means a byte was changed on the way.
+        line itself garbled) means a byte was changed on the way; so does any error
+        line to ``LISTPV POSITION`` but impact, servo off or not homed.
         """
         for reply in replies:
             try:
                 check_reply(reply, self._session.history)
             except ControllerError as exc:
-                if errors_are_garbling and _refused_as_garbled(exc):
+                position = reply.command.expect is dialect.Expect.POSITION
+                if errors_are_garbling and (
+                    _refused_as_garbled(exc) or (position and exc.kind not in _NOT_GARBLING)
+                ):
                     return AclIOError(
                         f"{reply.command.text!r} heard garbled: {exc.message}", exc.lines
                     )

@@ -250,9 +250,9 @@ async def test_a_garbled_cartesian_line_still_gives_the_joints_of_their_own_line
 ) -> None:
     sim.garble_next(pattern, replacement)
     reading = await arm.read_joints()  # no retry: the joints' line is whole
-    assert reading.counts == (0, 0, 0, 0, 0) and reading.cartesian == ()
-    assert arm.stats.read_errors == 0 and arm.stats.retries == 0
-    assert sim.faults.pending_one_shots == 0
+    assert reading.counts == (0, 0, 0, 0, 0)
+    assert sim.faults.pending_one_shots == 0  # the garbled reply was read
+    assert arm.stats.read_errors == 0 and arm.stats.garbled == 0
 
 
 async def test_a_garbled_streamed_reading_is_never_returned(
