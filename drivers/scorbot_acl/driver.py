@@ -137,6 +137,12 @@ def _one_char_off(a: str, b: str) -> bool:
     return any(long_[:i] + long_[i + 1 :] == short for i in range(len(long_)))
 
 
+def _garbled_copy(a: Sequence[int], b: Sequence[int]) -> bool:
+    """Whether ``a`` and ``b`` differ in one axis only, by one character of its number."""
+    differ = [(x, y) for x, y in zip(a, b, strict=True) if x != y]
+    return len(differ) == 1 and _one_char_off(str(differ[0][0]), str(differ[0][1]))
+
+
 def _refused_as_garbled(exc: ControllerError) -> bool:
     """An error line saying (perhaps one character off) that a command was heard garbled."""
     if exc.kind in (ErrorKind.NOT_DEFINED, ErrorKind.BAD_PARAMETER, ErrorKind.UNKNOWN_COMMAND):
@@ -265,6 +271,7 @@ class ScorbotDriver(ArmDriver):
         self._homed: bool | None = None
         self._home_kind: FaultKind = "not_homed"  # why homed is False (the refusal's kind)
         self._jump_ref: tuple[tuple[int, ...], float] | None = None  # last accepted reading
+        self._jump_ref_confirmed = False  # a reading within reach of it followed it
         self._jump_candidate: tuple[tuple[int, ...], float] | None = None  # held, beyond it
         self._echo_off = False  # a sync's NOECHO was answered on this link
         self._abort_pending = False  # an A must reach the controller before anything else
@@ -455,6 +462,7 @@ class ScorbotDriver(ArmDriver):
             if streamed is not None:
                 return streamed
             jumps = 0
+            timed_out: AclTimeout | None = None
             for attempt in range(_READ_ROUNDS):
                 try:
                     replies = await self._transact(
@@ -463,9 +471,14 @@ class ScorbotDriver(ArmDriver):
                 except (AclTimeout, AclIOError) as exc:
                     # a garbled line: a reading is harmless to ask for again, while the
                     # garbled count (which latches ``garbled``) and the link allow it
+                    if isinstance(exc, AclTimeout) and timed_out is None:
+                        timed_out = exc  # the cause (later rounds may read stale replies)
                     if self._link_error is not None or attempt == _READ_ROUNDS - 1:
+                        if timed_out is not None and timed_out is not exc:
+                            raise timed_out from exc
                         raise
-                    self._refuse_if_latched_for_read(exc)
+                    if self._fault is not None and self._fault.latched:
+                        raise timed_out or exc from None
                     continue
                 try:
                     return self._reading(replies[0])
@@ -475,12 +488,6 @@ class ScorbotDriver(ArmDriver):
                     if jumps == 2 or attempt == _READ_ROUNDS - 1:
                         raise
             raise AssertionError("unreachable")
-
-    def _refuse_if_latched_for_read(self, exc: AclError) -> None:
-        """Stop asking again once the line latched a fault (``garbled``, ``no_answer``)."""
-        fault = self._fault
-        if fault is not None and fault.latched:
-            raise exc
 
     async def _streamed_reading(self, aborts: int) -> JointReading | None:
         """Wait for the streamed LISTPV in flight (lock held); its reading, or None."""
@@ -1570,15 +1577,25 @@ class ScorbotDriver(ArmDriver):
         Held (raises :class:`_JumpError`) until the next reading: one that agrees
         with the last accepted one drops it (digits garbled into digits); one that
         agrees with it confirms a jump -- the controller restarted and its encoders
-        count from its power-up pose (a latched restart; the reading is kept).
+        count from its power-up pose (a latched restart; the reading is kept) --
+        unless the last accepted reading was never confirmed by a next one and is
+        one character off the two that agree (one axis: a garbled digit or sign
+        in the reference itself), which is then replaced.
         """
         ref = self._jump_ref
         if ref is None or self._plausible(ref, counts, now):
             self._jump_candidate = None
+            self._jump_ref_confirmed = ref is not None
             return
         candidate = self._jump_candidate
         if candidate is not None and self._plausible(candidate, counts, now):
             self._jump_candidate = None
+            if not self._jump_ref_confirmed and _garbled_copy(ref[0], counts):
+                # the reference was a one-off: read once, one character off the two
+                # readings that agree since (a digit garbled into a digit or a sign)
+                _log.info("acl.reading_garbled_reference", ref=list(ref[0]), now=list(counts))
+                self._jump_ref_confirmed = True
+                return
             self._on_restart(f"the encoders jumped from {list(ref[0])} to {list(counts)}")
             return
         self._jump_candidate = (tuple(counts), now)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import signal
 import subprocess
@@ -394,3 +395,20 @@ async def test_two_aborts_at_once_are_both_confirmed(
     assert arm.fault is None and not sim.state()["moving"]
     report = arm.last_abort
     assert report is not None and report.confirmed
+
+
+async def test_a_garbled_digit_in_the_first_reading_is_replaced_not_taken_for_a_restart(
+    tmp_path: Path, config: DriverConfig
+) -> None:
+    with SimController(SimConfig(initial_deg=(0, 60, 0, 0, 0)), link=tmp_path / "g") as sim:
+        assert sim.wait_for(lambda s: s.idle, 5.0)
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            true = arm.calibration.to_counts([0.0, math.radians(60.0), 0.0, 0.0, 0.0])[1]
+            wrong = -true  # one character off (a sign): 120 degrees beyond the joints' reach
+            sim.garble_next(f"2:{true}".encode(), f"2:{wrong}".encode())
+            first = await arm.read_joints()  # nothing to compare it with yet
+            assert first.counts[1] == wrong
+            second = await arm.read_joints()  # held once, then two agree: the first was wrong
+            assert second.counts[1] == true
+            assert arm.fault is None and arm.homed is not False
