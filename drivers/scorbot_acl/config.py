@@ -55,7 +55,19 @@ class DriverConfig(BaseModel):
     )
     move_point: str = Field(default="SPPM", pattern=_NAME, description="ACL point used by move_to")
     read_every: int = Field(
-        default=2, ge=1, le=10, description="LISTPV POSITION every n-th streamed tick"
+        default=2,
+        ge=1,
+        le=10,
+        description="LISTPV POSITION every n-th streamed tick when the tick reads no slot "
+        "back (the arm stands or the ring holds the waypoint)",
+    )
+    read_every_verifying: int = Field(
+        default=4,
+        ge=1,
+        le=10,
+        description="LISTPV POSITION at least every n-th streamed tick while the ticks read "
+        "their slots back (five SETPVs and a read-back fill most of the line towards the "
+        "host: a reading every other tick would overfill it)",
     )
     pipeline: bool = Field(
         default=True,
@@ -63,7 +75,7 @@ class DriverConfig(BaseModel):
         "False waits for each prompt",
     )
     retries: int = Field(
-        default=1,
+        default=3,
         ge=0,
         le=10,
         description="retries of idempotent exchanges after a timeout or "
@@ -134,6 +146,14 @@ class DriverConfig(BaseModel):
     reconnect_attempts: int = Field(default=5, ge=1, le=1000, description="per reconnect")
     backoff_initial_s: float = Field(default=0.1, gt=0, le=60, description="first retry delay")
     backoff_max_s: float = Field(default=2.0, gt=0, le=600, description="backoff cap")
+    owed_abort_retry_s: float = Field(
+        default=0.01,
+        gt=0,
+        le=1.0,
+        description="while an abort is owed (the link down), a reconnect tries the port "
+        "again after this long instead of backing off: the A goes out the moment the "
+        "port opens (a failed open of a missing device costs microseconds)",
+    )
 
     @field_validator("point_name", "move_point")
     @classmethod

@@ -44,10 +44,11 @@ returns, and the rest of the tick runs as the replies come: the ``MOVE W[i]
 dur`` goes out only once a read-back shows the slot holding exactly the
 waypoint (axes that differ are sent again) -- so no garbled byte, in either
 direction, can send the arm to a target it was not given. Every
-``read_every``-th tick a ``LISTPV POSITION`` follows the MOVE in the same
-write; its ~90-byte reply is read in the background and returned by the next
-call (and kept in ``joints``). A garbled acknowledgement of the MOVE does not
-fail the tick; a MOVE refused as garbled is sent again.
+``read_every``-th tick (every ``read_every_verifying``-th while the ticks
+read their slots back: the read-backs fill the line) a ``LISTPV POSITION``
+follows the MOVE in the same write; its ~90-byte reply is read in the
+background and returned by the next call (and kept in ``joints``). A
+garbled acknowledgement of the MOVE does not fail the tick; a MOVE refused as garbled is sent again.
 
 What shows a restart (the controller is then not homed, and nothing moves
 before :meth:`home`): its banner, at connect or later; commands echoed again
@@ -120,6 +121,36 @@ _WAKE_S = 0.1
 #: Errors that are the controller's state, never a garbled byte: a streamed exchange
 #: raises them at once instead of trying again.
 _NOT_GARBLING = frozenset({ErrorKind.IMPACT, ErrorKind.CONTROL_DISABLED, ErrorKind.NOT_HOMED})
+#: Rounds of ``read_joints`` (each with ``retries``) before a garbled line is raised.
+_READ_ROUNDS = 3
+#: The refusals of a command heard garbled, as the controller prints them.
+_GARBLED_REFUSALS = ("*** UNKNOWN COMMAND", "*** POSITION NOT DEFINED", "*** BAD PARAMETER")
+
+
+def _one_char_off(a: str, b: str) -> bool:
+    """Whether ``a`` is ``b`` with at most one character changed, dropped or added."""
+    if abs(len(a) - len(b)) > 1:
+        return False
+    if len(a) == len(b):
+        return sum(x != y for x, y in zip(a, b, strict=True)) <= 1
+    short, long_ = (a, b) if len(a) < len(b) else (b, a)
+    return any(long_[:i] + long_[i + 1 :] == short for i in range(len(long_)))
+
+
+def _garbled_copy(a: Sequence[int], b: Sequence[int]) -> bool:
+    """Whether ``a`` and ``b`` differ in one axis only, by one character of its number."""
+    differ = [(x, y) for x, y in zip(a, b, strict=True) if x != y]
+    return len(differ) == 1 and _one_char_off(str(differ[0][0]), str(differ[0][1]))
+
+
+def _refused_as_garbled(exc: ControllerError) -> bool:
+    """An error line saying (perhaps one character off) that a command was heard garbled."""
+    if exc.kind in (ErrorKind.NOT_DEFINED, ErrorKind.BAD_PARAMETER, ErrorKind.UNKNOWN_COMMAND):
+        return True
+    line = " ".join(exc.line.split()).upper() if exc.line else ""
+    return any(_one_char_off(line, known) for known in _GARBLED_REFUSALS)
+
+
 #: A MOVE refused with one of these was not queued and may be sent again: a byte of it
 #: was changed on the way (the point it names is always defined and verified).
 _MOVE_REFUSED_AS_GARBLED = frozenset(
@@ -145,6 +176,7 @@ class _TickStart:
     tx: int
     t0: float
     read: bool
+    waited_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -154,6 +186,7 @@ class _OpenTick:
     seconds: float
     commands: int
     read: bool
+    waited_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -238,11 +271,14 @@ class ScorbotDriver(ArmDriver):
         self._homed: bool | None = None
         self._home_kind: FaultKind = "not_homed"  # why homed is False (the refusal's kind)
         self._jump_ref: tuple[tuple[int, ...], float] | None = None  # last accepted reading
+        self._jump_ref_confirmed = False  # a reading within reach of it followed it
         self._jump_candidate: tuple[tuple[int, ...], float] | None = None  # held, beyond it
         self._echo_off = False  # a sync's NOECHO was answered on this link
         self._abort_pending = False  # an A must reach the controller before anything else
         self._abort_requested_at = 0.0
         self._connecting = False  # connect()/reconnect() holds the lock
+        self._retry_now = asyncio.Event()  # an abort cuts a reconnect's backoff short
+        self._last_read_tick = -1_000_000  # the streamed tick that last asked for the joints
         self._points_defined_here = False  # this driver defined the ring on this controller
         self.points_created = False
         self._joints: JointReading | None = None
@@ -412,8 +448,10 @@ class ScorbotDriver(ArmDriver):
         reply -- else send ``LISTPV POSITION`` now.
 
         The reply must parse strictly to axes 1-5 (:func:`dialect.parse_position`);
-        a garbled one is counted (``stats.read_errors``), retried once, then raised
-        as :class:`AclIOError` -- never returned as a reading.
+        a garbled one is counted (``stats.read_errors``) and asked for again (up to
+        three rounds of ``1 + retries`` tries, until a fault latches), then raised
+        as :class:`AclIOError` -- never returned as a reading. A reading beyond the
+        joints' reach of the last one is held and asked for again once.
         """
         aborts = self._aborts
         last = self._joints
@@ -423,15 +461,31 @@ class ScorbotDriver(ArmDriver):
             streamed = await self._streamed_reading(aborts)
             if streamed is not None:
                 return streamed
-            for attempt in range(2):
-                replies = await self._transact(
-                    [dialect.listpv_position()], retry=True, aborts=aborts
-                )
+            jumps = 0
+            timed_out: AclTimeout | None = None
+            for attempt in range(_READ_ROUNDS):
+                try:
+                    replies = await self._transact(
+                        [dialect.listpv_position()], retry=True, aborts=aborts
+                    )
+                except (AclTimeout, AclIOError) as exc:
+                    # a garbled line: a reading is harmless to ask for again, while the
+                    # garbled count (which latches ``garbled``) and the link allow it
+                    if isinstance(exc, AclTimeout) and timed_out is None:
+                        timed_out = exc  # the cause (later rounds may read stale replies)
+                    if self._link_error is not None or attempt == _READ_ROUNDS - 1:
+                        if timed_out is not None and timed_out is not exc:
+                            raise timed_out from exc
+                        raise
+                    if self._fault is not None and self._fault.latched:
+                        raise timed_out or exc from None
+                    continue
                 try:
                     return self._reading(replies[0])
                 except _JumpError:
                     self._stats.read_errors += 1
-                    if attempt:
+                    jumps += 1
+                    if jumps == 2 or attempt == _READ_ROUNDS - 1:
                         raise
             raise AssertionError("unreachable")
 
@@ -465,8 +519,9 @@ class ScorbotDriver(ArmDriver):
         read-back of the slot (``LISTPV W[i]``) in one write; the ``MOVE`` is
         sent only once a read-back shows the slot holding exactly these counts
         (axes that differ are sent again, ``verify_attempts`` tries in all).
-        Every ``read_every``-th call also asks for the joints (LISTPV, not
-        waited for); the call returns the newest reading that arrived since
+        Every ``read_every``-th call (``read_every_verifying``-th while the calls
+        read their slots back) also asks for the joints (LISTPV, not waited for);
+        the call returns the newest reading that arrived since
         the previous call, else None. A MOVE acknowledged by a line one
         garbled character away from ``Done.`` ran (the controller's only other
         answers are ``***`` lines); a MOVE the controller refused as garbled
@@ -491,6 +546,7 @@ class ScorbotDriver(ArmDriver):
         counts = self.calibration.to_counts(q_rad)
         cfg = self.config
         loop = asyncio.get_running_loop()
+        entered = loop.time()
         async with self._exclusive():
             try:
                 self._refuse_motion("waypoint")
@@ -503,11 +559,17 @@ class ScorbotDriver(ArmDriver):
             tick = self._tick
             self._tick += 1
             plan = self._ring.plan(counts, duration_cs)
-            read = tick % cfg.read_every == 0
+            since_read = tick - self._last_read_tick
+            every = (
+                cfg.read_every if plan.verified else max(cfg.read_every, cfg.read_every_verifying)
+            )
+            read = since_read >= every
+            if read:
+                self._last_read_tick = tick
             if self._open_tick is None:
                 self._rx_mark = self._rx_count  # earlier bytes belong to other calls
             t0 = loop.time()
-            start = _TickStart(tick, self._tx_count, t0, read)
+            start = _TickStart(tick, self._tx_count, t0, read, t0 - entered)
             listpv = [dialect.listpv_position()] if read else []
             if plan.verified or not cfg.pipeline:
                 moved = False
@@ -592,6 +654,7 @@ class ScorbotDriver(ArmDriver):
             seconds=call_s,
             commands=commands,
             read=start.read,
+            waited_s=start.waited_s,
         )
         if start.read and self._session.background_pending:
             self._open_tick = done
@@ -874,6 +937,7 @@ class ScorbotDriver(ArmDriver):
                 line_s=max(tick.bytes_out, bytes_in) * self.config.byte_s,
                 commands=tick.commands,
                 read=tick.read,
+                waited_s=tick.waited_s,
             )
         )
 
@@ -987,6 +1051,7 @@ class ScorbotDriver(ArmDriver):
         self._abort_requested_at = requested
         transport = self._transport
         if transport is None and self._connecting:
+            self._retry_now.set()  # a reconnect backing off tries the port again now
             return  # the port is opening: the A is its first write, confirmed by the connect
         if transport is None or self._link_error is not None:
             self._set_fault(
@@ -1283,7 +1348,7 @@ class ScorbotDriver(ArmDriver):
                 continue
             self._consecutive_timeouts = 0
             self._clear_unlatched("no_answer")
-            garbled = self._garbled(replies)
+            garbled = self._garbled(replies, errors_are_garbling=retry)
             if garbled is not None:
                 self._session.lose_step("garbled reply")
                 self._note_garbled(garbled)
@@ -1298,11 +1363,29 @@ class ScorbotDriver(ArmDriver):
         assert last is not None
         raise last
 
-    def _garbled(self, replies: list[Reply]) -> AclIOError | None:
+    def _garbled(
+        self, replies: list[Reply], *, errors_are_garbling: bool = False
+    ) -> AclIOError | None:
+        """The first reply that is neither its success nor a controller error, as an error.
+
+        ``errors_are_garbling``: the commands are idempotent ones that name no point of
+        the caller's and take no parameter a caller can get wrong (``LISTPV POSITION``,
+        ``CON``, ``OPEN``, ...): an ``UNKNOWN COMMAND``, ``BAD PARAMETER`` or ``POSITION
+        NOT DEFINED`` to one of them (also such a line one character off: the error
+        line itself garbled) means a byte was changed on the way; so does any error
+        line to ``LISTPV POSITION`` but impact, servo off or not homed.
+        """
         for reply in replies:
             try:
                 check_reply(reply, self._session.history)
-            except ControllerError:
+            except ControllerError as exc:
+                position = reply.command.expect is dialect.Expect.POSITION
+                if errors_are_garbling and (
+                    _refused_as_garbled(exc) or (position and exc.kind not in _NOT_GARBLING)
+                ):
+                    return AclIOError(
+                        f"{reply.command.text!r} heard garbled: {exc.message}", exc.lines
+                    )
                 continue
             except AclIOError as exc:
                 return exc
@@ -1380,6 +1463,13 @@ class ScorbotDriver(ArmDriver):
         stall_s = None if extra_s else cfg.stall_s + cfg.write_ahead_bytes * cfg.byte_s
         rx_at_write = self._rx_count
         written_at = loop.time()
+        # the first command's own reply: its line time each way (the rest may queue)
+        silent_s = 2 * _REPLY_BYTES_PER_COMMAND * cfg.byte_s
+        nudge = (
+            stall_s is not None
+            and not sync
+            and all(c.expect is not dialect.Expect.DONE_OR_PROMPT for c in commands)
+        )
         replies: list[Reply] = []
         while True:
             self._check_not_aborted(aborts)
@@ -1395,6 +1485,18 @@ class ScorbotDriver(ArmDriver):
                     f"the reply to {commands[len(replies)].text!r} stopped without its prompt",
                     self._session.history,
                 )
+            if (
+                nudge
+                and self._rx_count == rx_at_write
+                and loop.time() - written_at > stall_s + silent_s  # type: ignore[operator]
+            ):
+                # not a byte back: the command's line end may have been lost or garbled,
+                # the controller waiting for the rest of a line that never comes. A lone
+                # CR ends that line (answered by an error, which the caller retries); if
+                # the command was whole, the CR only adds a bare prompt, which is skipped.
+                nudge = False
+                self._stats.nudges += 1
+                await self._write_quietly(b"\r")
             reason = self._session.out_of_step_reason
             if reason is not None and not sync:
                 raise _OutOfStepError(f"the exchange lost step: {reason}", self._session.history)
@@ -1475,15 +1577,25 @@ class ScorbotDriver(ArmDriver):
         Held (raises :class:`_JumpError`) until the next reading: one that agrees
         with the last accepted one drops it (digits garbled into digits); one that
         agrees with it confirms a jump -- the controller restarted and its encoders
-        count from its power-up pose (a latched restart; the reading is kept).
+        count from its power-up pose (a latched restart; the reading is kept) --
+        unless the last accepted reading was never confirmed by a next one and is
+        one character off the two that agree (one axis: a garbled digit or sign
+        in the reference itself), which is then replaced.
         """
         ref = self._jump_ref
         if ref is None or self._plausible(ref, counts, now):
             self._jump_candidate = None
+            self._jump_ref_confirmed = ref is not None
             return
         candidate = self._jump_candidate
         if candidate is not None and self._plausible(candidate, counts, now):
             self._jump_candidate = None
+            if not self._jump_ref_confirmed and _garbled_copy(ref[0], counts):
+                # the reference was a one-off: read once, one character off the two
+                # readings that agree since (a digit garbled into a digit or a sign)
+                _log.info("acl.reading_garbled_reference", ref=list(ref[0]), now=list(counts))
+                self._jump_ref_confirmed = True
+                return
             self._on_restart(f"the encoders jumped from {list(ref[0])} to {list(counts)}")
             return
         self._jump_candidate = (tuple(counts), now)
@@ -1652,7 +1764,11 @@ class ScorbotDriver(ArmDriver):
         last: AclError | None = None
         for attempt in range(cfg.reconnect_attempts):
             if attempt:
-                await asyncio.sleep(delay)
+                # an owed abort does not back off: the A goes out when the port opens
+                wait = cfg.owed_abort_retry_s if self._abort_pending else delay
+                self._retry_now.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._retry_now.wait(), wait)
                 delay = min(2.0 * delay, cfg.backoff_max_s)
             if self._closed:
                 raise DriverUnavailable("the driver was closed", self.history)

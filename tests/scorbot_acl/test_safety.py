@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import signal
 import subprocess
@@ -227,7 +228,7 @@ async def test_repeated_garbling_latches(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("pattern", "replacement"),
-    [(b"3:", b"3;"), (b" 5:", b" 5:5:"), (b" 4:", b" "), (b"X:", b"X\x01")],
+    [(b"3:", b"3;"), (b" 5:", b" 5:5:"), (b" 4:", b" "), (b"2:", b"2\x01:")],
     ids=["broken-token", "twice", "missing-axis", "non-printable"],
 )
 async def test_a_garbled_reading_is_refused_and_counted(
@@ -238,6 +239,21 @@ async def test_a_garbled_reading_is_refused_and_counted(
     assert reading.counts == (0, 0, 0, 0, 0)
     assert arm.stats.read_errors == 1 and arm.stats.retries == 1
     assert sim.faults.pending_one_shots == 0
+
+
+@pytest.mark.parametrize(
+    ("pattern", "replacement"),
+    [(b"X:", b"X\x01"), (b"Y:", b"4:"), (b" Z:", b"Z"), (b"P:", b"P;")],
+    ids=["non-printable", "an-axis-token", "merged", "broken"],
+)
+async def test_a_garbled_cartesian_line_still_gives_the_joints_of_their_own_line(
+    arm: ScorbotDriver, sim: SimController, pattern: bytes, replacement: bytes
+) -> None:
+    sim.garble_next(pattern, replacement)
+    reading = await arm.read_joints()  # no retry: the joints' line is whole
+    assert reading.counts == (0, 0, 0, 0, 0)
+    assert sim.faults.pending_one_shots == 0  # the garbled reply was read
+    assert arm.stats.read_errors == 0 and arm.stats.garbled == 0
 
 
 async def test_a_garbled_streamed_reading_is_never_returned(
@@ -379,3 +395,20 @@ async def test_two_aborts_at_once_are_both_confirmed(
     assert arm.fault is None and not sim.state()["moving"]
     report = arm.last_abort
     assert report is not None and report.confirmed
+
+
+async def test_a_garbled_digit_in_the_first_reading_is_replaced_not_taken_for_a_restart(
+    tmp_path: Path, config: DriverConfig
+) -> None:
+    with SimController(SimConfig(initial_deg=(0, 60, 0, 0, 0)), link=tmp_path / "g") as sim:
+        assert sim.wait_for(lambda s: s.idle, 5.0)
+        async with ScorbotDriver(sim.port, config=config) as arm:
+            await arm.connect()
+            true = arm.calibration.to_counts([0.0, math.radians(60.0), 0.0, 0.0, 0.0])[1]
+            wrong = -true  # one character off (a sign): 120 degrees beyond the joints' reach
+            sim.garble_next(f"2:{true}".encode(), f"2:{wrong}".encode())
+            first = await arm.read_joints()  # nothing to compare it with yet
+            assert first.counts[1] == wrong
+            second = await arm.read_joints()  # held once, then two agree: the first was wrong
+            assert second.counts[1] == true
+            assert arm.fault is None and arm.homed is not False
