@@ -81,6 +81,7 @@ class ControllerStats:
 
     targets_refused: int = 0
     waypoints_skipped: int = 0
+    reads_failed: int = 0
     confirmations: int = 0
     aborts: int = 0
     journal_failures: int = 0
@@ -463,6 +464,18 @@ class RobotController:
         self._now = now
         self.stats.waypoints_skipped += 1
         log.warning("tick.waypoint_skipped", reason=why)
+        self._restart_point()
+        return self._take()
+
+    def read_failed(self, now: float, message: str) -> list[act.Action]:
+        """A reading could not be taken (a garbled line the driver gave up on, no fault
+        latched): what is queued is aborted and the position confirmed afresh, but the
+        job goes on (the line's own bound latches a line that keeps failing)."""
+        self._now = now
+        self.stats.reads_failed += 1
+        log.warning("driver.read_failed", error=message)
+        if not self.aborting:
+            self._abort("read failed")
         self._restart_point()
         return self._take()
 

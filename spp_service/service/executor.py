@@ -233,8 +233,15 @@ class Executor:
                 elif isinstance(action, act.ReadArm):
                     if not self.link.connected:
                         continue
-                    reading = await self.link.exchange(_read)
-                    more = ctl.read(loop.time(), reading, action.purpose)
+                    try:
+                        reading = await self.link.exchange(_read)
+                    except ArmFaultError as exc:
+                        if exc.kind is not None or exc.latched or exc.needs_home:
+                            raise  # the link is gone or a fault latched: a driver fault
+                        self.metrics.fault("driver_io")
+                        more = ctl.read_failed(loop.time(), str(exc))
+                    else:
+                        more = ctl.read(loop.time(), reading, action.purpose)
                 elif isinstance(action, act.Grip):
                     done = await self.link.exchange(_gripper(action.closes))
                     more = ctl.gripped(loop.time(), action.job_id, done is True)

@@ -830,3 +830,18 @@ def test_an_engage_repeated_while_its_abort_is_on_the_line_adds_no_second_abort(
         rig.run(rig.ctl.aborted(rig.now, rig.arm.reading(rig.now), action.generation))
     rig.estop(True, identity="op-a")  # engaged again once the arm stood: told again
     assert rig.aborts == ["estop", "estop"]
+
+
+def test_a_reading_the_line_garbled_aborts_confirms_again_and_the_job_goes_on(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 3)
+    rig.run(rig.ctl.read_failed(rig.now, "read joints: garbled reply"))
+    assert rig.aborts == ["read failed"] and rig.ctl.stats.reads_failed == 1
+    assert rig.ctl.condition is Condition.CONFIRMING and rig.ctl.link_up
+    assert not rig.reconnects  # no fault: the line works
+    stood = rig.arm.q.copy()
+    sent = len(rig.sent)
+    rig.until(lambda: len(rig.sent) > sent)
+    assert np.linalg.norm(rig.sent[sent] - stood) <= rig.ctl.waypoints.delta_rad + 1e-9
+    rig.until(lambda: "done" in rig.kinds())
+    assert "failed" not in rig.kinds() and rig.ctl.fault is None
