@@ -976,9 +976,11 @@ class RobotController:
             return moving, hold, track  # in its task; the stage is not durable yet
         if not active.moving:
             return moving, hold, act.ReadArm(act.Purpose.SETTLE) if self.link_up else None
-        if view.stale:
+        # only a neighbour can reach this robot's workspace: only its state is waited for
+        waiting = [r for r in view.stale if r in self.planner.neighbours]
+        if waiting:
             if self.mode is not msg.Mode.HOLDING:
-                log.warning("tick.hold_stale_peers", peers=list(view.stale))
+                log.warning("tick.hold_stale_peers", peers=waiting)
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first
