@@ -10,9 +10,12 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
@@ -23,6 +26,38 @@ from spp_service.cellrun.layout import free_tcp_ports
 # assertion that fails for reasons the code under test has nothing to do with.
 settings.register_profile("spp", deadline=None)
 settings.load_profile("spp")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_WARM_UP = "from spp_service.planner import static_run; static_run.warm_up([{part!r}])"
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """With pytest-xdist: compile the planner into numba's cache once, before the workers start.
+
+    numba caches next to the sources (``__pycache__``), so a checkout whose
+    cache is cold (a new clone, an edit of a compiled module) would otherwise
+    be compiled by every worker and every service process the tests start at
+    the same time: 30 s of CPU each. The two parts compile side by side (as
+    ``make .venv/.compiled`` does); a warm cache loads in a second or two.
+    This hook runs before xdist's own (``trylast``), which starts the workers.
+    """
+    config = session.config
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT), str(ROOT / "drivers"), *filter(None, [env.get("PYTHONPATH")])]
+    )
+    parts = ("evaluation", "step")
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WARM_UP.format(part=part)], env=env, cwd=ROOT)
+        for part in parts
+    ]
+    failed = [part for part, proc in zip(parts, procs, strict=True) if proc.wait() != 0]
+    if failed:
+        raise pytest.UsageError(f"the planner's {', '.join(failed)} part did not compile")
 
 
 # The files that start cells, services or a browser, longest first: run first

@@ -40,14 +40,16 @@ def wall() -> Callable[[Problem1], Capsules]:
     return _wall
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def dask_scheduler() -> Iterator[str]:
-    """The address of one Dask cluster shared by the off-line tests.
+    """The address of one Dask cluster shared by a test file's tests.
 
     A ``LocalCluster`` of two single-threaded worker processes on loopback,
     dashboard off: starting one costs seconds, and the tests only need a
     scheduler to connect to (``open_executor(dask=address)``). The path where
     the executor owns its cluster (``dask="local"``) has a test of its own.
+    Per module, not per session: an idle cluster's heartbeats cost a few
+    percent of a core per process, for as long as it lives.
     """
     from distributed import LocalCluster
 

@@ -14,7 +14,8 @@ test listens on as ``NOTIFY_SOCKET``; the arm is ``spp sim-controller
 
 The warm start loads the compiled planner from a cache filled by ``spp
 warm-up`` (the install step of deploy/INSTALL.md; kept between runs in the
-temporary folder, so only the first run on a machine compiles); the cold
+temporary folder and first seeded with the checkout's own cache, which ``make``
+compiled, so that ``spp warm-up`` finds it warm); the cold
 start begins with an empty cache and must tell systemd it needs longer
 (``EXTEND_TIMEOUT_USEC``) and log ``service.compiling`` while it compiles.
 The seconds to READY are printed (``-s``), not asserted.
@@ -241,9 +242,30 @@ def _events(log: Path) -> list[str]:
     return out
 
 
+def _seed(cache: Path) -> None:
+    """Copy the checkout's numba cache (``__pycache__`` beside the sources) into ``cache``.
+
+    numba keeps a ``NUMBA_CACHE_DIR`` entry in ``<folder>_<sha1 of the folder's path>``
+    and checks each entry against its source's size and time, so a copy loads
+    as its original does; a stale or missing one is compiled by ``spp warm-up``.
+    An entry newer here than in the checkout is kept.
+    """
+    for pycache in (ROOT / "spp_service").rglob("__pycache__"):
+        folder = str(pycache.parent)
+        entry = cache / f"{pycache.parent.name}_{hashlib.sha1(folder.encode()).hexdigest()}"
+        for path in pycache.iterdir():
+            copy = entry / path.name
+            if path.suffix not in (".nbi", ".nbc"):
+                continue
+            if not copy.exists() or copy.stat().st_mtime < path.stat().st_mtime:
+                entry.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(path, copy)
+
+
 def _warm_cache() -> Path:
     """The install step: ``spp warm-up`` into the cache (fast when the cache is warm)."""
     cache = _persistent_cache()
+    _seed(cache)
     result = subprocess.run(
         [*SPP, "warm-up", "--json"],
         capture_output=True,
