@@ -141,6 +141,7 @@ def _normalised(line: str) -> str:
     return " ".join(line.split("#", 1)[0].replace("\\", " ").split())
 
 
+@pytest.mark.timeout(600)  # seven processes, each allowed 120 s on a loaded machine
 def test_the_commands_that_need_nothing_else_run_as_written(tmp_path: Path) -> None:
     written = {
         doc: {_normalised(part) for line in _code_lines(path) for part in line.split(" ; ")}

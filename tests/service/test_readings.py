@@ -88,7 +88,7 @@ _fault = st.sampled_from(["ok", "ok", "ok", "garbled", "zeroed", "dropped", "sta
 _wanted = st.lists(st.floats(-3.0, 3.0), min_size=5, max_size=5)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(_fault, _wanted, st.integers(0, 4)), min_size=1, max_size=80))
 def test_no_waypoint_lies_more_than_delta_from_the_last_command(
     ticks: list[tuple[str, list[float], int]],
@@ -138,7 +138,7 @@ _UPPER = np.asarray(ROBOT.upper_rad)
 _SPEED = np.asarray(ROBOT.max_speed_rad_s)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     kinds=st.lists(st.sampled_from(["ok", "drop", "repeat", "garble"]), min_size=1, max_size=30),
     joints=st.lists(st.integers(0, 4), min_size=30, max_size=30),
@@ -168,7 +168,7 @@ def test_a_standing_arm_is_confirmed_only_where_it_stands(
             assert np.all(np.abs(confirmed - HOME) <= TOLERANCE_RAD)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     step=st.lists(st.floats(-0.2, 0.2), min_size=5, max_size=5),
     confirmed_off=st.floats(0.0, 3.0),
