@@ -67,7 +67,9 @@ cell: $(WARM)
 ## mypy beside it (a test that waits on a process or a socket leaves the CPU to
 ## another worker). A test file stays on one worker, so the cells its module
 ## fixtures start are started once; the files go out in collection order, the
-## long ones first (tests/conftest.py).
+## long ones first (tests/conftest.py). (pytest itself loads the compiled parts
+## once more before its workers start, or compiles them where this checkout's
+## cache is cold: tests/conftest.py.)
 test: $(STAMP)
 	$(MAKE) --no-print-directory -j2 unit checks
 
