@@ -336,7 +336,8 @@ def cell() -> Iterator[LiveCell]:
         sock.bind(("127.0.0.1", 0))
         endpoint = f"tls/127.0.0.1:{sock.getsockname()[1]}"
     name = "consoletest"
-    args = ["--jobs", "0", "--duration", "280", "--name", name, "--listen", endpoint]
+    # the run outlasts the module on a loaded machine (it ends with the fixture)
+    args = ["--jobs", "0", "--duration", "900", "--name", name, "--listen", endpoint]
     with CellProcess([*args, "--console", "127.0.0.1:0", "--quiet"]) as process:
         ready = process.wait_ready()
         pki = re.search(r"--pki (\S+) --as", ready)

@@ -318,7 +318,8 @@ class Cell:
 def cell() -> Iterator[Cell]:
     """An idle three-robot cell for the module; every process of it gone at the end."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_ports(1)[0]}"
-    args = ["--jobs", "0", "--duration", "200", "--name", CELL, "--listen", endpoint]
+    # the run outlasts the module on a loaded machine (the end here is the SIGTERM below)
+    args = ["--jobs", "0", "--duration", "900", "--name", CELL, "--listen", endpoint]
     # plain sessions read the payloads here; the secured cell: tests/security
     with CellProcess([*args, "--quiet", "--insecure"]) as proc:
         proc.wait_ready(90)

@@ -96,7 +96,8 @@ def secured_cell(pkis: Pkis) -> Iterator[SecuredCell]:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         endpoint = f"tls/127.0.0.1:{sock.getsockname()[1]}"
-    argv = ["--jobs", "0", "--duration", "170", "--name", CELL, "--listen", endpoint]
+    # the run outlasts the module on a loaded machine (the end here is the SIGTERM below)
+    argv = ["--jobs", "0", "--duration", "900", "--name", CELL, "--listen", endpoint]
     with CellProcess([*argv, "--pki", str(pkis.cell.folder), "--quiet", "--json"]) as cell:
         cell.wait_ready()
         family = cell.children()
