@@ -60,23 +60,35 @@ def pytest_sessionstart(session: pytest.Session) -> None:
         raise pytest.UsageError(f"the planner's {', '.join(failed)} part did not compile")
 
 
-# The files that start cells, services or a browser, longest first: run first
-# (`make test` runs files on four workers in collection order), they do not
-# end the run alone while the other workers sit idle.
+# The longest files (their tests' summed durations: cells, services, a browser,
+# whole simulations), longest first: run first (`make test` runs files on four
+# workers in collection order), they do not end the run alone while the other
+# workers sit idle.
 _LONG_FILES = (
     "console/test_console_browser.py",
     "contract/test_zenoh_contract.py",
-    "service/test_service.py",
-    "cellrun/test_cell_run.py",
     "security/test_secured_cell.py",
-    "contract/test_acl_contract.py",
-    "offline/test_optimize_sim.py",
+    "ops/test_ops_cell.py",
+    "cellrun/test_cell_run.py",
+    "sim/test_simulation_speed.py",
+    "service/test_service.py",
+    "cellrun/test_cell_cli.py",
     "service/test_safety.py",
+    "contract/test_acl_contract.py",
+    "sim/test_reproduce_cli.py",
     "scorbot_acl/test_safety.py",
+    "offline/test_sweep.py",
+    "cellrun/test_cell_record.py",
+    "offline/test_executor.py",
+    "docs/test_doc_commands.py",
+    "scale/test_router_cell.py",
+    "recording/test_live_record.py",
+    "service/test_unit_start.py",
     "scorbot_acl/test_cli.py",
+    "service/test_log_format.py",
+    "offline/test_optimize_sim.py",
     "offline/test_problem1.py",
     "scorbot_acl/test_faults.py",
-    "sim/test_reproduce_cli.py",
 )
 
 
