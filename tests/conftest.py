@@ -10,9 +10,12 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
@@ -25,23 +28,67 @@ settings.register_profile("spp", deadline=None)
 settings.load_profile("spp")
 
 
-# The files that start cells, services or a browser, longest first: run first
-# (`make test` runs files on four workers in collection order), they do not
-# end the run alone while the other workers sit idle.
+ROOT = Path(__file__).resolve().parents[1]
+
+_WARM_UP = "from spp_service.planner import static_run; static_run.warm_up([{part!r}])"
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """With pytest-xdist: compile the planner into numba's cache once, before the workers start.
+
+    numba caches next to the sources (``__pycache__``), so a checkout whose
+    cache is cold (a new clone, an edit of a compiled module) would otherwise
+    be compiled by every worker and every service process the tests start at
+    the same time: 30 s of CPU each. The two parts compile side by side (as
+    ``make .venv/.compiled`` does); a warm cache loads in a second or two.
+    This hook runs before xdist's own (``trylast``), which starts the workers.
+    """
+    config = session.config
+    if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT), str(ROOT / "drivers"), *filter(None, [env.get("PYTHONPATH")])]
+    )
+    parts = ("evaluation", "step")
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WARM_UP.format(part=part)], env=env, cwd=ROOT)
+        for part in parts
+    ]
+    failed = [part for part, proc in zip(parts, procs, strict=True) if proc.wait() != 0]
+    if failed:
+        raise pytest.UsageError(f"the planner's {', '.join(failed)} part did not compile")
+
+
+# The longest files (their tests' summed durations: cells, services, a browser,
+# whole simulations), longest first: run first (`make test` runs files on four
+# workers in collection order), they do not end the run alone while the other
+# workers sit idle.
 _LONG_FILES = (
     "console/test_console_browser.py",
     "contract/test_zenoh_contract.py",
-    "service/test_service.py",
-    "cellrun/test_cell_run.py",
     "security/test_secured_cell.py",
-    "contract/test_acl_contract.py",
-    "offline/test_optimize_sim.py",
+    "ops/test_ops_cell.py",
+    "cellrun/test_cell_run.py",
+    "sim/test_simulation_speed.py",
+    "service/test_service.py",
+    "cellrun/test_cell_cli.py",
     "service/test_safety.py",
+    "contract/test_acl_contract.py",
+    "sim/test_reproduce_cli.py",
     "scorbot_acl/test_safety.py",
+    "offline/test_sweep.py",
+    "cellrun/test_cell_record.py",
+    "offline/test_executor.py",
+    "docs/test_doc_commands.py",
+    "scale/test_router_cell.py",
+    "recording/test_live_record.py",
+    "service/test_unit_start.py",
     "scorbot_acl/test_cli.py",
+    "service/test_log_format.py",
+    "offline/test_optimize_sim.py",
     "offline/test_problem1.py",
     "scorbot_acl/test_faults.py",
-    "sim/test_reproduce_cli.py",
 )
 
 
