@@ -470,11 +470,12 @@ class RobotController:
     def read_failed(self, now: float, message: str) -> list[act.Action]:
         """A reading could not be taken (a garbled line the driver gave up on, no fault
         latched): what is queued is aborted and the position confirmed afresh, but the
-        job goes on (the line's own bound latches a line that keeps failing)."""
+        job goes on (the line's own bound latches a line that keeps failing). A robot
+        that may not move (stopped, faulted, confirming) has nothing queued to abort."""
         self._now = now
         self.stats.reads_failed += 1
         log.warning("driver.read_failed", error=message)
-        if not self.aborting:
+        if self.safety.may_move and not self.aborting:
             self._abort("read failed")
         self._restart_point()
         return self._take()

@@ -845,3 +845,12 @@ def test_a_reading_the_line_garbled_aborts_confirms_again_and_the_job_goes_on(ri
     assert np.linalg.norm(rig.sent[sent] - stood) <= rig.ctl.waypoints.delta_rad + 1e-9
     rig.until(lambda: "done" in rig.kinds())
     assert "failed" not in rig.kinds() and rig.ctl.fault is None
+
+
+def test_readings_failing_while_faulted_add_no_aborts(rig: Rig) -> None:
+    _fault(rig, "impact", latched=True)
+    aborts = len(rig.aborts)
+    for _ in range(5):
+        rig.run(rig.ctl.read_failed(rig.now, "read joints: garbled reply"))
+        rig.tick()
+    assert len(rig.aborts) == aborts and rig.ctl.fault is not None
