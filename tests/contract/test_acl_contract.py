@@ -659,6 +659,7 @@ async def test_driver_streams_waypoints_as_counts(
     make_controller: Callable[..., ContractController], byte_s: float
 ) -> None:
     controller = make_controller(byte_s=byte_s)
+    every = DRIVER_CONFIG.read_every_verifying
     # every joint moves on most ticks (the worst case for the line); axis 4 sometimes stands
     waypoints = [
         [0.01 * k - 2.5, -0.02 * k, 0.5 + 0.01 * k, 0.03 * (k % 3), -0.1 + 0.015 * k]
@@ -673,14 +674,15 @@ async def test_driver_streams_waypoints_as_counts(
                 readings.append(reading)
         await arm.settle()
         await eventually(lambda: len(controller.moves) == len(waypoints))
-        await eventually(lambda: len(controller.listpv_answers) >= len(waypoints) // 2)
+        # every tick reads its slot back: the joints are read every read_every_verifying-th
+        await eventually(lambda: len(controller.listpv_answers) >= len(waypoints) // every)
     moves = controller.moves
     for k, (move, q) in enumerate(zip(moves, waypoints, strict=True)):
         assert move.verb == "MOVE", f"tick {k}: streaming must queue with MOVE, got {move.verb}"
         assert move.duration_cs == 20, f"tick {k}: 0.2 s is 20 hundredths, sent {move}"
         assert_counts_of(move.counts, q)
-    # "read the measured joints at least every other tick"
-    assert len(controller.listpv_answers) >= len(waypoints) // 2
+    # the joints are read at least every read_every_verifying-th tick (docs/design.md §7)
+    assert len(controller.listpv_answers) >= len(waypoints) // every
     assert readings, "no streamed reading was returned"
     for reading in readings:
         assert reading.counts in controller.listpv_answers
@@ -689,7 +691,7 @@ async def test_driver_streams_waypoints_as_counts(
     # The line's budget, counted on the wire by this controller: what a tick sends
     # within 80 % of 192 bytes per 0.2 s tick at 9600 baud; what comes back within
     # the line's capacity on average (a slot's read-back is a LISTPV reply); a
-    # LISTPV POSITION at least every other tick.
+    # LISTPV POSITION at least every read_every_verifying-th tick.
     budget = 0.8 * 9600 / 10 * 0.2
     capacity = 9600 / 10 * 0.2
     first = controller.commands.index("CON") + 1
@@ -718,9 +720,9 @@ async def test_driver_streams_waypoints_as_counts(
         slot = move.split()[1]
         assert commands[commands.index(move) - 1] == f"LISTPV {slot}", commands
     assert sum(backs) / len(backs) <= capacity, backs
-    for k in range(len(ticks) - 1):
-        pair = [sent[i] for i in ticks[k] + ticks[k + 1]]
-        assert "LISTPV POSITION" in pair, f"ticks {k}, {k + 1} read no joints"
+    for k in range(len(ticks) - every + 1):
+        run = [sent[i] for tick in ticks[k : k + every] for i in tick]
+        assert "LISTPV POSITION" in run, f"ticks {k}..{k + every - 1} read no joints"
 
 
 async def test_driver_gripper_and_abort(make_controller: Callable[..., ContractController]) -> None:
@@ -784,21 +786,19 @@ async def test_driver_surfaces_controller_errors_with_their_line(
         assert out.value.line == "*** OUT OF RANGE AXIS 3"
         assert out.value.axis == 3
         assert any("*** OUT OF RANGE AXIS 3" in line for line in out.value.lines)
-        # an error to a read, and to the gripper: raised, never retried
+        # a refusal that can only be a command garbled on the way, to a command safe to
+        # repeat: sent again (docs/design.md §7), the reading and the grip go through
         before = controller.commands.count("LISTPV POSITION")
         controller.fail_next["LISTPV"] = "*** POSITION NOT DEFINED"
-        with pytest.raises(ControllerError) as read:
-            await arm.read_joints()
-        assert read.value.line == "*** POSITION NOT DEFINED"
-        assert controller.commands.count("LISTPV POSITION") == before + 1, "retried"
+        assert (await arm.read_joints()).counts == START_COUNTS
+        assert controller.commands.count("LISTPV POSITION") == before + 2, "not sent again"
+        opens = controller.commands.count("OPEN")
         controller.fail_next["OPEN"] = "*** UNKNOWN COMMAND"
-        with pytest.raises(ControllerError) as grip:
-            await arm.gripper(open=True)
-        assert grip.value.line == "*** UNKNOWN COMMAND"
+        await arm.gripper(open=True)
+        assert controller.commands.count("OPEN") == opens + 2, "not sent again"
         # still in step
         reading = await arm.read_joints()
         assert reading.counts == START_COUNTS
-    assert controller.commands.count("OPEN") == 1
 
 
 @pytest.mark.parametrize("flow", ["none", "xonxoff"])

@@ -39,7 +39,9 @@ unit's syntax is checked by ``systemd-analyze verify`` in test_deploy.py):
 Hostname}`` and ``Restrict*`` settings, ``SystemCallFilter`` and friends,
 ``LockPersonality``, ``RemoveIPC``, the restart policy. The one deviation
 in what runs: ``PYTHONPATH`` names the checkout (``/opt/spp``), since the
-shared virtualenv's own spp is another tree's.
+shared virtualenv's own spp is another tree's; and a checkout that lives
+under ``/tmp`` (a fresh clone) stays visible read-only at its own path in
+the private ``/tmp``, since its virtualenv's scripts name that path.
 
 The arm is ``spp sim-controller`` on a pty whose device is given group
 ``dialout``, mode 0660, as a serial adapter's is; the service reads it only
@@ -430,6 +432,15 @@ class Sandbox:
                 out.append(prefix)
         return sorted(out)
 
+    def _private_tmp_exposures(self, top: Path) -> list[Path]:
+        """This checkout and its virtualenv when they live under ``top`` (a clone in /tmp):
+        their scripts name that path, so it stays, read-only (a robot PC's install
+        lives in /opt, never in /tmp)."""
+        wanted = sorted(
+            {p for p in (ROOT.resolve(), Path(sys.prefix).resolve()) if p.is_relative_to(top)}
+        )
+        return [p for p in wanted if not any(p != o and p.is_relative_to(o) for o in wanted)]
+
     def script(
         self,
         cache: Path,
@@ -469,8 +480,18 @@ class Sandbox:
                 lines.append(f"mount -o remount,bind,ro {q(str(prefix))}")
             lines += [f"mount -o remount,ro {top}" for top in ("/home", "/root", "/run/user")]
         if u.yes("PrivateTmp"):
-            lines += ["mount -t tmpfs -o mode=1777 tmpfs /tmp"]
-            lines += ["mount -t tmpfs -o mode=1777 tmpfs /var/tmp"]
+            for top in ("/tmp", "/var/tmp"):
+                # the fresh folder is built aside, with a checkout that lives under it
+                # kept read-only at its own path, then moved over the host's
+                fresh = self.stage / f"private{top.replace('/', '-')}"
+                lines.append(f"mkdir -p {q(str(fresh))}")
+                lines.append(f"mount -t tmpfs -o mode=1777 tmpfs {q(str(fresh))}")
+                for kept in self._private_tmp_exposures(Path(top)):
+                    inside = fresh / kept.relative_to(top)
+                    lines.append(f"mkdir -p {q(str(inside))}")
+                    lines.append(f"mount --bind {q(str(kept))} {q(str(inside))}")
+                    lines.append(f"mount -o remount,bind,ro {q(str(inside))}")
+                lines.append(f"mount --move {q(str(fresh))} {top}")
         assert u.one("ProtectSystem") == "strict"
         lines.append("mount -o remount,bind,ro /")
         lines.append("cd /")
