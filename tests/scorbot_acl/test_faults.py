@@ -49,14 +49,14 @@ async def test_long_delay_times_out_then_recovers(sim: SimController, config: Dr
     quick = config.model_copy(update={"timeout_s": 0.4, "retries": 1})  # the delay: timeouts
     async with ScorbotDriver(sim.port, config=quick) as arm:
         await arm.connect()
-        sim.set_faults(delay_s=2.0)
+        sim.set_faults(delay_s=8.0)  # longer than every round of tries (3 x 2 x 0.4 s)
         with pytest.raises(AclTimeout) as info:
             await arm.read_joints()
         assert isinstance(info.value, TimeoutError)
         assert any("LISTPV POSITION" in line for line in info.value.lines)
         assert arm.stats.timeouts >= 1
         sim.clear_faults()
-        assert sim.wait_for(lambda s: s.idle, 10.0)  # the late replies have arrived
+        assert sim.wait_for(lambda s: s.idle, 30.0)  # the late replies have arrived
         reading = await arm.read_joints()
         assert reading.counts == (0, 0, 0, 0, 0)
 
