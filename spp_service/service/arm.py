@@ -30,6 +30,10 @@ TRANSIENT_KINDS = frozenset({"link_lost", "no_answer", "dead_line", None})
 #: went off by itself (``control_disabled``, no impact reported) is taken as a
 #: controller restart: the banner that says so can be lost in the same exchange.
 NEEDS_HOME_KINDS = frozenset({"controller_restarted", "not_homed", "control_disabled"})
+#: Latched fault kinds that say the line itself cannot be trusted: the robot holds
+#: without reconnecting (a new link over the same line would fail the same way) until
+#: an operator's reset opens it again.
+LINE_FAULT_KINDS = frozenset({"garbled", "line_unusable"})
 
 
 class ArmFaultError(ServiceError):

@@ -38,7 +38,7 @@ from spp_service.errors import PlanningError
 from spp_service.model.cell import Cell
 from spp_service.planner.step import Behaviour, StepParams
 from spp_service.service import actions as act
-from spp_service.service.arm import Array, Opened, Reading
+from spp_service.service.arm import LINE_FAULT_KINDS, Array, Opened, Reading
 from spp_service.service.estop import read_estop
 from spp_service.service.intake import MAX_PENDING, Intake, RateLimit
 from spp_service.service.jobs import JobMachine, Settle
@@ -381,8 +381,8 @@ class RobotController:
             if first and not in_abort:
                 self._abort("driver fault")
         self._fail_active(reason)
-        if first:
-            self._reconnect()
+        if first and not (latched and kind in LINE_FAULT_KINDS):
+            self._reconnect()  # a line that garbles is not reopened until a reset
         return self._take()
 
     @property

@@ -854,3 +854,19 @@ def test_readings_failing_while_faulted_add_no_aborts(rig: Rig) -> None:
         rig.run(rig.ctl.read_failed(rig.now, "read joints: garbled reply"))
         rig.tick()
     assert len(rig.aborts) == aborts and rig.ctl.fault is not None
+
+
+@pytest.mark.parametrize("kind", ["garbled", "line_unusable"])
+def test_a_line_that_garbles_is_not_reopened_until_a_reset(rig: Rig, kind: str) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) > 2)
+    _fault(rig, kind, latched=True)
+    assert rig.aborts == ["fault"] and rig.ctl.condition is Condition.LATCHED
+    assert not rig.reconnects  # no new link over the same line
+    rig.tick(5)
+    assert rig.mode is m.Mode.FAULTED and not rig.reconnects
+    rig.ask("reset", {"reason": "line checked"})
+    assert rig.reconnects and rig.reconnects[-1].for_reset  # the operator's reset opens it
+    rig.connect()
+    rig.tick(2)
+    assert rig.ctl.condition is Condition.READY
