@@ -35,11 +35,19 @@ What the bridge declares (keys in :mod:`spp_service.wire.messages`):
   ``status`` reply hold the truth if an event is lost;
 - liveliness token ``robots/<me>/alive`` (declared after the queryables, so a
   peer that sees it can send jobs);
-- subscriber ``robots/*/state`` (own state filtered out) into a mailbox that
-  keeps the latest sample per robot (:mod:`.mailbox`), liveliness subscriber
-  ``robots/*/alive`` with history, subscribers ``estop``, ``estop/*`` (an
-  operator's put naming itself) and ``robots/*/estop`` (the robots' fail-safe
-  engage key: only an engage counts there);
+- one subscriber ``robots/<peer>/state`` per peer of ``peers`` (the robot's
+  neighbours, :func:`spp_service.planner.neighbours.neighbours`: the peers
+  whose reach envelope comes within h of its own; the others can never
+  decide a step, so Zenoh does not deliver their states at all), or, when
+  ``peers`` is None, one subscriber ``robots/*/state`` (own state filtered
+  out); either into a mailbox that keeps the latest sample per robot
+  (:mod:`.mailbox`). Every sample on a peer's key reaches the peer table, a
+  second source on it included (its contradictions, :mod:`.peers`).
+  Liveliness subscriber ``robots/*/alive`` with history (every robot's
+  token: a peer that is no neighbour is alive without states, which the
+  tick never waits for), subscribers ``estop``, ``estop/*`` (an operator's
+  put naming itself) and ``robots/*/estop`` (the robots' fail-safe engage
+  key: only an engage counts there);
 - publisher ``robots/<me>/estop`` for this robot's own fail-safe engage;
 - queryables ``robots/<me>/<verb>`` and ``robots/<me>/<verb>/*`` for the verbs
   ``jobs``, ``status``, ``reset`` and ``cancel``: the identity of a request is
@@ -60,7 +68,7 @@ import asyncio
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -288,6 +296,11 @@ class ZenohBridge:
     take a moment) and declares everything; :meth:`close` undeclares in
     reverse order and closes the session, idempotent and safe after a failed
     open. Raises ServiceError if the session cannot be opened.
+
+    ``peers``: the robots whose states to subscribe to, one subscriber each
+    (the robot's neighbours; ``robot`` itself is left out, an empty set
+    subscribes to none); None subscribes to every robot's state with one
+    wildcard subscriber.
     """
 
     def __init__(
@@ -296,11 +309,17 @@ class ZenohBridge:
         cell: str,
         robot: str,
         handlers: BridgeHandlers,
+        *,
+        peers: Iterable[str] | None = None,
     ) -> None:
         self._config = config
         self.cell = cell
         self.robot = robot
         self._handlers = handlers
+        #: whose states are subscribed to (None: every robot's)
+        self.peers: tuple[str, ...] | None = (
+            None if peers is None else tuple(sorted(set(peers) - {robot}))
+        )
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []  # in declaration order; undeclared in reverse
@@ -371,9 +390,8 @@ class ZenohBridge:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._declared.append(self._estop_pub)
-            self._declared.append(
-                session.declare_subscriber(messages.all_states_key(cell), self._on_state)
-            )
+            for key in self.state_keys():
+                self._declared.append(session.declare_subscriber(key, self._on_state))
             self._declared.append(
                 session.declare_subscriber(messages.estop_key(cell), self._on_estop)
             )
@@ -407,6 +425,13 @@ class ZenohBridge:
             self._token = session.liveliness().declare_token(messages.alive_key(cell, me))
         except zenoh.ZError as exc:
             raise ServiceError(f"zenoh declaration failed: {exc}") from exc
+
+    def state_keys(self) -> tuple[str, ...]:
+        """The key expressions the bridge subscribes to for peer states: each peer's
+        ``robots/<peer>/state``, or ``robots/*/state`` when ``peers`` is None."""
+        if self.peers is None:
+            return (messages.all_states_key(self.cell),)
+        return tuple(messages.state_key(self.cell, peer) for peer in self.peers)
 
     def withdraw_token(self) -> None:
         """Undeclare the liveliness token (peers see this robot gone); idempotent."""
@@ -549,6 +574,9 @@ class ZenohBridge:
             self.dropped_samples += 1
             return
         if robot == self.robot:
+            return
+        if self.peers is not None and robot not in self.peers:
+            self.dropped_samples += 1  # a key that is no subscribed peer's
             return
         mailbox = self._mailbox
         if mailbox is None or self._closed:
