@@ -200,10 +200,13 @@ class JournalSink:
     The datagrams are written by ``logging_journald.JournaldTransport`` (pure
     Python, no libsystemd: the native protocol with binary values for text with
     newlines, a sealed memfd for an entry too big for a datagram, one reconnect
-    when journald's socket was replaced). :meth:`open` connects to ``path``
+    when journald's socket was replaced): a robot PC's install stays pure
+    Python, where ``systemd-python`` needs libsystemd's headers and a compiler
+    and ``cysystemd`` ships a libsystemd of its own in wheels for one glibc
+    range each (2.x: glibc 2.34 and later). :meth:`open` connects to ``path``
     (default ``$SPP_JOURNAL_SOCKET`` or :data:`JOURNAL_SOCKET`) and returns None,
-    or why it could not. :meth:`emit` never raises: an entry journald refuses
-    (the socket gone, a full queue) is written to stderr as a journald line
+    or why it could not. :meth:`emit` never raises: an entry that cannot be sent
+    (the socket gone, a send the system refuses) is written to stderr as a journald line
     (``<N>{json}``), and the first of a run of such failures says so in a
     warning line (``log.journal_unavailable``) before it. Thread-safe. A send
     blocks while journald's queue is full, as a write to the journal's stream does.

@@ -316,7 +316,7 @@ def _read_journal(folder: Path, transport: str | None = None) -> list[dict[str, 
     """``journalctl -o json`` of the journal in ``folder`` (every entry, or one transport's)."""
     match = [f"_TRANSPORT={transport}"] if transport else []
     read = subprocess.run(
-        ["journalctl", "-D", str(folder), "-o", "json", "--no-pager", *match],
+        ["journalctl", "-D", str(folder), "-o", "json", "--all", "--no-pager", *match],
         capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
     return [json.loads(line) for line in read.stdout.splitlines()]
@@ -405,6 +405,7 @@ try:
     {}["missing"]
 except KeyError:
     structlog.get_logger("spp").exception("tick.planner_error", robot="r1", task="A->B")
+structlog.get_logger("spp").warning("big.entry", blob="x" * 300_000)  # past a datagram
 """
 
 
@@ -484,6 +485,8 @@ def test_the_native_journal_has_each_event_field_by_field(
         and "KeyError: 'missing'" in (raised["EXCEPTION"])
     ), raised
     assert raised["MESSAGE"].endswith("KeyError: 'missing'"), raised
+    big = by_event["big.entry"]  # sent in a sealed memfd: too big for one datagram
+    assert big["PRIORITY"] == "4" and big["BLOB"] == "x" * 300_000
     names = [e["EVENT"] for e in entries]
     assert names.index("service.ready") < names.index("service.stopped") < names.index("spp.error")
     # journalctl -p err: the errors, and only they
