@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import json
 import logging
 import os
@@ -122,8 +123,10 @@ _CODE_KEYS = {"pathname": "CODE_FILE", "lineno": "CODE_LINE", "func_name": "CODE
 #: Keys left out of MESSAGE's summary (they have their own fields, or the journal's).
 _NOT_IN_SUMMARY = frozenset({"event", "level", "timestamp", "exception", *_CODE_KEYS})
 _SAY_EVENTS = frozenset({"spp.say", "spp.error"})
+_LOGFMT = structlog.processors.LogfmtRenderer(bool_as_flag=False)
 
 
+@functools.lru_cache(maxsize=1024)
 def journal_field_name(key: str) -> str:
     """The journal field of an event key: upper case, ``[A-Z0-9_]``, at most 64 characters.
 
@@ -158,7 +161,7 @@ def _summary(event: Mapping[str, Any]) -> str:
         line = text
     else:
         rest = {k: v for k, v in event.items() if k not in _NOT_IN_SUMMARY}
-        pairs = structlog.processors.LogfmtRenderer(bool_as_flag=False)(None, "", rest)
+        pairs = _LOGFMT(None, "", rest)
         line = f"{name} {pairs}".strip()
     exception = event.get("exception")
     if exception:
