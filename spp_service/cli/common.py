@@ -368,10 +368,10 @@ def configure_logging(
         sink = JournalSink()
         why = sink.open()
         if why is not None:
-            sink, fmt = None, "journald"
+            path, sink, fmt = sink.path, None, "journald"
             if why not in _STATE.absent:
                 _STATE.absent.add(why)
-                _write_line(journald_line(_unavailable_event(why, JournalSink().path)))
+                _write_line(journald_line(_unavailable_event(why, path)))
     processors: list[Any] = [
         structlog.contextvars.merge_contextvars,
         structlog.processors.add_log_level,
