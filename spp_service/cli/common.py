@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import re
+import socket
 import sys
 import threading
 from collections.abc import Mapping
@@ -202,8 +203,9 @@ class JournalSink:
 
     The datagrams are written by ``logging_journald.JournaldTransport`` (pure
     Python, no libsystemd: the native protocol with binary values for text with
-    newlines, a sealed memfd for an entry too big for a datagram, one reconnect
-    when journald's socket was replaced): a robot PC's install stays pure
+    newlines, a sealed memfd for an entry too big for a datagram; each datagram
+    addressed to the socket's path, so a restarted journald gets the next entry
+    again): a robot PC's install stays pure
     Python, where ``systemd-python`` needs libsystemd's headers and a compiler
     and ``cysystemd`` ships a libsystemd of its own in wheels for one glibc
     range each (2.x: glibc 2.34 and later). :meth:`open` connects to ``path``
@@ -231,10 +233,16 @@ class JournalSink:
             )
         except ImportError as exc:  # an install without the dependency
             return f"logging-journald is not installed ({exc})"
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         try:
-            self._transport = JournaldTransport(socket_path=self.path)
+            probe.connect(self.path)  # journald listens there
         except OSError as exc:
             return f"{self.path}: {exc.strerror or exc}"
+        finally:
+            probe.close()
+        # addressed at each send, as sd_journal_sendv() does: a journald that comes back
+        # (a new socket at the path) gets the next entry without a reconnect
+        self._transport = JournaldTransport(socket_path=self.path, connected=False)
         return None
 
     def emit(self, event: Mapping[str, Any]) -> None:

@@ -179,6 +179,7 @@ def test_a_journal_that_goes_away_sends_the_events_to_stderr(
     path = tmp_path / "journal.socket"
     journal = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     journal.bind(str(path))
+    journal.settimeout(60)  # a guard: nothing sent fails the test instead of hanging it
     monkeypatch.setenv(common.JOURNAL_SOCKET_ENV, str(path))
     try:
         assert common.configure_logging(1, "journal") == "journal"
@@ -203,6 +204,13 @@ def test_a_journal_that_goes_away_sends_the_events_to_stderr(
         assert lines[0].startswith("<4>{") and "log.journal_unavailable" in lines[0], lines
         for line in lines[1:]:
             assert line.startswith("<3>{") and json.loads(line[3:])["robot"] == "r1", line
+        # journald back (a new socket at the path): the entries go there again, by themselves
+        journal = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        journal.bind(str(path))
+        journal.settimeout(60)
+        log.info("service.ready", robot="r1")
+        assert _read_datagram(journal.recv(65536))["EVENT"] == "service.ready"
+        assert capsys.readouterr().err == ""
     finally:
         journal.close()
         common.configure_logging(0, "console")
