@@ -360,6 +360,7 @@ class ZenohBridge:
             zid=str(self._session.zid()),
             listen=self._config.listen,
             connect=self._config.connect,
+            states_of="*" if self.peers is None else list(self.peers),
         )
         return self
 
