@@ -4,7 +4,7 @@ Each subcommand group lives in its own module of this package and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` (a callable
 taking the parsed namespace and returning the exit status). Logging is
 configured here, once, on stderr: stdout is reserved for results (``--json``
-prints exactly one JSON document there). ``--log-format console|json|journald``
+prints exactly one JSON document there). ``--log-format console|json|journald|journal``
 may stand anywhere on the line (before or after the subcommand); the default
 is journald when stderr is the journal ($JOURNAL_STREAM), console on a
 terminal, json otherwise, and a command may choose its own default
@@ -72,8 +72,10 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         choices=LOG_FORMATS,
         default=None,
         help="log lines on stderr: console (people), json (one object a line), journald "
-        "(json with a <N> priority prefix); default journald under systemd's journal, "
-        "console on a terminal, json otherwise (anywhere on the command line)",
+        "(json with a <N> priority prefix), journal (each event an entry of the native "
+        "systemd journal, its keys as fields; priority lines on stderr without its socket); "
+        "default journald under systemd's journal, console on a terminal, json otherwise "
+        "(anywhere on the command line)",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     names = list(_MODULES) if argv is None else _modules_for(argv)

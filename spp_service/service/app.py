@@ -186,7 +186,10 @@ class Service:
         if self._stop.is_set():
             return
         handlers = bridge_handlers(ctl, self._run, self._wall, lambda: self.tick_stats)
-        bridge = ZenohBridge(self.config.zenoh, self.config.cell.name, self.robot, handlers)
+        peers = ctl.planner.neighbours  # a non-neighbour's states are never delivered
+        bridge = ZenohBridge(
+            self.config.zenoh, self.config.cell.name, self.robot, handlers, peers=peers
+        )
         stack.push_async_callback(self._close_zenoh, bridge)
         await bridge.open()
         self._run.bridge = bridge
