@@ -27,40 +27,36 @@ Every task is also run from its own start in the workload (``independent``),
 so a minimum is counted once, not again for every task that starts in it.
 Pure, deterministic for (spec, seed). Raises ConfigError for the strategy planner.
 
-``well="elbow-wrist-tip"`` runs the centralised field with the elbow E pulled
-to its place at the goal as well (``½ k_op |x_E − x_E(q_f)|²`` added to the
-operational-space well of wrist and tool tip, the same gain; everything
-else, the step rule included, is the row's field: it is the numpy reference
-of :func:`spp_service.sim.potential_fields.central_step` plus that term).
+``well`` runs the centralised field with another operational-space well
+than the row's (:attr:`~spp_service.sim.potential_fields.PotentialFieldParams.well`):
+``"wrist-tip"`` pulls wrist W and tool tip T to their places at the goal,
+``"elbow-wrist-tip"`` the elbow E as well (the same gain; everything else,
+the step rule included, is the row's field, compiled as the row runs it).
 Wrist and tool tip fix the hand, not the arm: a second posture, the arm
 turned about its waist and leaning back over its shoulder, puts them near
-the same places, and it is where the missed tasks stop (``over_back``).
-The task's goal is a configuration; the elbow's place fixes the posture of
-that configuration, so the well's minimum is the goal. The simulator's rows
-keep the wrist-and-tool well until :mod:`spp_service.sim` offers the variant.
+the same places, and it is where the missed tasks of the wrist-and-tool
+well stop (``over_back``). The task's goal is a configuration; the elbow's
+place fixes the posture of that configuration (module docstring of
+:mod:`spp_service.sim.potential_fields`, "The elbow").
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
-from spp_service.model.cell import Cell
 from spp_service.model.robot import joint_points
-from spp_service.model.scene import Scene
 from spp_service.sim import potential_fields as pf_mod
-from spp_service.sim.fault_rule import FaultRule
 from spp_service.sim.field_time import FREE_CAP_FACTOR, FreeRun, free_run
-from spp_service.sim.potential_fields import PotentialFieldParams
 from spp_service.sim.simulation import PlannerKind, SimSpec, make_workload
 
 __all__ = ["HAND_TOLERANCE_M", "WELLS", "AloneTask", "diagnose_alone", "summary"]
 
-WELLS = ("wrist-tip", "elbow-wrist-tip")
+WELLS = tuple(pf_mod.WELL_POINTS)
 """The operational-space wells :func:`diagnose_alone` runs (module docstring)."""
 
 Array = NDArray[np.float64]
@@ -122,75 +118,18 @@ def _hand_error(spec: SimSpec, robot_id: str, q: Array, goal: Array) -> float:
     return float(np.linalg.norm(pts[0, 4:6] - pts[1, 4:6], axis=-1).max())
 
 
-_ELBOW = 3  # index of E in joint_points' b, B, S, E, W, T
-_JAC_EPS = 1e-6
-
-
-def _elbow_gradient(scene: Scene, q: Array, goal: Array, params: PotentialFieldParams) -> Array:
-    """dU/dq (5,) of the centralised potential with the elbow term added (module docstring)."""
-    grad = pf_mod._central_gradient(scene, q, goal, params, tuple(scene.boxes))
-    n = q.shape[0]
-    configs = np.repeat(q[None, :], n + 2, axis=0)
-    configs[1 : n + 1] += _JAC_EPS * np.eye(n)
-    configs[n + 1] = goal
-    pts = joint_points(scene.robot, scene.base_m, scene.yaw_rad, configs)
-    jac = (pts[1 : n + 1, _ELBOW] - pts[0, _ELBOW][None]) / _JAC_EPS  # (n, 3)
-    out: Array = grad + params.k_op * (jac @ (pts[0, _ELBOW] - pts[n + 1, _ELBOW]))
-    return out
-
-
-def _free_run_elbow(
-    cell: Cell,
-    robot_id: str,
-    params: PotentialFieldParams,
-    q_from: Array,
-    q_to: Array,
-    delta_rad: float,
-    h_m: float,
-    cap_factor: float,
-    rule: FaultRule,
-) -> FreeRun:
-    """:func:`~spp_service.sim.field_time.free_run` of the elbow-wrist-tip well (numpy)."""
-    line = FaultRule.direct_ticks(q_from, q_to, delta_rad)
-    scene = Scene.in_cell(cell, robot_id, backend="numpy")
-    x = np.asarray(q_from, dtype=np.float64).copy()
-    goal = np.asarray(q_to, dtype=np.float64)
-    still, stuck = 0, False
-    for k in range(max(1, math.ceil(cap_factor * line))):
-        here = x
-
-        def gradient(at: Array = here) -> Array:
-            return -_elbow_gradient(scene, at, goal, params)
-
-        fs = pf_mod._bounded_step(scene, x, goal, gradient, delta_rad, h_m)
-        moved = fs.q_next - x
-        x = fs.q_next
-        if fs.arrived:
-            return FreeRun(True, k + 1, line, tuple(float(v) for v in x), stuck)
-        if math.sqrt(float(moved @ moved)) < rule.stuck_step_rad:
-            still += 1
-            stuck = stuck or still >= rule.stuck_ticks
-        else:
-            still = 0
-    return FreeRun(
-        False, max(1, math.ceil(cap_factor * line)), line, tuple(float(v) for v in x), stuck
-    )
-
-
-def diagnose_alone(spec: SimSpec, seed: int, well: str = "wrist-tip") -> tuple[AloneTask, ...]:
+def diagnose_alone(spec: SimSpec, seed: int, well: str | None = None) -> tuple[AloneTask, ...]:
     """Every task of the workload of ``(spec, seed)`` run by ``spec``'s field alone, with its
-    cause when missed (module docstring). ``well``: one of :data:`WELLS` (the elbow variant
-    for the centralised operational-space field only). Raises ConfigError otherwise."""
+    cause when missed (module docstring). ``well``: one of :data:`WELLS` for the centralised
+    field (default: the row's own, ``spec.pf.well``); the per-robot field has no
+    operational well and ignores it. Raises ConfigError for the strategy planner or an
+    unknown well."""
     if not spec.planner.is_field:
         raise ConfigError("diagnose_alone applies to the potential-field planners only")
-    if well not in WELLS:
+    if well is not None and well not in WELLS:
         raise ConfigError(f"well must be one of {', '.join(WELLS)}, got {well!r}")
-    elbow = well == "elbow-wrist-tip"
-    if elbow and (
-        spec.planner is not PlannerKind.POTENTIAL_FIELDS_CENTRAL
-        or spec.pf.attraction != "operational"
-    ):
-        raise ConfigError("the elbow-wrist-tip well is a variant of the centralised field's")
+    if well is not None and spec.planner is PlannerKind.POTENTIAL_FIELDS_CENTRAL:
+        spec = replace(spec, pf=replace(spec.pf, well=well))  # type: ignore[arg-type]
     work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
     workload = make_workload(spec, np.random.default_rng(work_ss))
     rule = spec.faults
@@ -199,8 +138,6 @@ def diagnose_alone(spec: SimSpec, seed: int, well: str = "wrist-tip") -> tuple[A
     upper = np.asarray(spec.cell.robot.upper_rad)
 
     def run(robot: str, start: Array, goal: Array, cap: float) -> FreeRun:
-        if elbow:
-            return _free_run_elbow(spec.cell, robot, spec.pf, start, goal, delta, h, cap, rule)
         return free_run(
             spec.cell, robot, spec.planner, spec.pf, start, goal, delta, h, cap, rule=rule
         )

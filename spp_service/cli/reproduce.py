@@ -37,7 +37,7 @@ from spp_service.errors import SppError
 from spp_service.model.cell import load_cell
 from spp_service.model.robot import ANGLE_CONVENTIONS
 from spp_service.offline.executor import batch_seed, open_executor
-from spp_service.sim.potential_fields import DEFAULT_CENTRAL_PF, DEFAULT_PF
+from spp_service.sim.potential_fields import DEFAULT_CENTRAL_PF, DEFAULT_PF, WELL_POINTS
 from spp_service.sim.simulation import BatchResult, PlannerKind, StartMode, trace_header
 from spp_service.sim.tables import (
     DEFAULT_START,
@@ -89,11 +89,14 @@ def register(subparsers: Any) -> None:
         help="alone: which field (default the centralised one, the paper's)",
     )
     parser.add_argument(
+        "--central-well",
         "--well",
-        choices=("wrist-tip", "elbow-wrist-tip"),
-        default="wrist-tip",
-        help="alone: the centralised field's operational-space well: wrist and tool tip (the "
-        "rows', default) or with the elbow too (docs/reproduction.md)",
+        dest="well",
+        choices=tuple(WELL_POINTS),
+        default=DEFAULT_CENTRAL_PF.well,
+        help="the centralised field's operational-space well: the points pulled to their "
+        f"places at the goal, wrist and tool tip or elbow, wrist and tool tip (default "
+        f"{DEFAULT_CENTRAL_PF.well}; docs/reproduction.md); table2, table3 and alone",
     )
     parser.add_argument(
         "--strategy-table",
@@ -261,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
             start=StartMode(args.start),
         )
         sweep: tuple[SweepPoint, list[SweepPoint]] | None = None
-        central_pf = replace(DEFAULT_CENTRAL_PF, attraction=args.central_attraction)
+        central_pf = replace(DEFAULT_CENTRAL_PF, attraction=args.central_attraction, well=args.well)
         if args.table == "table2":
             rows = table2_rows(
                 cell, args.tasks, work, central_pf=central_pf, field_tasks=field_tasks
@@ -320,6 +323,7 @@ def run(args: argparse.Namespace) -> int:
             "ball_radius_rad": args.ball_rad,
             "delay_max_s": args.delay_max_s,
             "direct_time": args.direct_time,
+            "central_well": central_pf.well,
             "wall_s": round(wall, 3),
             "rows": [
                 {**s.to_json(), **({"trace": t} if t is not None else {})}

@@ -1051,7 +1051,9 @@ def central_gradient(
     capsules at their closest points, and the tables' potential on the upper
     arm and forearm, differentiated numerically where a table is near.
     ``tables`` (nb, 9) packed boxes; ``field`` = (eta, rho0, k_att, k_op,
-    jac_eps, rho_min, table_skip_margin).
+    jac_eps, rho_min, table_skip_margin[, k_elbow]): the operational well
+    pulls wrist and tool tip with ``k_op`` and the elbow with ``k_elbow``
+    (0 or absent: the elbow is not in the well).
     """
     eta, rho0, k_att, k_op = field[0], field[1], field[2], field[3]
     eps, rho_min, skip_margin = field[4], field[5], field[6]
@@ -1073,12 +1075,16 @@ def central_gradient(
                 jac[j, k, i] = (pts[1 + j, k, i] - p0[k, i]) / eps
     grad = np.zeros(n)
     if operational:
-        for k in (4, 5):
+        k_elbow = field[7] if field.shape[0] > 7 else 0.0
+        for k in (3, 4, 5):  # elbow (with its gain, 0: not in the well), wrist, tool tip
+            gain = k_elbow if k == 3 else k_op
+            if gain == 0.0:
+                continue
             for j in range(n):
                 acc = 0.0
                 for i in range(3):
                     acc += jac[j, k, i] * (p0[k, i] - pts[n + 1, k, i])
-                grad[j] += k_op * acc
+                grad[j] += gain * acc
         grad[4] += k_att * (q[4] - goal[4])
     else:
         for j in range(n):
@@ -1284,7 +1290,7 @@ def warm_up(parts: Sequence[str] = WARM_UP_PARTS) -> None:
     robot_capsules(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2, 5)), robot)
     segment_distances(seg, seg, seg, seg)
     pairwise_clearance(np.zeros((2, 4, 3)), np.ones((2, 4, 3)), np.zeros(4))
-    field = frozen(np.array([1e-4, 0.2, 0.3, 1.0, 1e-6, 1e-3, 1e-3]))
+    field = frozen(np.array([1e-4, 0.2, 0.3, 1.0, 1e-6, 1e-3, 1e-3, 0.0]))
     for operational in (True, False):
         central_gradient(
             np.zeros(5), np.ones(5), robot, site, obs, obs, np.zeros(1), boxes, field, operational

@@ -39,13 +39,14 @@ The centralised field. The paper ran potential fields on the three robots
 "as a single manipulator with 15 degrees of freedom" (Section 3.2, its ref.
 [14], Khatib). Its potential, over all joints ``Q = (q_r1, q_r2, q_r3)``::
 
-    U(Q) = Σ_robots Σ_{p ∈ {W, T}} ½ k_op |x_p(q) − x_p(q_f)|²       (operational space)
+    U(Q) = Σ_robots Σ_{p ∈ {E, W, T}} ½ k_op |x_p(q) − x_p(q_f)|²    (operational space)
          + Σ_robots ½ k_att (q5 − q5_f)²                             (roll: no position)
          + Σ_{capsule pairs of different robots} ½ η (1/ρ − 1/ρ0)²   (ρ < ρ0)
          + Σ_robots Σ_{upper arm, forearm} Σ_tables ½ η (1/ρ − 1/ρ0)²
 
-Attraction pulls the wrist ``W`` and the tool tip ``T`` to their places at the
-task end (position and pitch of the hand, Khatib's operational space);
+Attraction pulls the elbow ``E``, the wrist ``W`` and the tool tip ``T`` to
+their places at the task end (Khatib's operational points; below, "The
+elbow"; ``well="wrist-tip"`` pulls W and T only, the hand's position and pitch);
 repulsion acts between every pair of capsules of different robots, with ρ
 their surface distance and the force applied at the closest points (the exact
 gradient of the pair term), and between the upper arm and forearm and every
@@ -59,6 +60,26 @@ of U with respect to one robot's joints only involves that robot's terms,
 so :func:`central_step` computes one robot's block of it; the simulation
 calls it for every robot with all the others at their current
 configurations (no commanded ones: the step is synchronous).
+
+The elbow. A task's goal is a configuration ``q_f`` (the workload draws it in
+joint space; arrival is judged in joint space), so the well's only minimum
+should be ``q_f``. Wrist and tool tip do not fix it: the waist and the pitch
+aside, ``W`` is reached by the upper arm and forearm with the elbow on either
+side of the line from shoulder to wrist (elbow up, elbow down), and both
+postures put ``W`` and ``T`` exactly on their places; the hand's well is zero
+at the second one too, and the field can fold into it (with relative angles
+the tasks the hand's well misses stop folded against the shoulder and elbow
+limits). The elbow's place tells the two apart: given the waist, ``E`` fixes
+the shoulder, ``W`` then the elbow and ``T`` the pitch, so ``(E, W, T)`` at
+their places is the goal configuration and nothing else (the roll, which
+moves no point, has its joint-space term). Pulling ``E`` as well, with the
+same gain, is that well; it holds for either joint convention (the points
+are the arm's, whatever the joints measure). What it does not remove: the
+mirror of a posture about the waist axis (the waist turned by π, the arm
+leaning back over its shoulder) puts every point ``2 a1`` (0.14 m) off its
+place, a local minimum of any well of points; where the joint limits let the
+shoulder lean back that far (absolute angles), a task with a long waist
+travel can stop there, the shoulder and the pitch at their limits.
 """
 
 from __future__ import annotations
@@ -81,6 +102,9 @@ from spp_service.sim import compiled_field
 
 Array = NDArray[np.float64]
 
+WELL_POINTS: dict[str, tuple[int, ...]] = {"wrist-tip": (4, 5), "elbow-wrist-tip": (3, 4, 5)}
+"""The operational well's points by name, as indices into joint_points' b, B, S, E, W, T."""
+
 _RHO_MIN_M = 1e-3  # ρ is clamped here: the FIRAS force is unbounded at contact
 _JAC_EPS = 1e-6
 
@@ -100,8 +124,13 @@ class PotentialFieldParams:
             rad per m² per tick: the step is ``k_op J^T (x_f − x)`` summed
             over wrist and tool tip.
         attraction: the centralised field's well: ``"operational"`` (Khatib's,
-            wrist and tool tip pulled in space) or ``"joint"`` (the variant:
+            points of the arm pulled in space) or ``"joint"`` (the variant:
             ``½ k_att |q − q_f|²`` over all joints, as the per-robot field).
+        well: which points the operational well pulls to their places at the
+            goal (:data:`WELL_POINTS`): ``"wrist-tip"`` (wrist W and tool tip
+            T, the hand) or ``"elbow-wrist-tip"`` (the elbow E as well, the
+            same gain ``k_op``; module docstring, "The elbow"). No effect on
+            the joint well or the per-robot field.
     """
 
     eta: float
@@ -109,12 +138,17 @@ class PotentialFieldParams:
     k_att: float
     k_op: float = 1.0
     attraction: Literal["operational", "joint"] = "operational"
+    well: Literal["wrist-tip", "elbow-wrist-tip"] = "wrist-tip"
 
     def __post_init__(self) -> None:
         if self.attraction not in ("operational", "joint"):
             raise ConfigError(
                 f"potential field: attraction must be 'operational' or 'joint', "
                 f"got {self.attraction!r}"
+            )
+        if self.well not in WELL_POINTS:
+            raise ConfigError(
+                f"potential field: well must be one of {', '.join(WELL_POINTS)}, got {self.well!r}"
             )
         for name in ("eta", "rho0_m", "k_att", "k_op"):
             value = getattr(self, name)
@@ -129,11 +163,14 @@ DEFAULT_PF = PotentialFieldParams(eta=1e-4, rho0_m=0.2, k_att=0.3)
 --pf-sweep --sweep-tasks 60 --seed 1``: 179 of 180 robot tasks, no overlap)."""
 
 
-DEFAULT_CENTRAL_PF = PotentialFieldParams(eta=1e-4, rho0_m=0.2, k_att=0.3, k_op=3.0)
+DEFAULT_CENTRAL_PF = PotentialFieldParams(
+    eta=1e-4, rho0_m=0.2, k_att=0.3, k_op=3.0, well="elbow-wrist-tip"
+)
 """The centralised field's gains: the per-robot field's repulsion (η, ρ0) and an
 operational-space gain that makes the attraction of a hand 0.1 m from its goal
 about as strong as the per-robot field's joint-space well (a stiffness of about
-0.5 m/rad per joint); not swept."""
+0.5 m/rad per joint); not swept. Its well pulls elbow, wrist and tool tip (module
+docstring, "The elbow")."""
 
 
 @dataclass(frozen=True)
@@ -530,7 +567,8 @@ def central_step(
 
 @functools.lru_cache(maxsize=16)
 def _field_constants(params: PotentialFieldParams) -> Array:
-    """The field's constants as :func:`compiled.central_gradient` takes them."""
+    """The field's constants as :func:`compiled.central_gradient` takes them (the last: the
+    elbow's gain in the operational well, 0 without the elbow)."""
     constants = np.array(
         [
             params.eta,
@@ -540,6 +578,7 @@ def _field_constants(params: PotentialFieldParams) -> Array:
             _JAC_EPS,
             _RHO_MIN_M,
             _TABLE_SKIP_MARGIN_M,
+            params.k_op if 3 in WELL_POINTS[params.well] else 0.0,
         ]
     )
     constants.setflags(write=False)
@@ -562,8 +601,9 @@ def _central_gradient(
     if params.attraction == "joint":
         grad += params.k_att * (q - goal)
     else:
-        # Attraction: wrist and tool tip to their places at the goal, roll in joint space.
-        for k in (4, 5):
+        # Attraction: the well's points (wrist and tool tip, and the elbow with the
+        # elbow well) to their places at the goal, roll in joint space.
+        for k in WELL_POINTS[params.well]:
             grad += params.k_op * (jac[:, k, :] @ (p0[k] - goal_pts[k]))
         grad[4] += params.k_att * (q[4] - goal[4])
     radii = scene.robot.radii_m

@@ -110,7 +110,9 @@ def field_rows(
     per_robot = work.spec(cell, robots, tasks, planner=PlannerKind.POTENTIAL_FIELDS, pf=pf)
     return [
         Row(
-            name=f"potential fields, centralised, {central_pf.attraction} well "
+            name=f"potential fields, centralised, {central_pf.attraction} "
+            + (f"{central_pf.well} " if central_pf.attraction == "operational" else "")
+            + "well "
             f"(eta={central_pf.eta:g}, rho0={central_pf.rho0_m:g} m, "
             + (
                 f"k_op={central_pf.k_op:g})"

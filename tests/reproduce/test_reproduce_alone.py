@@ -27,7 +27,7 @@ def test_the_counts_are_the_rows_alone_counts_and_a_miss_is_a_minimum_over_the_b
         (o.robot_id, o.index, o.within_line_deadline) for o in row
     ]
     missed = {(t.robot_id, t.index): t for t in tasks if not t.ok}
-    assert ("r1", 2) in missed  # its hand's straight pull passes near the waist axis
+    assert ("r1", 2) in missed  # the mirror about the waist axis: a minimum of either well
     t = missed[("r1", 2)]
     assert t.cause == "local-minimum" and not t.arrived and t.over_back
     assert 1 in t.at_limits and 3 in t.at_limits  # shoulder and pitch at their limits
@@ -37,19 +37,18 @@ def test_the_counts_are_the_rows_alone_counts_and_a_miss_is_a_minimum_over_the_b
     assert counts["causes"] == {"local-minimum": len(missed)}
 
 
-def test_the_elbow_well_is_refused_for_the_per_robot_field_and_unknown_wells() -> None:
+def test_an_unknown_well_is_refused_and_the_per_robot_field_has_none() -> None:
     spec = _central(1)
     with pytest.raises(ConfigError, match="well must be one of"):
         diagnose_alone(spec, 1, "elbow")
     per_robot = table2_rows(load_cell("paper-1.1"), 1)[-1].spec
     assert per_robot.planner is PlannerKind.POTENTIAL_FIELDS
-    with pytest.raises(ConfigError, match="variant of the centralised"):
-        diagnose_alone(per_robot, 1, "elbow-wrist-tip")
+    assert diagnose_alone(per_robot, 1, "elbow-wrist-tip") == diagnose_alone(per_robot, 1)
 
 
 @pytest.mark.slow
 def test_with_the_elbow_in_the_well_seed_31337_misses_fewer_tasks() -> None:
     spec = _central(50)
-    rows_field = summary(diagnose_alone(spec, 31337))
-    elbow = summary(diagnose_alone(spec, 31337, "elbow-wrist-tip"))
-    assert rows_field["ok"] == 94 and elbow["ok"] == 98
+    hand = summary(diagnose_alone(spec, 31337, "wrist-tip"))
+    elbow = summary(diagnose_alone(spec, 31337))  # the default: elbow, wrist and tool tip
+    assert hand["ok"] == 94 and elbow["ok"] == 98

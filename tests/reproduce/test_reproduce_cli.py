@@ -44,6 +44,6 @@ def test_alone_prints_the_counts_and_every_miss() -> None:
         ["reproduce", "alone", "--of", "table2", "--tasks", "1", "--seed", "3", "--json"]
     )
     assert status == 0
-    assert doc["robot_tasks"] == 2 and doc["well"] == "wrist-tip"
+    assert doc["robot_tasks"] == 2 and doc["well"] == "elbow-wrist-tip"  # the default
     assert doc["ok"] + sum(doc["causes"].values()) == doc["robot_tasks"]
     assert len(doc["missed"]) == doc["robot_tasks"] - doc["ok"]

@@ -35,7 +35,11 @@ def _scene(with_peer: bool) -> tuple[Scene, np.ndarray, np.ndarray]:
 def _potential(scene: Scene, q: np.ndarray, goal: np.ndarray, p: pfm.PotentialFieldParams) -> float:
     """The centralised potential of one robot's terms, written out independently."""
     pts = joint_points(scene.robot, scene.base_m, scene.yaw_rad, np.stack([q, goal]))
-    u = 0.5 * p.k_op * sum(float(((pts[0, k] - pts[1, k]) ** 2).sum()) for k in (4, 5))
+    u = (
+        0.5
+        * p.k_op
+        * sum(float(((pts[0, k] - pts[1, k]) ** 2).sum()) for k in pfm.WELL_POINTS[p.well])
+    )
     u += 0.5 * p.k_att * (q[4] - goal[4]) ** 2
     radii = scene.robot.radii_m
     obs = scene.obstacles
