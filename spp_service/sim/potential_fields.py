@@ -300,8 +300,12 @@ def _bounded_step(
     gradient: Callable[[], Array],
     delta_rad: float,
     h_m: float,
+    down_to_goal: bool = False,
 ) -> FieldStep:
     """The step of a field: onto the goal when within Δ, else ``gradient()`` bounded by Δ.
+
+    ``down_to_goal``: the step onto the goal may also take tool tip and wrist down to
+    where the goal puts them (:func:`_onto_goal_clear`; the centralised field's rule).
 
     Joint limits by clipping. A step whose motion would take the tool tip or
     the wrist below the working surface, at the tick or between ticks
@@ -313,7 +317,7 @@ def _bounded_step(
     to_goal = goal - q
     dist = math.sqrt(float(to_goal @ to_goal))  # np.linalg.norm's own sum, without its checks
     if dist <= delta_rad:
-        if _motion_clear(scene, q, goal):
+        if _motion_clear(scene, q, goal) or (down_to_goal and _onto_goal_clear(scene, q, goal)):
             clearance, _valid = scene.evaluate(goal[None])
             return FieldStep(goal.copy(), float(clearance[0]), True, False, clearance[0] <= h_m)
         straight = goal
@@ -416,6 +420,39 @@ def _motion_clear_numpy(scene: Scene, q: Array, q_next: Array) -> bool:
     start_gap = np.maximum(tip_wrist[0, :, 2] - floor[0], 0.0)
     need = floor[1:] + np.minimum(_SURFACE_MARGIN_M, start_gap)[None, :]
     return bool((tip_wrist[1:, :, 2] >= need).all())
+
+
+_CURVATURE_M_PER_RAD2 = 5.0
+"""κ of :data:`_SURFACE_MARGIN_M`: how far (m) a point of the arm can leave the chord of a
+joint-linear motion, per rad² of its length squared, over 8."""
+
+
+def _onto_goal_clear(scene: Scene, q: Array, goal: Array) -> bool:
+    """Whether the last step q -> goal (within Δ) is clear when tool tip and wrist may come
+    down to the goal's own height above the surface.
+
+    A task's goal may put the tool tip within :data:`_SURFACE_MARGIN_M` of the table it
+    picks from (the workload's spots are on the tables). :func:`_motion_clear` keeps every
+    point that starts above the margin above it, so such a goal could never be stepped
+    onto: the field would hover over it for ever. Here each point must stay above the
+    least of the margin, its start's height and its height at the goal, but never below
+    the sag of this step between two samples (``κ (|goal − q| / 8)² / 8``), so the motion
+    still never dips into a table. Joint limits as :func:`_motion_clear`. numpy only: it
+    runs only when the ordinary test refused the step onto the goal.
+    """
+    p = scene.robot
+    if not (bool((goal >= p.lower_rad).all()) and bool((goal <= p.upper_rad).all())):
+        return False
+    t = np.arange(0, _SAMPLES + 1, dtype=np.float64)[:, None] / _SAMPLES
+    path = q[None, :] + t * (goal - q)[None, :]
+    tip_wrist = joint_points(p, scene.base_m, scene.yaw_rad, path)[:, [5, 4], :]
+    gap = tip_wrist[:, :, 2] - _floor(scene, tip_wrist)  # (samples + 1, 2), q first
+    move = goal - q
+    sag = _CURVATURE_M_PER_RAD2 * (float(move @ move) / _SAMPLES**2) / 8.0
+    need = np.minimum(
+        np.minimum(_SURFACE_MARGIN_M, np.maximum(gap[0], 0.0)), np.maximum(gap[-1], sag)
+    )
+    return bool((gap[1:] >= need[None, :]).all())
 
 
 def _slide(scene: Scene, q: Array, step: Array) -> Array:
@@ -562,7 +599,7 @@ def central_step(
             return -grad
         return -_central_gradient(scene, q, goal, params, tables)
 
-    return _bounded_step(scene, q, goal, gradient, delta_rad, h_m)
+    return _bounded_step(scene, q, goal, gradient, delta_rad, h_m, down_to_goal=True)
 
 
 @functools.lru_cache(maxsize=16)

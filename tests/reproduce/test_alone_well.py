@@ -190,3 +190,38 @@ def test_central_well_chooses_the_field_rows_well(well: str) -> None:
     assert doc["central_well"] == well
     central = [r for r in doc["rows"] if r["method"] == "potential_fields_central"]
     assert len(central) == 1 and f"operational {well} well" in central[0]["name"]
+
+
+# r3's task 78 of Table III's workload, seed 1, relative angles: its goal puts the tool tip
+# 4.7e-5 m above the table it picks from, under the 5e-5 m margin of the step rule.
+_LOW_START = np.array([1.2475177153731352, 0.3881234179641926, -1.3172868791512133,
+                       -0.5212486738278087, -0.13390458938797054])  # fmt: skip
+_LOW_GOAL = np.array([-0.9314851115349454, 0.38370824353203836, -1.5969361918961358,
+                      -0.5453891616824429, -0.18980675161365443])  # fmt: skip
+
+
+def test_the_field_steps_down_onto_a_goal_at_the_table_without_dipping_into_it() -> None:
+    cell = load_cell("paper-1.1")
+    scene = Scene.in_cell(cell, "r3")
+    spec = _central_spec(1, "relative")
+    tip_at_goal = joint_points(cell.robot, scene.base_m, scene.yaw_rad, _LOW_GOAL[None])[0, 5, 2]
+    assert 0.0 < tip_at_goal - scene.table_top_z_m < pfm._SURFACE_MARGIN_M
+    x, last = _LOW_START.copy(), _LOW_START.copy()
+    for _ in range(5 * 44):
+        fs = pfm.central_step(
+            scene, x, _LOW_GOAL, spec.pf, spec.step.delta_rad, spec.step.h_m, tuple(cell.boxes())
+        )
+        last, x = x, fs.q_next
+        if fs.arrived:
+            break
+    assert fs.arrived and np.array_equal(x, _LOW_GOAL)
+    # the ordinary test refuses the last step (the tip would go under the margin) ...
+    assert not pfm._motion_clear(scene, last, _LOW_GOAL)
+    assert pfm._onto_goal_clear(scene, last, _LOW_GOAL)
+    # ... and the motion onto the goal keeps tool tip and wrist above the table throughout
+    t = np.linspace(0.0, 1.0, 257)[:, None]
+    path = last[None] + t * (_LOW_GOAL - last)[None]
+    tip_wrist = joint_points(cell.robot, scene.base_m, scene.yaw_rad, path)[:, [5, 4], :]
+    assert (tip_wrist[..., 2] - pfm._floor(scene, tip_wrist) > 0.0).all()
+    # a goal under the table is still refused
+    assert not pfm._onto_goal_clear(scene, last, _LOW_GOAL + np.array([0, -0.01, 0, 0, 0]))
