@@ -25,9 +25,11 @@ surface (its part into the surface projected out), then is halved; only if
 no such step is clear does the robot hold for the tick, and the next tick
 tries again from a new gradient. The tool may thus come down to the table it
 picks from or places on, as the strategy planner's may. When the goal is
-within Δ, and the motion onto it clear, the robot steps onto it. The obstacles are
-exactly the strategy planner's: peers at their current and commanded next
-configuration (:class:`spp_service.model.scene.Scene`).
+within Δ, and the motion onto it clear, the robot steps onto it (the
+centralised field may come down to the goal's own height for it,
+:func:`_onto_goal_clear`). The obstacles are exactly the strategy planner's:
+peers at their current and commanded next configuration
+(:class:`spp_service.model.scene.Scene`).
 
 The per-robot field runs with the same ordered update as our planner, so that
 comparison differs only in the planner. Tuning of the per-robot field: the gains
@@ -66,10 +68,13 @@ joint space; arrival is judged in joint space), so the well's only minimum
 should be ``q_f``. Wrist and tool tip do not fix it: the waist and the pitch
 aside, ``W`` is reached by the upper arm and forearm with the elbow on either
 side of the line from shoulder to wrist (elbow up, elbow down), and both
-postures put ``W`` and ``T`` exactly on their places; the hand's well is zero
-at the second one too, and the field can fold into it (with relative angles
-the tasks the hand's well misses stop folded against the shoulder and elbow
-limits). The elbow's place tells the two apart: given the waist, ``E`` fixes
+postures put ``W`` and ``T`` exactly on their places: the hand's well is zero
+at the second one too. On a long waist travel the straight pull of the wrist
+folds the arm until the wrist is near the waist axis, where the waist no
+longer moves it (with relative angles every task the hand's well misses
+stops so, folded against the shoulder's and the elbow's limits); the elbow
+cannot come near the axis that way and keeps the waist turning. The elbow's
+place tells the two postures apart: given the waist, ``E`` fixes
 the shoulder, ``W`` then the elbow and ``T`` the pitch, so ``(E, W, T)`` at
 their places is the goal configuration and nothing else (the roll, which
 moves no point, has its joint-space term). Pulling ``E`` as well, with the
@@ -122,7 +127,7 @@ class PotentialFieldParams:
             uses it for the roll joint only).
         k_op: operational-space attractive gain of the centralised field,
             rad per m² per tick: the step is ``k_op J^T (x_f − x)`` summed
-            over wrist and tool tip.
+            over the well's points (``well``).
         attraction: the centralised field's well: ``"operational"`` (Khatib's,
             points of the arm pulled in space) or ``"joint"`` (the variant:
             ``½ k_att |q − q_f|²`` over all joints, as the per-robot field).
