@@ -25,9 +25,11 @@ surface (its part into the surface projected out), then is halved; only if
 no such step is clear does the robot hold for the tick, and the next tick
 tries again from a new gradient. The tool may thus come down to the table it
 picks from or places on, as the strategy planner's may. When the goal is
-within Δ, and the motion onto it clear, the robot steps onto it. The obstacles are
-exactly the strategy planner's: peers at their current and commanded next
-configuration (:class:`spp_service.model.scene.Scene`).
+within Δ, and the motion onto it clear, the robot steps onto it (the
+centralised field may come down to the goal's own height for it,
+:func:`_onto_goal_clear`). The obstacles are exactly the strategy planner's:
+peers at their current and commanded next configuration
+(:class:`spp_service.model.scene.Scene`).
 
 The per-robot field runs with the same ordered update as our planner, so that
 comparison differs only in the planner. Tuning of the per-robot field: the gains
@@ -39,13 +41,14 @@ The centralised field. The paper ran potential fields on the three robots
 "as a single manipulator with 15 degrees of freedom" (Section 3.2, its ref.
 [14], Khatib). Its potential, over all joints ``Q = (q_r1, q_r2, q_r3)``::
 
-    U(Q) = Σ_robots Σ_{p ∈ {W, T}} ½ k_op |x_p(q) − x_p(q_f)|²       (operational space)
+    U(Q) = Σ_robots Σ_{p ∈ {E, W, T}} ½ k_op |x_p(q) − x_p(q_f)|²    (operational space)
          + Σ_robots ½ k_att (q5 − q5_f)²                             (roll: no position)
          + Σ_{capsule pairs of different robots} ½ η (1/ρ − 1/ρ0)²   (ρ < ρ0)
          + Σ_robots Σ_{upper arm, forearm} Σ_tables ½ η (1/ρ − 1/ρ0)²
 
-Attraction pulls the wrist ``W`` and the tool tip ``T`` to their places at the
-task end (position and pitch of the hand, Khatib's operational space);
+Attraction pulls the elbow ``E``, the wrist ``W`` and the tool tip ``T`` to
+their places at the task end (Khatib's operational points; below, "The
+elbow"; ``well="wrist-tip"`` pulls W and T only, the hand's position and pitch);
 repulsion acts between every pair of capsules of different robots, with ρ
 their surface distance and the force applied at the closest points (the exact
 gradient of the pair term), and between the upper arm and forearm and every
@@ -59,6 +62,29 @@ of U with respect to one robot's joints only involves that robot's terms,
 so :func:`central_step` computes one robot's block of it; the simulation
 calls it for every robot with all the others at their current
 configurations (no commanded ones: the step is synchronous).
+
+The elbow. A task's goal is a configuration ``q_f`` (the workload draws it in
+joint space; arrival is judged in joint space), so the well's only minimum
+should be ``q_f``. Wrist and tool tip do not fix it: the waist and the pitch
+aside, ``W`` is reached by the upper arm and forearm with the elbow on either
+side of the line from shoulder to wrist (elbow up, elbow down), and both
+postures put ``W`` and ``T`` exactly on their places: the hand's well is zero
+at the second one too. On a long waist travel the straight pull of the wrist
+folds the arm until the wrist is near the waist axis, where the waist no
+longer moves it (with relative angles every task the hand's well misses
+stops so, folded against the shoulder's and the elbow's limits); the elbow
+cannot come near the axis that way and keeps the waist turning. The elbow's
+place tells the two postures apart: given the waist, ``E`` fixes
+the shoulder, ``W`` then the elbow and ``T`` the pitch, so ``(E, W, T)`` at
+their places is the goal configuration and nothing else (the roll, which
+moves no point, has its joint-space term). Pulling ``E`` as well, with the
+same gain, is that well; it holds for either joint convention (the points
+are the arm's, whatever the joints measure). What it does not remove: the
+mirror of a posture about the waist axis (the waist turned by π, the arm
+leaning back over its shoulder) puts every point ``2 a1`` (0.14 m) off its
+place, a local minimum of any well of points; where the joint limits let the
+shoulder lean back that far (absolute angles), a task with a long waist
+travel can stop there, the shoulder and the pitch at their limits.
 """
 
 from __future__ import annotations
@@ -81,6 +107,9 @@ from spp_service.sim import compiled_field
 
 Array = NDArray[np.float64]
 
+WELL_POINTS: dict[str, tuple[int, ...]] = {"wrist-tip": (4, 5), "elbow-wrist-tip": (3, 4, 5)}
+"""The operational well's points by name, as indices into joint_points' b, B, S, E, W, T."""
+
 _RHO_MIN_M = 1e-3  # ρ is clamped here: the FIRAS force is unbounded at contact
 _JAC_EPS = 1e-6
 
@@ -98,10 +127,15 @@ class PotentialFieldParams:
             uses it for the roll joint only).
         k_op: operational-space attractive gain of the centralised field,
             rad per m² per tick: the step is ``k_op J^T (x_f − x)`` summed
-            over wrist and tool tip.
+            over the well's points (``well``).
         attraction: the centralised field's well: ``"operational"`` (Khatib's,
-            wrist and tool tip pulled in space) or ``"joint"`` (the variant:
+            points of the arm pulled in space) or ``"joint"`` (the variant:
             ``½ k_att |q − q_f|²`` over all joints, as the per-robot field).
+        well: which points the operational well pulls to their places at the
+            goal (:data:`WELL_POINTS`): ``"wrist-tip"`` (wrist W and tool tip
+            T, the hand) or ``"elbow-wrist-tip"`` (the elbow E as well, the
+            same gain ``k_op``; module docstring, "The elbow"). No effect on
+            the joint well or the per-robot field.
     """
 
     eta: float
@@ -109,12 +143,17 @@ class PotentialFieldParams:
     k_att: float
     k_op: float = 1.0
     attraction: Literal["operational", "joint"] = "operational"
+    well: Literal["wrist-tip", "elbow-wrist-tip"] = "wrist-tip"
 
     def __post_init__(self) -> None:
         if self.attraction not in ("operational", "joint"):
             raise ConfigError(
                 f"potential field: attraction must be 'operational' or 'joint', "
                 f"got {self.attraction!r}"
+            )
+        if self.well not in WELL_POINTS:
+            raise ConfigError(
+                f"potential field: well must be one of {', '.join(WELL_POINTS)}, got {self.well!r}"
             )
         for name in ("eta", "rho0_m", "k_att", "k_op"):
             value = getattr(self, name)
@@ -129,11 +168,14 @@ DEFAULT_PF = PotentialFieldParams(eta=1e-4, rho0_m=0.2, k_att=0.3)
 --pf-sweep --sweep-tasks 60 --seed 1``: 179 of 180 robot tasks, no overlap)."""
 
 
-DEFAULT_CENTRAL_PF = PotentialFieldParams(eta=1e-4, rho0_m=0.2, k_att=0.3, k_op=3.0)
+DEFAULT_CENTRAL_PF = PotentialFieldParams(
+    eta=1e-4, rho0_m=0.2, k_att=0.3, k_op=3.0, well="elbow-wrist-tip"
+)
 """The centralised field's gains: the per-robot field's repulsion (η, ρ0) and an
 operational-space gain that makes the attraction of a hand 0.1 m from its goal
 about as strong as the per-robot field's joint-space well (a stiffness of about
-0.5 m/rad per joint); not swept."""
+0.5 m/rad per joint); not swept. Its well pulls elbow, wrist and tool tip (module
+docstring, "The elbow")."""
 
 
 @dataclass(frozen=True)
@@ -263,8 +305,12 @@ def _bounded_step(
     gradient: Callable[[], Array],
     delta_rad: float,
     h_m: float,
+    down_to_goal: bool = False,
 ) -> FieldStep:
     """The step of a field: onto the goal when within Δ, else ``gradient()`` bounded by Δ.
+
+    ``down_to_goal``: the step onto the goal may also take tool tip and wrist down to
+    where the goal puts them (:func:`_onto_goal_clear`; the centralised field's rule).
 
     Joint limits by clipping. A step whose motion would take the tool tip or
     the wrist below the working surface, at the tick or between ticks
@@ -276,7 +322,7 @@ def _bounded_step(
     to_goal = goal - q
     dist = math.sqrt(float(to_goal @ to_goal))  # np.linalg.norm's own sum, without its checks
     if dist <= delta_rad:
-        if _motion_clear(scene, q, goal):
+        if _motion_clear(scene, q, goal) or (down_to_goal and _onto_goal_clear(scene, q, goal)):
             clearance, _valid = scene.evaluate(goal[None])
             return FieldStep(goal.copy(), float(clearance[0]), True, False, clearance[0] <= h_m)
         straight = goal
@@ -379,6 +425,39 @@ def _motion_clear_numpy(scene: Scene, q: Array, q_next: Array) -> bool:
     start_gap = np.maximum(tip_wrist[0, :, 2] - floor[0], 0.0)
     need = floor[1:] + np.minimum(_SURFACE_MARGIN_M, start_gap)[None, :]
     return bool((tip_wrist[1:, :, 2] >= need).all())
+
+
+_CURVATURE_M_PER_RAD2 = 5.0
+"""κ of :data:`_SURFACE_MARGIN_M`: how far (m) a point of the arm can leave the chord of a
+joint-linear motion, per rad² of its length squared, over 8."""
+
+
+def _onto_goal_clear(scene: Scene, q: Array, goal: Array) -> bool:
+    """Whether the last step q -> goal (within Δ) is clear when tool tip and wrist may come
+    down to the goal's own height above the surface.
+
+    A task's goal may put the tool tip within :data:`_SURFACE_MARGIN_M` of the table it
+    picks from (the workload's spots are on the tables). :func:`_motion_clear` keeps every
+    point that starts above the margin above it, so such a goal could never be stepped
+    onto: the field would hover over it for ever. Here each point must stay above the
+    least of the margin, its start's height and its height at the goal, but never below
+    the sag of this step between two samples (``κ (|goal − q| / 8)² / 8``), so the motion
+    still never dips into a table. Joint limits as :func:`_motion_clear`. numpy only: it
+    runs only when the ordinary test refused the step onto the goal.
+    """
+    p = scene.robot
+    if not (bool((goal >= p.lower_rad).all()) and bool((goal <= p.upper_rad).all())):
+        return False
+    t = np.arange(0, _SAMPLES + 1, dtype=np.float64)[:, None] / _SAMPLES
+    path = q[None, :] + t * (goal - q)[None, :]
+    tip_wrist = joint_points(p, scene.base_m, scene.yaw_rad, path)[:, [5, 4], :]
+    gap = tip_wrist[:, :, 2] - _floor(scene, tip_wrist)  # (samples + 1, 2), q first
+    move = goal - q
+    sag = _CURVATURE_M_PER_RAD2 * (float(move @ move) / _SAMPLES**2) / 8.0
+    need = np.minimum(
+        np.minimum(_SURFACE_MARGIN_M, np.maximum(gap[0], 0.0)), np.maximum(gap[-1], sag)
+    )
+    return bool((gap[1:] >= need[None, :]).all())
 
 
 def _slide(scene: Scene, q: Array, step: Array) -> Array:
@@ -525,12 +604,13 @@ def central_step(
             return -grad
         return -_central_gradient(scene, q, goal, params, tables)
 
-    return _bounded_step(scene, q, goal, gradient, delta_rad, h_m)
+    return _bounded_step(scene, q, goal, gradient, delta_rad, h_m, down_to_goal=True)
 
 
 @functools.lru_cache(maxsize=16)
 def _field_constants(params: PotentialFieldParams) -> Array:
-    """The field's constants as :func:`compiled.central_gradient` takes them."""
+    """The field's constants as :func:`compiled.central_gradient` takes them (the last: the
+    elbow's gain in the operational well, 0 without the elbow)."""
     constants = np.array(
         [
             params.eta,
@@ -540,6 +620,7 @@ def _field_constants(params: PotentialFieldParams) -> Array:
             _JAC_EPS,
             _RHO_MIN_M,
             _TABLE_SKIP_MARGIN_M,
+            params.k_op if 3 in WELL_POINTS[params.well] else 0.0,
         ]
     )
     constants.setflags(write=False)
@@ -562,8 +643,9 @@ def _central_gradient(
     if params.attraction == "joint":
         grad += params.k_att * (q - goal)
     else:
-        # Attraction: wrist and tool tip to their places at the goal, roll in joint space.
-        for k in (4, 5):
+        # Attraction: the well's points (wrist and tool tip, and the elbow with the
+        # elbow well) to their places at the goal, roll in joint space.
+        for k in WELL_POINTS[params.well]:
             grad += params.k_op * (jac[:, k, :] @ (p0[k] - goal_pts[k]))
         grad[4] += params.k_att * (q[4] - goal[4])
     radii = scene.robot.radii_m
