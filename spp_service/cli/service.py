@@ -7,8 +7,11 @@ device, PKI folder and identity) — a refusal exits 2 naming every field;
 then numba's cache is chosen (:func:`spp_service.service.warmup.choose_cache_dir`:
 ``$NUMBA_CACHE_DIR``, systemd's ``$CACHE_DIRECTORY``, …) and the planner
 compiled or loaded from it, with ``EXTEND_TIMEOUT_USEC`` to systemd and a
-``service.compiling`` log line every 5 s while that takes (a cold cache:
-30-120 s; warm: a second or two); only then the service is built and run
+log line every 5 s while that takes (``service.compiling`` once a kernel had
+to be compiled, a cold cache: 30-120 s; ``service.loading`` while all came
+from the cache, a second or two unless the machine is loaded), and
+``service.compiled`` at the end with the kernels loaded and compiled (numba's
+cache hits and misses); only then the service is built and run
 (READY=1 once the arm and Zenoh are up). SIGTERM and SIGINT stop the arm,
 close Zenoh and the serial line in reverse order, and exit 0. Logs are
 structlog lines on stderr (``--log-format``; JSON, or journald's ``<N>``
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import signal
+import sys
 from typing import TYPE_CHECKING, Any
 
 import structlog
@@ -56,12 +60,28 @@ async def _serve(service: Service) -> int:
     return 0
 
 
+def _kernels_so_far() -> tuple[int, int]:
+    """(loaded, compiled) kernels so far, (0, 0) while the warm-up thread still imports them.
+
+    Never imports: the progress callback must not wait on the module lock of an
+    import the warm-up thread is doing (it would stop the EXTEND_TIMEOUT_USEC)."""
+    module = sys.modules.get("spp_service.planner.static_run")
+    counts = getattr(module, "kernel_counts", None)  # defined once its imports are done
+    if counts is None:
+        return 0, 0
+    loaded, compiled = counts()
+    return int(loaded), int(compiled)
+
+
 def compile_planner(quiet: bool = False) -> float:
     """Choose numba's cache and compile (or load) the planner, saying so; the seconds taken.
 
-    Under systemd each 5 s of compiling sends ``EXTEND_TIMEOUT_USEC`` (30 s)
-    and a STATUS line, and logs ``service.compiling``; on a terminal a bar
-    shows the time. Call before anything imports numba.
+    Under systemd each 5 s of warm-up sends ``EXTEND_TIMEOUT_USEC`` (30 s)
+    and a STATUS line, and logs ``service.compiling`` once a kernel had to be
+    compiled (numba's cache had none for it) or ``service.loading`` while every
+    kernel so far came from the cache; on a terminal a bar shows the time. At
+    the end ``service.compiled`` says how many kernels were loaded and compiled.
+    Call before anything imports numba.
     """
     from spp_service.service.sdnotify import Notifier
     from spp_service.service.warmup import choose_cache_dir, warm_up
@@ -78,21 +98,45 @@ def compile_planner(quiet: bool = False) -> float:
     with Notifier() as notifier:
         notifier.extend_timeout(EXTEND_S, "loading the compiled planner")
         quiet = quiet or log_format() != "console"
-        bar = progress(None, "compiling the planner", unit="s", quiet=quiet)
+        bar = progress(None, "loading or compiling the planner", unit="s", quiet=quiet)
 
         def alive(elapsed_s: float) -> None:
-            notifier.extend_timeout(EXTEND_S, f"compiling the planner ({elapsed_s:.0f} s)")
-            log.info(
-                "service.compiling",
-                elapsed_s=round(elapsed_s, 1),
-                cache=cache.folder or cache.source,
-                note="first start with an empty cache (spp warm-up at install avoids it)",
-            )
+            loaded, compiled = _kernels_so_far()
+            where = cache.folder or cache.source
+            if compiled:
+                notifier.extend_timeout(EXTEND_S, f"compiling the planner ({elapsed_s:.0f} s)")
+                log.info(
+                    "service.compiling",
+                    elapsed_s=round(elapsed_s, 1),
+                    kernels_loaded=loaded,
+                    kernels_compiled=compiled,
+                    cache=where,
+                    note="the cache lacks this version's kernels (spp warm-up at install)",
+                )
+            else:
+                notifier.extend_timeout(
+                    EXTEND_S, f"loading the compiled planner ({elapsed_s:.0f} s)"
+                )
+                log.info(
+                    "service.loading",
+                    elapsed_s=round(elapsed_s, 1),
+                    kernels_loaded=loaded,
+                    cache=where,
+                )
             bar.set_elapsed()
 
         with bar:
             seconds = warm_up(alive, PROGRESS_EVERY_S)
-    log.info("service.compiled", seconds=round(seconds, 2), cache=cache.folder or cache.source)
+    from spp_service.planner.static_run import kernel_counts
+
+    counts = kernel_counts()
+    log.info(
+        "service.compiled",
+        seconds=round(seconds, 2),
+        kernels_loaded=counts.loaded,
+        kernels_compiled=counts.compiled,
+        cache=cache.folder or cache.source,
+    )
     return seconds
 
 

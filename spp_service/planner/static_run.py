@@ -23,6 +23,7 @@ outcomes are compared with the Python loop in tests/planner/test_static_run.py.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -46,7 +47,7 @@ from spp_service.model.scene import Scene
 from spp_service.planner.step import StepParams
 from spp_service.planner.subspace import Subspace
 
-__all__ = ["REASONS", "StaticRun", "run_static", "warm_up"]
+__all__ = ["REASONS", "KernelCounts", "StaticRun", "kernel_counts", "run_static", "warm_up"]
 
 FloatArray = NDArray[np.float64]
 
@@ -199,3 +200,37 @@ def warm_up(parts: Sequence[str] = WARM_UP_PARTS) -> None:
     scene = Scene.in_cell(cell, cell.robots[0].id)
     qi = np.zeros(3)
     run_static(qi, alpha_subspace(qi, qi + 0.3, 1.0), scene, default_step_params(), budget=2)
+
+
+class KernelCounts(NamedTuple):
+    """The compiled kernels' specialisations this process has: ``loaded`` from numba's on-disk
+    cache, ``compiled`` here (the cache had none for its source and argument types)."""
+
+    loaded: int
+    compiled: int
+
+
+def kernel_counts() -> KernelCounts:
+    """How many specialisations of spp's compiled kernels were loaded or compiled so far.
+
+    Every numba dispatcher of every imported ``spp_service`` module counts (the
+    planner's, and any other module's a warm-up calls): numba keeps, per
+    dispatcher, the signatures it loaded from its cache (``stats.cache_hits``)
+    and those it had to compile (``stats.cache_misses``, counted when the
+    compilation starts). Safe to call from another thread while a warm-up runs.
+    """
+    from numba.core.dispatcher import Dispatcher
+
+    seen: set[int] = set()
+    loaded = compiled = 0
+    for name, module in list(sys.modules.items()):
+        if module is None or not (name == "spp_service" or name.startswith("spp_service.")):
+            continue
+        for value in list(vars(module).values()):
+            if not isinstance(value, Dispatcher) or id(value) in seen:
+                continue
+            seen.add(id(value))
+            stats = value.stats
+            loaded += sum(dict(stats.cache_hits).values())
+            compiled += sum(dict(stats.cache_misses).values())
+    return KernelCounts(loaded, compiled)

@@ -50,13 +50,22 @@ loopback with a PKI made by ``spp pki init``.
 
 The warm start loads the compiled planner from a cache filled by the
 install step of deploy/INSTALL.md (``sudo -u spp NUMBA_CACHE_DIR=... spp
-warm-up``, run as written in the same sandbox; the cache is kept between
-runs, so only the first run on a machine compiles). It must be READY within
-the unit's ``TimeoutStartSec=`` (what systemd enforces) and within 15 s of
-CPU time; the wall-clock seconds are printed (``-s``). The cold start begins
-with an empty cache and must keep telling systemd it is compiling
-(``EXTEND_TIMEOUT_USEC`` and ``STATUS=compiling the planner (N s)``, N
-growing).
+warm-up``, run as written in the same sandbox, once per module). That cache
+is kept between runs and seeded from this checkout's own (``make
+.venv/.compiled`` compiled it beside the sources): numba keys an entry on the
+source file's stamp and the function's bytecode, not on its path, so the
+warm-up then loads rather than compiles; where the seed is stale it compiles
+as on a robot PC (:func:`test_the_install_warm_up_fills_an_empty_cache`, slow,
+starts from nothing). A warm start must load every kernel from the cache
+(``service.compiled`` names none compiled: numba's cache misses) and take
+less than 15 s of CPU; the wall-clock seconds are printed (``-s``). The cold
+start begins with an empty cache and must keep telling systemd it is
+compiling (``EXTEND_TIMEOUT_USEC`` and ``STATUS=compiling the planner (N s)``,
+N growing).
+
+Every wait is a hang guard, not a measurement: :data:`LOADED_FACTOR` times
+what systemd would allow (``TimeoutStartSec=``, ``TimeoutStopSec=``), since
+the suite runs on machines far more loaded than a robot PC.
 """
 
 from __future__ import annotations
@@ -94,6 +103,8 @@ INSTALL = ROOT / "deploy" / "INSTALL.md"
 INSTANCE = "r1"
 #: CPU seconds a warm start may take to READY (the commissioning target: 15 s).
 WARM_READY_CPU_S = 15.0
+#: How many times systemd's own time limits the waits here allow (hang guards only).
+LOADED_FACTOR = 10
 
 #: [Service] settings the sandbox below reproduces.
 EMULATED = frozenset(
@@ -211,6 +222,10 @@ class Unit:
 
     def yes(self, key: str) -> bool:
         return self.one(key, "no").lower() in ("yes", "true", "on", "1")
+
+    def guard(self, key: str) -> float:
+        """A hang guard from the unit's time limit ``key``: :data:`LOADED_FACTOR` times it, s."""
+        return LOADED_FACTOR * self.seconds(key)
 
     def seconds(self, key: str) -> float:
         value = self.one(key)
@@ -487,10 +502,10 @@ class Sandbox:
                 lines.append(f"mkdir -p {q(str(fresh))}")
                 lines.append(f"mount -t tmpfs -o mode=1777 tmpfs {q(str(fresh))}")
                 for kept in self._private_tmp_exposures(Path(top)):
-                    inside = fresh / kept.relative_to(top)
-                    lines.append(f"mkdir -p {q(str(inside))}")
-                    lines.append(f"mount --bind {q(str(kept))} {q(str(inside))}")
-                    lines.append(f"mount -o remount,bind,ro {q(str(inside))}")
+                    kept_at = fresh / kept.relative_to(top)
+                    lines.append(f"mkdir -p {q(str(kept_at))}")
+                    lines.append(f"mount --bind {q(str(kept))} {q(str(kept_at))}")
+                    lines.append(f"mount -o remount,bind,ro {q(str(kept_at))}")
                 lines.append(f"mount --move {q(str(fresh))} {top}")
         assert u.one("ProtectSystem") == "strict"
         lines.append("mount -o remount,bind,ro /")
@@ -546,9 +561,13 @@ class Sandbox:
         cache: Path,
         argv: list[str],
         extra_env: dict[str, str] | None = None,
-        timeout: float = 60,
+        timeout: float | None = None,
         gid: int | None = None,
     ) -> subprocess.CompletedProcess[str]:
+        """``argv`` as the unit's user in the sandbox, no notify socket; ``timeout`` (s) is a
+        hang guard, by default the unit's start guard."""
+        if timeout is None:
+            timeout = self.unit.guard("TimeoutStartSec")
         env = {**self.environment(None), **(extra_env or {})}
         for name in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "INVOCATION_ID"):
             env.pop(name, None)
@@ -560,6 +579,9 @@ class Sandbox:
 
 
 # --- the pieces a start needs -------------------------------------------------------------
+
+#: The hang guard of a start (READY, a first WATCHDOG, a tool run as the user), s.
+START_GUARD_S = Unit.load().guard("TimeoutStartSec")
 
 
 @contextlib.contextmanager
@@ -576,10 +598,10 @@ def _controller(folder: Path) -> Iterator[Path]:
         env=HOST_ENV,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + START_GUARD_S
         while not link.exists():  # the emulator makes the link once its pty is open
             assert proc.poll() is None, f"spp sim-controller exited with {proc.returncode}"
-            assert time.monotonic() < deadline, "spp sim-controller made no link in 60 s"
+            assert time.monotonic() < deadline, f"spp sim-controller made no link in {deadline} s"
             time.sleep(0.02)
         device = link.resolve()
         os.chown(device, -1, grp.getgrnam("dialout").gr_gid)
@@ -588,7 +610,7 @@ def _controller(folder: Path) -> Iterator[Path]:
     finally:
         proc.terminate()
         try:
-            proc.wait(timeout=20)
+            proc.wait(timeout=START_GUARD_S)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
@@ -601,7 +623,20 @@ def _free_port() -> int:
         return port
 
 
-def _install_config_and_pki(box: Sandbox, device: Path) -> None:
+@pytest.fixture(scope="module")
+def lab_pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The cell's PKI as INSTALL §2 makes it (``spp pki init``), once for the module."""
+    pki = tmp_path_factory.mktemp("pki") / "lab-pki"
+    made = subprocess.run(
+        [*SPP_HOST, "pki", "init", str(pki), "--cell", "lab", "--robots", "r1,r2,r3",
+         "--operators", "alice", "--observers", "wall", "--hosts", "r1=127.0.0.1"],
+        capture_output=True, text=True, timeout=START_GUARD_S, check=False, env=HOST_ENV,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    return pki
+
+
+def _install_config_and_pki(box: Sandbox, device: Path, pki: Path) -> None:
     """The shipped r1.toml at the unit's config path, edited as INSTALL §3 says (the serial
     port, this machine's addresses), and r1's PKI folder as INSTALL §2 installs it."""
     text = (ROOT / "deploy" / "config" / f"{INSTANCE}.toml").read_text()
@@ -616,13 +651,6 @@ def _install_config_and_pki(box: Sandbox, device: Path) -> None:
         text, count = re.subn(pattern, new, text)
         assert count == 1, f"deploy/config/{INSTANCE}.toml has no line {pattern!r}"
     box.put(box.unit.config, text)
-    pki = box.folder / "lab-pki"
-    made = subprocess.run(
-        [*SPP_HOST, "pki", "init", str(pki), "--cell", "lab", "--robots", "r1,r2,r3",
-         "--operators", "alice", "--observers", "wall", "--hosts", "r1=127.0.0.1"],
-        capture_output=True, text=True, timeout=120, check=False, env=HOST_ENV,
-    )  # fmt: skip
-    assert made.returncode == 0, made.stderr
     folder = Path(re.search(r'(?m)^pki_dir = "(.*)"$', text).group(1))  # type: ignore[union-attr]
     box.put_dir(folder, 0o750, owned=True)
     for name in ("ca.pem", "roles.json", f"{INSTANCE}.pem"):
@@ -630,11 +658,51 @@ def _install_config_and_pki(box: Sandbox, device: Path) -> None:
     box.put(folder / f"{INSTANCE}.key", (pki / f"{INSTANCE}.key").read_bytes(), 0o600, owned=True)
 
 
-def _warm_cache(box: Sandbox) -> Path:
-    """INSTALL §1's warm-up line, as written, as the unit's user; the cache kept between runs."""
-    key = hashlib.sha1(str(ROOT).encode()).hexdigest()[:12]
-    cache = Path(tempfile.gettempdir()) / f"spp-test-unit-cache-{key}"
-    cache.mkdir(exist_ok=True)
+def _numba_folder(unit: Unit) -> Path:
+    """Where the unit's ``NUMBA_CACHE_DIR`` lies inside its ``CacheDirectory=``."""
+    cache_path = Path("/var/cache") / unit.one("CacheDirectory")
+    return Path(unit.environment()["NUMBA_CACHE_DIR"]).relative_to(cache_path)
+
+
+def _seed_cache(cache: Path, unit: Unit) -> int:
+    """Copy this checkout's numba cache to where the unit's ``NUMBA_CACHE_DIR`` keeps the
+    entries of the install at the unit's prefix; the files copied.
+
+    numba files a function's entries by its source folder's path and checks them by the
+    source file's stamp (modification time, size) and the function's bytecode: the
+    prefix is this checkout bind-mounted, so the entries hold there. A stale or missing
+    entry only means the warm-up compiles it."""
+    from numba.core.caching import UserProvidedCacheLocator
+
+    def subpath(source_file: Path) -> str:
+        folder: str = UserProvidedCacheLocator.get_suitable_cache_subpath(  # type: ignore[no-untyped-call]
+            str(source_file)
+        )
+        return folder
+
+    here = os.environ.get("NUMBA_CACHE_DIR")
+    copied = 0
+    for init in (ROOT / "spp_service").rglob("__init__.py"):
+        package = init.parent
+        # with NUMBA_CACHE_DIR set, this checkout's entries live there, not beside the sources
+        source = Path(here) / subpath(init) if here else package / "__pycache__"
+        entries = sorted([*source.glob("*.nbi"), *source.glob("*.nbc")])
+        if not entries:
+            continue
+        installed = unit.prefix / package.relative_to(ROOT) / "__init__.py"
+        target = cache / _numba_folder(unit)
+        target /= subpath(installed)
+        target.mkdir(parents=True, exist_ok=True)
+        for entry in entries:
+            partial = target / f".{entry.name}.seeding"
+            shutil.copyfile(entry, partial)
+            partial.replace(target / entry.name)
+            copied += 1
+    return copied
+
+
+def _warm_cache(box: Sandbox, cache: Path) -> None:
+    """INSTALL §1's warm-up line, as written, as the unit's user, into ``cache``."""
     box.own_cache(cache)
     words = _install_doc_command("warm-up")
     assert words[:3] == ["sudo", "-u", box.user], words
@@ -644,9 +712,23 @@ def _warm_cache(box: Sandbox) -> Path:
         name, _, value = words.pop(0).partition("=")
         extra[name] = value
     assert extra.get("NUMBA_CACHE_DIR") == box.unit.environment()["NUMBA_CACHE_DIR"]
-    result = box.run_as_user(cache, [*words, "--json"], extra, timeout=900)
+    # a cold cache compiles for minutes on a loaded machine
+    result = box.run_as_user(cache, [*words, "--json"], extra, timeout=3 * START_GUARD_S)
     assert result.returncode == 0, result.stderr[-3000:]
     assert json.loads(result.stdout)["cache_dir"] == extra["NUMBA_CACHE_DIR"]
+
+
+@pytest.fixture(scope="module")
+def warm_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A cache INSTALL's warm-up line filled, kept between runs, seeded from this checkout's.
+
+    Once per module; a test gives it to its own sandbox's user (:meth:`Sandbox.own_cache`)."""
+    key = hashlib.sha1(str(ROOT).encode()).hexdigest()[:12]
+    cache = Path(tempfile.gettempdir()) / f"spp-test-unit-cache-{key}"
+    cache.mkdir(exist_ok=True)
+    box = Sandbox(tmp_path_factory.mktemp("warm-up"))
+    _seed_cache(cache, box.unit)
+    _warm_cache(box, cache)
     return cache
 
 
@@ -700,7 +782,7 @@ def _start(
 def _stop(box: Sandbox, proc: subprocess.Popen[bytes]) -> int:
     proc.send_signal(getattr(signal, box.unit.one("KillSignal", "SIGTERM")))
     try:
-        return proc.wait(timeout=box.unit.seconds("TimeoutStopSec"))
+        return proc.wait(timeout=box.unit.guard("TimeoutStopSec"))
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
@@ -777,19 +859,24 @@ def test_the_sandbox_is_the_units(tmp_path: Path) -> None:
     assert who.stdout.strip() == box.user
 
 
-@sandboxed
-@pytest.mark.timeout(900)  # the first run on a machine compiles the cache (spp warm-up)
-def test_the_service_is_ready_under_the_unit_with_a_warm_cache(tmp_path: Path) -> None:
-    box = Sandbox(tmp_path)
-    cache = _warm_cache(box)
+def _kernels(events: list[dict[str, Any]]) -> tuple[int, int]:
+    """(loaded, compiled) kernels of the start's ``service.compiled`` line."""
+    done = [e for e in events if e["event"] == "service.compiled"]
+    assert len(done) == 1, [e["event"] for e in events]
+    return done[0]["kernels_loaded"], done[0]["kernels_compiled"]
+
+
+def _warm_start(box: Sandbox, cache: Path, pki: Path) -> tuple[Systemd, list[dict[str, Any]]]:
+    """A start with ``cache`` as the unit's cache, READY and a first WATCHDOG, then a stop:
+    systemd's messages and the journal. Checks the user, groups and CPU seconds on the way."""
     systemd = Systemd()
-    with _controller(tmp_path) as device:
-        _install_config_and_pki(box, device)
+    with _controller(box.folder) as device:
+        _install_config_and_pki(box, device, pki)
         _config_check(box, cache)
         t0 = time.monotonic()
         proc, log = _start(box, cache, systemd)
         try:
-            ready = systemd.wait_for("READY=1", box.unit.seconds("TimeoutStartSec"), proc)
+            ready = systemd.wait_for("READY=1", START_GUARD_S, proc)
             cpu = _cpu_s(proc.pid)
             uid, groups = _ids(proc.pid)
             print(
@@ -797,7 +884,7 @@ def test_the_service_is_ready_under_the_unit_with_a_warm_cache(tmp_path: Path) -
             )
             assert cpu < WARM_READY_CPU_S
             assert uid == box.uid and set(box.supplementary) <= groups
-            systemd.wait_for("WATCHDOG=1", 60, proc)  # WatchdogSec=: the tick loop pings
+            systemd.wait_for("WATCHDOG=1", START_GUARD_S, proc)  # WatchdogSec=: the tick loop
             assert _stop(box, proc) == 0, log.read_text()[-3000:]
             systemd.drain()
         finally:
@@ -807,14 +894,26 @@ def test_the_service_is_ready_under_the_unit_with_a_warm_cache(tmp_path: Path) -
             systemd.close()
     # NotifyAccess=main: every message from the main process, as the unit's user
     assert {(pid, uid) for _, pid, uid in systemd.messages} == {(proc.pid, box.uid)}
+    return systemd, _journal(log)
+
+
+@sandboxed
+@pytest.mark.timeout(1800)  # a hang guard: a cold cache compiles for minutes under load
+def test_the_service_is_ready_under_the_unit_with_a_warm_cache(
+    tmp_path: Path, warm_cache: Path, lab_pki: Path
+) -> None:
+    box = Sandbox(tmp_path)
+    box.own_cache(warm_cache)
+    systemd, events = _warm_start(box, warm_cache, lab_pki)
     texts = systemd.texts
     assert any(t.startswith("EXTEND_TIMEOUT_USEC=") for t in texts)
     assert any("STOPPING=1" in t for t in texts)
-    events = _journal(log)
     names = [e["event"] for e in events]
-    assert "service.compiled" in names and "service.ready" in names, names
+    assert "service.ready" in names, names
     assert names[-1] == "service.stopped", names
-    assert "service.compiling" not in names  # warm: nothing compiled
+    loaded, compiled = _kernels(events)
+    assert compiled == 0 and loaded > 0, (loaded, compiled)  # warm: every kernel from the cache
+    assert "service.compiling" not in names and "compiling" not in "".join(texts)
     assert all(e["_priority"] <= 6 for e in events)
     # the journal was written where the unit keeps state, by the user, under UMask=
     written = [p for p in box.state.rglob("*") if p.is_file()]
@@ -823,17 +922,19 @@ def test_the_service_is_ready_under_the_unit_with_a_warm_cache(tmp_path: Path) -
 
 
 @sandboxed
-@pytest.mark.timeout(900)
-def test_a_stderr_nobody_reads_does_not_stop_the_service(tmp_path: Path) -> None:
+@pytest.mark.timeout(1800)
+def test_a_stderr_nobody_reads_does_not_stop_the_service(
+    tmp_path: Path, warm_cache: Path, lab_pki: Path
+) -> None:
     box = Sandbox(tmp_path)
-    cache = _warm_cache(box)
+    box.own_cache(warm_cache)
     systemd = Systemd()
     with _controller(tmp_path) as device:
-        _install_config_and_pki(box, device)
-        proc, _ = _start(box, cache, systemd, broken_stderr=True)
+        _install_config_and_pki(box, device, lab_pki)
+        proc, _ = _start(box, warm_cache, systemd, broken_stderr=True)
         try:
-            systemd.wait_for("READY=1", box.unit.seconds("TimeoutStartSec"), proc)
-            systemd.wait_for("WATCHDOG=1", 60, proc)  # the tick loop lives on
+            systemd.wait_for("READY=1", START_GUARD_S, proc)
+            systemd.wait_for("WATCHDOG=1", START_GUARD_S, proc)  # the tick loop lives on
             assert proc.poll() is None
             assert _stop(box, proc) == 0
         finally:
@@ -853,20 +954,20 @@ def _progress(texts: list[str]) -> list[int]:
 
 
 def _cold_start(
-    box: Sandbox, until: str, count: int = 1
+    box: Sandbox, pki: Path, until: str, count: int = 1
 ) -> tuple[Systemd, list[dict[str, Any]], float]:
     cache = box.folder / "cache"
     cache.mkdir()
     box.own_cache(cache)
     systemd = Systemd()
     with _controller(box.folder) as device:
-        _install_config_and_pki(box, device)
+        _install_config_and_pki(box, device, pki)
         t0 = time.monotonic()
         proc, log = _start(box, cache, systemd)
         try:
             seen = t0
             while sum(until in t for t in systemd.texts) < count:
-                seen = systemd.wait_for(until, 900, proc)
+                seen = systemd.wait_for(until, 3 * START_GUARD_S, proc)
             _stop(box, proc)
         finally:
             if proc.poll() is None:
@@ -877,28 +978,47 @@ def _cold_start(
 
 
 @sandboxed
-@pytest.mark.timeout(600)
-def test_a_cold_start_reports_progress_to_systemd_while_it_compiles(tmp_path: Path) -> None:
+@pytest.mark.timeout(1800)
+def test_a_cold_start_reports_progress_to_systemd_while_it_compiles(
+    tmp_path: Path, lab_pki: Path
+) -> None:
     box = Sandbox(tmp_path)
-    systemd, events, _ = _cold_start(box, "STATUS=compiling the planner (", count=2)
+    systemd, events, _ = _cold_start(box, lab_pki, "STATUS=compiling the planner (", count=2)
     texts = systemd.texts
     progress = _progress(texts)
     assert len(progress) >= 2 and progress == sorted(progress) and progress[0] < progress[-1]
     for text in texts:  # every progress line pushes systemd's start timeout back
-        if "compiling the planner (" in text:
+        if "the planner (" in text:
             assert "EXTEND_TIMEOUT_USEC=" in text, text
     assert "READY=1" not in "".join(texts)
     compiling = [e for e in events if e["event"] == "service.compiling"]
     assert compiling and all(e["_priority"] == 6 for e in compiling)
+    assert all(e["kernels_compiled"] > 0 for e in compiling)  # said only once one compiles
 
 
 @sandboxed
 @pytest.mark.slow
-@pytest.mark.timeout(900)
-def test_a_cold_start_becomes_ready(tmp_path: Path) -> None:
+@pytest.mark.timeout(1800)
+def test_a_cold_start_becomes_ready(tmp_path: Path, lab_pki: Path) -> None:
     box = Sandbox(tmp_path)
-    systemd, events, seconds = _cold_start(box, "READY=1")
+    systemd, events, seconds = _cold_start(box, lab_pki, "READY=1")
     print(f"\ncold start under the unit: READY {seconds:.1f} s after spawn")
     names = [e["event"] for e in events]
     assert "service.compiling" in names and "service.compiled" in names
+    assert _kernels(events)[1] > 0
     assert len(_progress(systemd.texts)) >= 1
+
+
+@sandboxed
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_the_install_warm_up_fills_an_empty_cache(tmp_path: Path, lab_pki: Path) -> None:
+    """INSTALL's warm-up line on an empty cache (not seeded) compiles what a start loads."""
+    box = Sandbox(tmp_path)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    _warm_cache(box, cache)
+    box.own_cache(cache)
+    _, events = _warm_start(box, cache, lab_pki)
+    loaded, compiled = _kernels(events)
+    assert compiled == 0 and loaded > 0, (loaded, compiled)
