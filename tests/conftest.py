@@ -8,6 +8,8 @@ need a port call :func:`spp_service.cellrun.layout.free_tcp_ports` directly.
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import importlib.metadata
 import os
 import signal
 import subprocess
@@ -31,6 +33,30 @@ settings.load_profile("spp")
 ROOT = Path(__file__).resolve().parents[1]
 
 _WARM_UP = "from spp_service.planner import static_run; static_run.warm_up([{part!r}])"
+#: pytest's cache entry: :func:`_compiled_key` when the planner was last compiled or loaded.
+_COMPILED_KEY = "spp/compiled-planner"
+
+
+def _compiled_key() -> str:
+    """What numba's cache of this checkout depends on, cheaply (no numba import): the
+    interpreter, numba's version, ``NUMBA_CACHE_DIR``, every source file's stamp (numba
+    keys its entries on the source file's modification time and size) and the names of
+    the planner's cache index files (a removed cache is a cold one)."""
+    digest = hashlib.sha256()
+    try:
+        numba_version = importlib.metadata.version("numba")
+    except importlib.metadata.PackageNotFoundError:
+        numba_version = "none"
+    digest.update(f"{sys.version}|{numba_version}|{os.environ.get('NUMBA_CACHE_DIR')}".encode())
+    for path in sorted((ROOT / "spp_service").rglob("*.py")):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(ROOT)}:{stat.st_mtime_ns}:{stat.st_size}\n".encode())
+    for folder in ("model", "planner"):
+        names = sorted(
+            p.name for p in (ROOT / "spp_service" / folder / "__pycache__").glob("*.nbi")
+        )
+        digest.update(",".join(names).encode())
+    return digest.hexdigest()
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
@@ -42,9 +68,15 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     the same time: 30 s of CPU each. The two parts compile side by side (as
     ``make .venv/.compiled`` does); a warm cache loads in a second or two.
     This hook runs before xdist's own (``trylast``), which starts the workers.
+    Skipped when nothing numba's cache depends on changed since the last time
+    (:func:`_compiled_key`, kept in pytest's cache): a warm cache is loaded by
+    each process that needs it anyway.
     """
     config = session.config
     if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+        return
+    cache = getattr(config, "cache", None)  # None under -p no:cacheprovider
+    if cache is not None and cache.get(_COMPILED_KEY, None) == _compiled_key():
         return
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(
@@ -58,6 +90,8 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     failed = [part for part, proc in zip(parts, procs, strict=True) if proc.wait() != 0]
     if failed:
         raise pytest.UsageError(f"the planner's {', '.join(failed)} part did not compile")
+    if cache is not None:
+        cache.set(_COMPILED_KEY, _compiled_key())
 
 
 # The longest files (their tests' summed durations: cells, services, a browser,

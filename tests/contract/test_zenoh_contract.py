@@ -9,7 +9,10 @@ Every payload is read as strict JSON and checked field by field against the
 contract text, not against the service's own message models.
 
 The operator commands (``spp status``, ``dispatch``, ``estop``, ``watch``)
-are checked against the same cell, each run as its own ``spp`` process.
+are checked against the same cell, as the command line runs them (``main(argv)``
+of :mod:`spp_service.cli.main`, in this process, their output captured: what
+is checked is what they print and exit with); ``spp watch`` until Ctrl-C runs
+as its own process, since what it checks is the process's answer to SIGINT.
 
 One cell is shared by the module; tests that dispatch jobs use different
 robots (r3 intake, r1 events, r2 e-stop) so that they do not depend on each
@@ -21,6 +24,8 @@ The test that may crash services (a deeply nested e-stop payload) runs last.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import itertools
 import json
 import math
@@ -483,17 +488,29 @@ def test_status_of_an_idle_robot(client: Client) -> None:
 
 
 # --- docs/design.md §10: the operator commands against the same cell ----------------------------
-# Each command runs as its own ``spp`` process, as from a second terminal.
+# Each command runs as the command line runs it (its own Zenoh session, its exit status).
 
 
-def spp(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "spp_service.cli.main", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
+@dataclass(frozen=True)
+class Ran:
+    """What a command did: its exit status and what it printed on stdout and stderr."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def spp(*args: str) -> Ran:
+    """``spp ARGS`` through :func:`spp_service.cli.main.main`, stdout and stderr captured."""
+    from spp_service.cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = main(list(args))
+        except SystemExit as exc:  # argparse's refusal of a command line
+            status = exc.code if isinstance(exc.code, int) else 1
+    return Ran(status, out.getvalue(), err.getvalue())
 
 
 def wait_idle(client: Client, timeout: float = 90.0) -> None:
@@ -524,7 +541,8 @@ def test_status_lists_every_robot(cell: Cell, client: Client) -> None:
 
 def test_dispatch_wait_and_errors_as_sent(cell: Cell) -> None:
     done = spp(
-        "dispatch", "--robot", "r1", "--pick", "L2", "--place", "L1", "--job-id", "op-1",
+        # r1 stands at L1 in the idle cell: one move, to L2 (any start works)
+        "dispatch", "--robot", "r1", "--pick", "L1", "--place", "L2", "--job-id", "op-1",
         "--wait", "--json", *cell.flags(),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
@@ -685,7 +703,8 @@ def test_service_keeps_ticking_after_bad_requests(client: Client) -> None:
 
 
 def test_events_of_a_dispatched_job(client: Client) -> None:
-    robot, (a, b) = "r1", TABLES["r1"]
+    # from L2, where test_dispatch_wait_and_errors_as_sent left r1, back to L1
+    robot, (b, a) = "r1", TABLES["r1"]
     job_id = f"ev{os.getpid()}"
     start = client.events.mark()
     reply = client.job(robot, {"job_id": job_id, "pick": a, "place": b})
@@ -892,8 +911,8 @@ def test_sigkilled_service_comes_back_and_resumes_its_job(cell: Cell, client: Cl
     here = client.status(robot)["state"]
     assert here["mode"] == "idle", here
     ev0, alive0 = client.events.mark(), client.alive.mark()
-    # r1 is parked at L2 after test_events_... (any start works: it goes to pick first)
-    assert client.job(robot, {"job_id": job_id, "pick": "L2", "place": "L1"}).ok
+    # r1 is parked at L1 after test_events_... (any start works: it goes to pick first)
+    assert client.job(robot, {"job_id": job_id, "pick": "L1", "place": "L2"}).ok
     client.states.wait(state_of(robot, lambda d: d["job"] == job_id), 15.0)
     pid = _service_pid(cell, robot)
     last_seq = client.latest_seq(robot)
