@@ -119,6 +119,7 @@ RULES: tuple[Rule, ...] = (
     Rule(r"\.venv/bin/spp warm-up", "run"),
     Rule(r"\.venv/bin/spp --version", "run"),
     Rule(r"\.venv/bin/spp cell render deploy/inventory\.toml --out lab-cell", "run"),
+    Rule(r"\.venv/bin/spp epf nmin .*", "run"),
     Rule(r"spp cell render deploy/inventory\.toml --out ~/spp-lab", "run"),
     Rule(r"spp pki init ~/spp-lab-pki .*", "run"),
     Rule(r"spp pki show ~/spp-lab-pki", "run"),
@@ -128,7 +129,6 @@ RULES: tuple[Rule, ...] = (
     Rule(r"\.venv/bin/spp cell --jobs 5 --seed 7 .*", "slow"),
     Rule(r"\.venv/bin/spp cell --insecure", "slow"),
     Rule(r"\.venv/bin/spp cell --inventory deploy/inventory\.toml --jobs 1", "slow"),
-    Rule(r"\.venv/bin/spp epf nmin .*", "slow"),
     Rule(r"\.venv/bin/spp epf table1", "slow"),
     Rule(r"\.venv/bin/spp bench tick", "slow"),
     # --- not here as written -------------------------------------------------------------
@@ -271,7 +271,9 @@ def test_the_documented_commands_run_as_written(tmp_path: Path) -> None:
     home = Path(env["HOME"])
     # what they made is where the documents say
     assert (home / "spp-lab" / "r1" / "r1.toml").is_file()
+    assert (home / "spp-lab" / "r1" / "install.sh").is_file()
     assert not (home / "spp-lab" / "r1" / "pki" / "ca.key").exists()
+    assert (work / "lab-cell" / "provisioning" / "pki" / "ca.key").is_file()
     assert (home / "spp-lab-pki" / "carol.pem").is_file()
     assert (work / "lab-pki" / "roles.json").is_file() and (work / "lab-cell").is_dir()
 

@@ -1,22 +1,16 @@
 """Every ``spp`` command in README.md and deploy/INSTALL.md is one the program takes.
 
-Two levels:
-
-- every ``spp`` command line of the two documents' code blocks (their
-  shorthand expanded: ``a | b`` alternatives, ``[optional]`` parts, the
-  placeholders, ``$Z``) parses with the real ``spp`` parser;
-- the commands that need no robot, no cell and no root run as written, by
-  ``sh``, from a scratch folder with ``deploy/`` and ``.venv`` beside it and
-  HOME there (so ``~/spp-lab-pki`` is a scratch folder too).
+Every ``spp`` command line of the two documents' code blocks (their
+shorthand expanded: ``a | b`` alternatives, ``[optional]`` parts, the
+placeholders, ``$Z``) parses with the real ``spp`` parser. The commands that
+need no robot, no cell and no root also run as written, in document order:
+tests/deploy/test_documented_commands.py (each command has a rule there).
 """
 
 from __future__ import annotations
 
-import os
 import re
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -114,55 +108,3 @@ def test_every_spp_command_in_the_docs_parses(doc: str) -> None:
             build_parser(argv).parse_args(argv)
         except SystemExit as exc:
             pytest.fail(f"{doc}: spp {shlex.join(argv)} does not parse (exit {exc.code})")
-
-
-#: Lines of the documents run as written: (document, the line exactly).
-RUN_AS_WRITTEN = [
-    ("README.md", ".venv/bin/spp pki init lab-pki --cell lab --robots r1,r2,r3 "
-     "--operators cell,me --observers screen"),
-    ("README.md", ".venv/bin/spp pki show lab-pki"),
-    ("README.md", ".venv/bin/spp config check --no-host deploy/config/r1.toml"),
-    ("README.md", ".venv/bin/spp config schema"),
-    ("README.md", ".venv/bin/spp --version"),
-    ("README.md", ".venv/bin/spp cell render deploy/inventory.toml --out lab-cell"),
-    ("README.md", ".venv/bin/spp epf nmin --p0 0.5 --pa 0.45 --alpha 0.3 --beta 0.3"),
-    ("INSTALL.md", "spp cell render deploy/inventory.toml --out ~/spp-lab"),
-    ("INSTALL.md", "spp pki init ~/spp-lab-pki --cell lab --robots r1,r2,r3 "
-     "--operators alice,bob --observers wall-screen "
-     "--hosts r1=10.10.0.11,r2=10.10.0.12,r3=10.10.0.13"),
-    ("INSTALL.md", "spp pki show ~/spp-lab-pki"),
-    ("INSTALL.md", "spp pki issue ~/spp-lab-pki carol --role operator"),
-    ("INSTALL.md", "spp pki issue ~/spp-lab-pki r1 --role robot"),
-    ("INSTALL.md", "spp pki revoke ~/spp-lab-pki bob"),
-]  # fmt: skip
-
-
-def _normalised(line: str) -> str:
-    return " ".join(line.split("#", 1)[0].replace("\\", " ").split())
-
-
-@pytest.mark.timeout(600)  # seven processes, each allowed 120 s on a loaded machine
-def test_the_commands_that_need_nothing_else_run_as_written(tmp_path: Path) -> None:
-    written = {
-        doc: {_normalised(part) for line in _code_lines(path) for part in line.split(" ; ")}
-        for doc, path in DOCS.items()
-    }
-    home = tmp_path / "home"
-    home.mkdir()
-    (tmp_path / "deploy").symlink_to(ROOT / "deploy")
-    (tmp_path / ".venv").symlink_to(Path(sys.prefix))
-    env = {
-        **os.environ,
-        "HOME": str(home),
-        "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}",
-        "PYTHONPATH": f"{ROOT}:{ROOT / 'drivers'}",
-    }
-    for doc, line in RUN_AS_WRITTEN:
-        assert _normalised(line) in written[doc], f"{doc} no longer says: {line}"
-        result = subprocess.run(
-            ["sh", "-c", line], cwd=tmp_path, env=env, capture_output=True, text=True,
-            timeout=120, check=False,
-        )  # fmt: skip
-        assert result.returncode == 0, f"{doc}: {line}\n{result.stderr[-2000:]}"
-    assert (home / "spp-lab" / "r1" / "install.sh").is_file()
-    assert (tmp_path / "lab-cell" / "provisioning" / "pki" / "ca.key").is_file()
