@@ -59,8 +59,9 @@ def browser() -> Iterator[webdriver.Chrome]:
     ):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(60)
-    driver.set_script_timeout(30)
+    # hang guards, not measurements: a loaded machine loads a page in seconds, not minutes
+    driver.set_page_load_timeout(180)
+    driver.set_script_timeout(90)
     try:
         yield driver
     finally:

@@ -47,7 +47,7 @@ from spp_service.wire import messages as msg
 
 from .conftest import REBIND_NAME
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(900)  # a hang guard (waits are guards too: LOADED_FACTOR)
 
 ROBOTS = ("r1", "r2", "r3")
 #: Hue bands (PIL's 0..255 hue) of the robots' colours on screen: blue, orange, green.
@@ -110,8 +110,15 @@ def docs_screenshot_path() -> Path | None:
     return Path(__file__).resolve().parents[2] / "docs" / "console.png"
 
 
+#: How many times its written timeout a wait in the page allows: a hang guard, not a
+#: measurement (the timeouts are what an unloaded machine needs; the suite's is loaded).
+LOADED_FACTOR = 3
+
+
 def wait(driver: webdriver.Chrome, what: Callable[[webdriver.Chrome], Any], timeout: float) -> Any:
-    return WebDriverWait(driver, timeout, poll_frequency=0.1).until(what)
+    """Poll ``what`` in the page until it is truthy (its value); TimeoutException after
+    :data:`LOADED_FACTOR` times ``timeout`` s."""
+    return WebDriverWait(driver, LOADED_FACTOR * timeout, poll_frequency=0.1).until(what)
 
 
 def page(driver: webdriver.Chrome, expr: str) -> Any:
@@ -171,51 +178,67 @@ def tool_tip(driver: webdriver.Chrome, robot: str) -> list[float] | None:
 # --- replay ------------------------------------------------------------------------
 
 
-def test_replay_slider_moves_the_arms(browser: webdriver.Chrome, tmp_path: Path) -> None:
+@dataclass(frozen=True)
+class Replay:
+    """``spp console --trace`` of a six-second trace: r1 from L1 to L2, r2 and r3 parked."""
+
+    console: ConsoleProcess
+    path: Path
+    ticks: np.ndarray[Any, np.dtype[np.float64]]
+
+
+@pytest.fixture(scope="module")
+def replay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Replay]:
+    """One replay console for the module's replay and login tests; SIGTERM ends it."""
     cell = load_cell("paper-1.1")
     q = np.stack([cell.spot(r, cell.placement(r).tables[0]) for r in ROBOTS])
     goal = cell.spot("r1", "L2")
     ticks = np.repeat(q[None], 31, axis=0)
     ticks[:, 0] = np.linspace(q[0], goal, 31)  # r1 from L1 to L2 in 6 s; r2, r3 parked
-    path = tmp_path / "run.jsonl"
+    path = tmp_path_factory.mktemp("replay") / "run.jsonl"
     write_trace(path, trace_header(cell, ROBOTS, 0.2), ticks)
     console = ConsoleProcess("--trace", str(path), "--bind", "127.0.0.1:0")
     try:
-        load(browser, console.url)
-        assert browser.find_element(By.ID, "replay").is_displayed()
-        assert not browser.find_element(By.ID, "dispatch").is_displayed()
-        # Paused through the page's own API: its play button toggles on the last frame
-        # the page has, which races with the replay reaching its end by itself.
-        status = browser.execute_async_script(
-            "const done = arguments[arguments.length - 1];"
-            "fetch('/api/replay', {method: 'POST', headers: {'Content-Type': 'application/json'},"
-            " body: JSON.stringify({type: 'pause'})})"
-            ".then((r) => done(r.status), (e) => done(String(e)));"
-        )
-        assert status == 200, status
-        wait(browser, lambda d: not page(d, "window.sppConsole.last.replay.playing"), 30)
-
-        def seek(t_s: float) -> dict[str, Any]:
-            browser.execute_script(
-                "const s = document.getElementById('replay-slider');"
-                "s.value = arguments[0]; s.dispatchEvent(new Event('input'));",
-                t_s,
-            )
-            wait(browser, lambda d: page(d, "window.sppConsole.last.replay.t_s") == t_s, 30)
-            return page(browser, "window.sppConsole.last.robots")  # type: ignore[no-any-return]
-
-        start, end = seek(0.0), seek(6.0)
-        moved = math.dist(start["r1"]["capsules"][3][3:], end["r1"]["capsules"][3][3:])
-        assert moved > 0.3, f"r1's tool moved {moved:.3f} m between the slider's ends"
-        assert start["r2"]["capsules"] == end["r2"]["capsules"]  # parked
-        # The page draws what the planner's kinematics give at the trace's last line.
-        expected = Scene.from_trace(read_trace(path).header, "run").capsules(
-            {r: ticks[-1, i].tolist() for i, r in enumerate(ROBOTS)}
-        )
-        assert end["r1"]["capsules"] == expected["r1"]
+        yield Replay(console, path, ticks)
     finally:
         status = console.close()
         assert status == 128 + signal.SIGTERM, console.stderr()
+
+
+def test_replay_slider_moves_the_arms(browser: webdriver.Chrome, replay: Replay) -> None:
+    console, path, ticks = replay.console, replay.path, replay.ticks
+    load(browser, console.url)
+    assert browser.find_element(By.ID, "replay").is_displayed()
+    assert not browser.find_element(By.ID, "dispatch").is_displayed()
+    # Paused through the page's own API: its play button toggles on the last frame
+    # the page has, which races with the replay reaching its end by itself.
+    status = browser.execute_async_script(
+        "const done = arguments[arguments.length - 1];"
+        "fetch('/api/replay', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+        " body: JSON.stringify({type: 'pause'})})"
+        ".then((r) => done(r.status), (e) => done(String(e)));"
+    )
+    assert status == 200, status
+    wait(browser, lambda d: not page(d, "window.sppConsole.last.replay.playing"), 30)
+
+    def seek(t_s: float) -> dict[str, Any]:
+        browser.execute_script(
+            "const s = document.getElementById('replay-slider');"
+            "s.value = arguments[0]; s.dispatchEvent(new Event('input'));",
+            t_s,
+        )
+        wait(browser, lambda d: page(d, "window.sppConsole.last.replay.t_s") == t_s, 30)
+        return page(browser, "window.sppConsole.last.robots")  # type: ignore[no-any-return]
+
+    start, end = seek(0.0), seek(6.0)
+    moved = math.dist(start["r1"]["capsules"][3][3:], end["r1"]["capsules"][3][3:])
+    assert moved > 0.3, f"r1's tool moved {moved:.3f} m between the slider's ends"
+    assert start["r2"]["capsules"] == end["r2"]["capsules"]  # parked
+    # The page draws what the planner's kinematics give at the trace's last line.
+    expected = Scene.from_trace(read_trace(path).header, "run").capsules(
+        {r: ticks[-1, i].tolist() for i, r in enumerate(ROBOTS)}
+    )
+    assert end["r1"]["capsules"] == expected["r1"]
 
 
 # --- who may use it ----------------------------------------------------------------
@@ -235,64 +258,56 @@ def _login_with(driver: webdriver.Chrome, token: str) -> str:
 
 
 def test_the_page_needs_its_token_and_its_own_name(
-    browser: webdriver.Chrome, tmp_path: Path
+    browser: webdriver.Chrome, replay: Replay
 ) -> None:
-    cell = load_cell("paper-1.1")
-    q = np.stack([cell.spot(r, cell.placement(r).tables[0]) for r in ROBOTS])
-    path = tmp_path / "still.jsonl"
-    write_trace(path, trace_header(cell, ROBOTS, 0.2), np.repeat(q[None], 11, axis=0))
-    console = ConsoleProcess("--trace", str(path), "--bind", "127.0.0.1:0")
-    try:
-        base, token = split_login(console.url)
-        port = base.rstrip("/").rsplit(":", 1)[1]
-        # Without the token: the login page, and no frame ever.
-        browser.delete_all_cookies()
-        browser.get(base)
-        wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
-        assert page(browser, "window.sppConsole === undefined")
-        # A wrong token: refused, in words.
-        assert "wrong token" in _login_with(browser, "not-the-token-at-all")
-        # Guesses from the page, back to back: after a failure even the right token
-        # waits (each failure doubles the wait), and the server says how long.
-        answers = browser.execute_async_script(
-            "const [token, done] = [arguments[0], arguments[arguments.length - 1]];"
-            "const ask = (t) => fetch('/api/login', {method: 'POST',"
-            " headers: {'Content-Type': 'application/json'}, body: JSON.stringify({token: t})})"
-            ".then((r) => r.json().then((b) => [r.status, b.error, r.headers.get('Retry-After')]));"
-            "(async () => { const out = [];"
-            " out.push(await ask('another-wrong-token'));"
-            " out.push(await ask(token)); done(out); })();",
-            token,
-        )
-        assert answers[0][:2] == [429, "throttled"] or answers[0][:2] == [401, "bad_token"]
-        assert answers[1][:2] == [429, "throttled"] and int(answers[1][2]) >= 1, answers
-        # The right one once the wait is over (resubmitted until the server takes it).
-        wait(browser, lambda d: _login_with(d, token) == "" or _on_console_page(d), 60)
-        wait(browser, _on_console_page, 60)
-        # The session cookie is a random id, not the token; the page's script cannot read it.
-        cookies = {c["name"]: c for c in browser.get_cookies()}
-        session = cookies["spp_session"]
-        assert session["value"] != token and token not in session["value"]
-        assert session["httpOnly"] and session["sameSite"] == "Strict"
-        assert "spp_session" not in page(browser, "document.cookie")
-        assert page(browser, "document.referrer") == ""
-        # DNS rebinding: a name that resolves here is not this console.
-        browser.get(f"http://{REBIND_NAME}:{port}/login#token={token}")
-        wait(browser, lambda d: "bad_host" in d.find_element(By.TAG_NAME, "body").text, 30)
-        # Log out: the page goes to the login, and the old cookie opens nothing.
-        load(browser, console.url)
-        current = browser.get_cookie("spp_session")
-        assert current is not None
-        browser.find_element(By.ID, "logout").click()
-        wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
-        status, _ = post(base + "api/replay", {"type": "pause"})
-        assert status == 401
-        browser.add_cookie({"name": "spp_session", "value": current["value"], "path": "/"})
-        browser.get(base)
-        wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
-    finally:
-        status = console.close()
-        assert status == 128 + signal.SIGTERM, console.stderr()
+    console = replay.console
+    base, token = split_login(console.url)
+    port = base.rstrip("/").rsplit(":", 1)[1]
+    # Without the token: the login page, and no frame ever.
+    browser.delete_all_cookies()
+    browser.get(base)
+    wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
+    assert page(browser, "window.sppConsole === undefined")
+    # A wrong token: refused, in words.
+    assert "wrong token" in _login_with(browser, "not-the-token-at-all")
+    # Guesses from the page, back to back: after a failure even the right token
+    # waits (each failure doubles the wait), and the server says how long.
+    answers = browser.execute_async_script(
+        "const [token, done] = [arguments[0], arguments[arguments.length - 1]];"
+        "const ask = (t) => fetch('/api/login', {method: 'POST',"
+        " headers: {'Content-Type': 'application/json'}, body: JSON.stringify({token: t})})"
+        ".then((r) => r.json().then((b) => [r.status, b.error, r.headers.get('Retry-After')]));"
+        "(async () => { const out = [];"
+        " out.push(await ask('another-wrong-token'));"
+        " out.push(await ask(token)); done(out); })();",
+        token,
+    )
+    assert answers[0][:2] == [429, "throttled"] or answers[0][:2] == [401, "bad_token"]
+    assert answers[1][:2] == [429, "throttled"] and int(answers[1][2]) >= 1, answers
+    # The right one once the wait is over (resubmitted until the server takes it).
+    wait(browser, lambda d: _login_with(d, token) == "" or _on_console_page(d), 60)
+    wait(browser, _on_console_page, 60)
+    # The session cookie is a random id, not the token; the page's script cannot read it.
+    cookies = {c["name"]: c for c in browser.get_cookies()}
+    session = cookies["spp_session"]
+    assert session["value"] != token and token not in session["value"]
+    assert session["httpOnly"] and session["sameSite"] == "Strict"
+    assert "spp_session" not in page(browser, "document.cookie")
+    assert page(browser, "document.referrer") == ""
+    # DNS rebinding: a name that resolves here is not this console.
+    browser.get(f"http://{REBIND_NAME}:{port}/login#token={token}")
+    wait(browser, lambda d: "bad_host" in d.find_element(By.TAG_NAME, "body").text, 30)
+    # Log out: the page goes to the login, and the old cookie opens nothing.
+    load(browser, console.url)
+    current = browser.get_cookie("spp_session")
+    assert current is not None
+    browser.find_element(By.ID, "logout").click()
+    wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
+    status, _ = post(base + "api/replay", {"type": "pause"})
+    assert status == 401
+    browser.add_cookie({"name": "spp_session", "value": current["value"], "path": "/"})
+    browser.get(base)
+    wait(browser, lambda d: page(d, "location.pathname") == "/login", 30)
 
 
 # --- a live cell -------------------------------------------------------------------
