@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -44,6 +45,9 @@ needs_identity_keys = pytest.mark.skipif(
     reason="the services here answer no robots/<robot>/<verb>/<identity> request",
 )
 TICK_S = 0.2
+#: How many times its written timeout a wait for the cell allows: a hang guard, not a
+#: measurement (the timeouts are what an unloaded machine needs; the suite's is loaded).
+LOADED_FACTOR = 4
 #: The events a robot puts about a peer it does not trust (peer_conflict once the wire has it).
 ALARMS = {m.EventKind.PEER_IMPLAUSIBLE, getattr(m.EventKind, "PEER_CONFLICT", "peer_conflict")}
 
@@ -81,7 +85,7 @@ def cell_state(cell: Any) -> dict[str, tuple[str, bool, tuple[str, ...]]]:
     session = raw_session(cell.endpoint, cell.pki.folder, "op", mode="client")
     out: dict[str, tuple[str, bool, tuple[str, ...]]] = {}
     try:
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + LOADED_FACTOR * 20.0
         while set(out) != set(ROBOTS):
             assert time.monotonic() < deadline, f"only {sorted(out)} answered"
             for reply in session.get(request_key("*", "status", "op"), timeout=2.0):
@@ -102,7 +106,7 @@ def next_modes(operator: Any, ticks: int = 8) -> dict[str, set[str]]:
     states: queue.SimpleQueue[m.RobotState] = queue.SimpleQueue()
     seen: dict[str, list[str]] = {r: [] for r in ROBOTS}
     with operator.subscribe_states(lambda s, _t: states.put(s)):
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + LOADED_FACTOR * 30.0
         while min(len(v) for v in seen.values()) < ticks:
             assert time.monotonic() < deadline, {r: len(v) for r, v in seen.items()}
             try:
@@ -115,7 +119,7 @@ def next_modes(operator: Any, ticks: int = 8) -> dict[str, set[str]]:
 
 def _wait_links(session: zenoh.Session, count: int, timeout_s: float = 20.0) -> None:
     """Wait until ``session`` has links to ``count`` peers (TLS handshakes take a moment)."""
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + LOADED_FACTOR * timeout_s
     while len(list(session.info.peers_zid())) < count:
         assert time.monotonic() < deadline, "the peer session did not link to every robot"
         time.sleep(0.05)  # no event for a new link in the Python API
@@ -133,7 +137,7 @@ def _wait_direct_states(session: zenoh.Session, robots: tuple[str, ...]) -> None
         m.all_states_key(CELL), lambda s: heard.put(m.robot_of_key(str(s.key_expr)))
     )
     try:
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + LOADED_FACTOR * 20.0
         seen: set[str] = set()
         while not seen >= set(robots):
             assert time.monotonic() < deadline, f"only {sorted(seen)} reached the session"
@@ -209,14 +213,18 @@ def test_rotated_out_and_revoked_keys_neither_engage_nor_release(
                     thief.put(key, engage)
             assert next_modes(operator) == {r: {"idle"} for r in ROBOTS}
             operator.estop(True, "control")
-            _, missing = operator.wait_states(ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, 20.0)
+            _, missing = operator.wait_states(
+                ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, LOADED_FACTOR * 20.0
+            )
             assert missing == []
             for thief, name in zip(thieves, pkis.stolen, strict=True):
                 for key in (m.estop_key(CELL), f"{m.estop_key(CELL)}/{name}"):
                     thief.put(key, release)
             assert next_modes(operator) == {r: {"estopped"} for r in ROBOTS}
             operator.estop(False, "control over")
-            _, missing = operator.wait_states(ROBOTS, lambda s: s.mode is m.Mode.IDLE, 20.0)
+            _, missing = operator.wait_states(
+                ROBOTS, lambda s: s.mode is m.Mode.IDLE, LOADED_FACTOR * 20.0
+            )
             assert missing == []
     finally:
         for thief in thieves:
@@ -231,7 +239,7 @@ def test_an_operator_asks_on_its_own_sub_key_only(secured_cell: Any) -> None:
     for mode, where in (("peer", targets), ("client", [secured_cell.endpoint])):
         session = raw_session(where, secured_cell.pki.folder, "op", mode=mode)
         try:
-            deadline = time.monotonic() + 20.0
+            deadline = time.monotonic() + LOADED_FACTOR * 20.0
             mine: set[str] = set()
             while mine != set(ROBOTS):
                 assert time.monotonic() < deadline, (mode, mine)
@@ -254,7 +262,7 @@ def test_an_observer_reads_but_cannot_dispatch_or_release(secured_cell: Any) -> 
         assert sorted(observer.status(expect=ROBOTS)) == list(ROBOTS)  # it may read
         states: queue.SimpleQueue[m.RobotState] = queue.SimpleQueue()
         with observer.subscribe_states(lambda s, _t: states.put(s)):
-            assert states.get(timeout=10.0).robot in ROBOTS
+            assert states.get(timeout=LOADED_FACTOR * 10.0).robot in ROBOTS
         with pytest.raises(NoReplyError):
             observer.dispatch("r1", "L1", "L2", job_id="obs-job", timeout_s=1.0)
         observer.estop(True, "observer")
@@ -262,7 +270,9 @@ def test_an_observer_reads_but_cannot_dispatch_or_release(secured_cell: Any) -> 
     assert cell_state(secured_cell) == IDLE
     with secured_cell.client("op") as operator:
         operator.estop(True, "door open")
-        _, missing = operator.wait_states(ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, 20.0)
+        _, missing = operator.wait_states(
+            ROBOTS, lambda s: s.mode is m.Mode.ESTOPPED, LOADED_FACTOR * 20.0
+        )
         assert missing == []
         engaged = cell_state(secured_cell)
         with secured_cell.client("obs") as observer:
@@ -270,7 +280,9 @@ def test_an_observer_reads_but_cannot_dispatch_or_release(secured_cell: Any) -> 
             time.sleep(1.0)
         assert cell_state(secured_cell) == engaged  # still estopped
         operator.estop(False, "door closed")
-        _, missing = operator.wait_states(ROBOTS, lambda s: s.mode is m.Mode.IDLE, 20.0)
+        _, missing = operator.wait_states(
+            ROBOTS, lambda s: s.mode is m.Mode.IDLE, LOADED_FACTOR * 20.0
+        )
         assert missing == []
     assert cell_state(secured_cell) == IDLE
 
@@ -285,7 +297,7 @@ def test_a_robot_can_engage_but_never_release(secured_cell: Any) -> None:
             _wait_direct_states(session, ROBOTS)
             # an engage is idempotent: put it again until the subscriptions have reached
             # every robot (a link is up before the peers' declarations have arrived)
-            deadline = time.monotonic() + 20.0
+            deadline = time.monotonic() + LOADED_FACTOR * 20.0
             while True:
                 engage = m.EStop(engage=True, reason="r3")
                 session.put(f"spp/{CELL}/robots/r3/estop", m.encode(engage))
@@ -298,7 +310,9 @@ def test_a_robot_can_engage_but_never_release(secured_cell: Any) -> None:
             session.put(f"{m.estop_key(CELL)}/r3", m.encode(m.EStop(engage=False)))
             assert next_modes(operator) == {r: {"estopped"} for r in ROBOTS}
             operator.estop(False, "checked")
-            _, missing = operator.wait_states(ROBOTS, lambda s: s.mode is m.Mode.IDLE, 20.0)
+            _, missing = operator.wait_states(
+                ROBOTS, lambda s: s.mode is m.Mode.IDLE, LOADED_FACTOR * 20.0
+            )
             assert missing == []
             assert next_modes(operator, 2) == {r: {"idle"} for r in ROBOTS}
     finally:
@@ -373,13 +387,13 @@ def test_a_stolen_robot_key_beside_the_real_robot_is_an_alarm(secured_cell: Any)
         operator.subscribe_events(lambda e, _t: events.put(e)),
         operator.subscribe_states(lambda s, _t: real.put(s) if s.robot == "r1" else None),
     ):
-        r1 = real.get(timeout=20.0)
+        r1 = real.get(timeout=LOADED_FACTOR * 20.0)
         assert _alarms_about(events, "r1") == []  # nothing said about r1 before
         session = raw_session(secured_cell.service_endpoints["r2"], secured_cell.pki.folder, "r1")
         alarms: list[tuple[str, str]] = []
         try:
             _wait_links(session, 1)
-            deadline = time.monotonic() + 20.0
+            deadline = time.monotonic() + LOADED_FACTOR * 20.0
             # (gossip may link the session to r3 as well: r3 may report it too)
             while "r2" not in [by for by, _ in alarms] and time.monotonic() < deadline:
                 near = (r1.q[0] + 0.05, *r1.q[1:])
@@ -400,7 +414,8 @@ def test_a_compromised_r1_cannot_make_r2_plan_against_a_ghost(
 ) -> None:
     """r1's own identity publishes r1 states beside the real r1 while r2 works, far off
     (2.5 rad) or a small step off with a seq three ahead: r2 holds, says why, goes on."""
-    tables = load_cell("paper-1.1").placement("r2").tables
+    layout = load_cell("paper-1.1")
+    tables = layout.placement("r2").tables
     states: queue.SimpleQueue[m.RobotState] = queue.SimpleQueue()
     events: queue.SimpleQueue[m.JobEvent] = queue.SimpleQueue()
     with secured_cell.client("op", timeout_s=5.0) as operator:
@@ -411,8 +426,15 @@ def test_a_compromised_r1_cannot_make_r2_plan_against_a_ghost(
             operator.subscribe_events(lambda e, _t: events.put(e)),
         ):
             job_id = f"ghost-{ahead}"
-            operator.dispatch("r2", tables[0], tables[1], job_id=job_id)
-            _, missing = operator.wait_states(["r2"], lambda s: s.mode is m.Mode.MOVING, 30.0)
+            # from the table r2 stands at (where the last job left it) to the other: one move
+            here = operator.status("r2")["r2"].reply.state
+            assert here is not None
+            pick = min(tables[:2], key=lambda t: float(np.abs(layout.spot("r2", t) - here.q).max()))
+            place = tables[1] if pick == tables[0] else tables[0]
+            operator.dispatch("r2", pick, place, job_id=job_id)
+            _, missing = operator.wait_states(
+                ["r2"], lambda s: s.mode is m.Mode.MOVING, LOADED_FACTOR * 30.0
+            )
             assert missing == []
             # a ghost far from the real r1 (its waist turned by 2.5 rad), with a fresh seq
             turn = -turn_rad if real_r1.q[0] > 0 else turn_rad
@@ -452,7 +474,9 @@ def test_a_compromised_r1_cannot_make_r2_plan_against_a_ghost(
             # the real r1 is not ignored: the job completes once the forgery stops
             final = operator.wait_job(job_id, 90.0, events, robot="r2")
             assert final is not None and final.event is m.EventKind.DONE, final
-            _, missing = operator.wait_states(["r2"], lambda s: s.mode is m.Mode.IDLE, 10.0)
+            _, missing = operator.wait_states(
+                ["r2"], lambda s: s.mode is m.Mode.IDLE, LOADED_FACTOR * 10.0
+            )
             assert missing == []
     assert cell_state(secured_cell) == IDLE
 
@@ -474,7 +498,7 @@ def test_the_operator_commands_take_pki_and_as(
     secured_cell: Any, capsys: pytest.CaptureFixture[str]
 ) -> None:
     flags = ["--cell", CELL, "--pki", str(secured_cell.pki.folder), "--connect"]
-    flags += [secured_cell.endpoint, "--timeout", "2"]
+    flags += [secured_cell.endpoint, "--timeout", "10"]  # the tools' wait for replies
     assert main(["status", *flags, "--as", "obs", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert sorted(doc["robots"]) == list(ROBOTS)
