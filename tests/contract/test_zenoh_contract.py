@@ -59,6 +59,9 @@ JSON = "application/json"
 JOB_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 TICK_S = 0.2
 CELL = f"zc{os.getpid()}"
+#: How many times its written timeout a wait for a message allows: a hang guard, not a
+#: measurement (the timeouts are what an unloaded machine needs; the suite's is loaded).
+LOADED_FACTOR = 4
 #: Attachment of the malformed states this client puts itself (its recorders skip them).
 GARBAGE = b"malformed-by-the-test"
 
@@ -179,7 +182,9 @@ class Recorder:
             return list(self.items[start:])
 
     def wait(self, pred: Callable[[Msg], bool], timeout: float, start: int = 0) -> Msg:
-        """The first item from index ``start`` with ``pred``; AssertionError at the deadline."""
+        """The first item from index ``start`` with ``pred``; AssertionError at the deadline
+        (:data:`LOADED_FACTOR` times ``timeout`` s)."""
+        timeout *= LOADED_FACTOR
         deadline = time.monotonic() + timeout
         seen = start
         with self.cv:
