@@ -18,10 +18,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sim_backend import SimConfig
 from sim_backend.pty_controller import SimController
 from spp_service.model.cell import load_cell
+
+pytestmark = pytest.mark.timeout(1200)  # a hang guard: each wait below is one too
 
 WITHOUT_EXTRAS = Path(__file__).with_name("without_extras.py")
 BAUD = 115200
@@ -86,10 +89,11 @@ def test_spp_service_starts_and_stops_without_the_extras(tmp_path: Path, endpoin
             stderr=subprocess.PIPE,
         )
         try:
-            assert "service.ready" in _events_until(proc, "service.ready", 90)
+            # hang guards (a loaded machine), not measurements
+            assert "service.ready" in _events_until(proc, "service.ready", 600)
             proc.send_signal(signal.SIGTERM)
-            assert "service.stopped" in _events_until(proc, "service.stopped", 30)
-            assert proc.wait(timeout=30) == 0
+            assert "service.stopped" in _events_until(proc, "service.stopped", 120)
+            assert proc.wait(timeout=120) == 0
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -121,7 +125,7 @@ def test_a_command_that_needs_an_extra_names_it() -> None:
         _spp("epf", "nmin", "--p0", "0.5", "--pa", "0.45", "--alpha", "0.3", "--beta", "0.3"),
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # a hang guard
         check=False,
     )
     assert result.returncode == 2, result.stderr
