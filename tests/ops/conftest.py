@@ -121,7 +121,7 @@ async def cell(tmp_path: Path) -> AsyncIterator[OpsCell]:
         )
         service = build_service(config)
         task = asyncio.create_task(service.run(), name="ops-test-service")
-        async with asyncio.timeout(60):
+        async with asyncio.timeout(300):  # hang guards, here and below: a loaded machine
             ready = asyncio.create_task(service.ready.wait())
             done, _ = await asyncio.wait({task, ready}, return_when=asyncio.FIRST_COMPLETED)
             if task in done:
@@ -143,6 +143,6 @@ async def cell(tmp_path: Path) -> AsyncIterator[OpsCell]:
                 item.undeclare()
             await asyncio.to_thread(session.close)
             service.request_stop()
-            async with asyncio.timeout(30):
+            async with asyncio.timeout(120):
                 with contextlib.suppress(asyncio.CancelledError):
                     await task

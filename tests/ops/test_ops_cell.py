@@ -25,7 +25,7 @@ from spp_service.wire import messages as msg
 
 from .conftest import CELL, Behaviour, OpsCell
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)  # a hang guard, not a measurement
 
 
 def _parser() -> argparse.ArgumentParser:
