@@ -170,13 +170,27 @@ async def test_refusals_are_words_and_json_only_with_json(
     assert json.loads(_out(capsys.readouterr().out))["error"] == "unknown_table"
 
 
+async def _r1_estop(client: OperatorClient, engage: bool, reason: str | None) -> None:
+    """Put the e-stop (or its release) and wait until r1 says so (its states alone)."""
+    await asyncio.to_thread(client.estop, engage, reason)
+    _, missing = await asyncio.to_thread(
+        client.wait_states,
+        ["r1"],
+        lambda s: (s.mode == msg.Mode.ESTOPPED) == engage,
+        60.0,  # a hang guard
+        lambda: client.estop(engage, reason),  # repeated, as OperatorClient.stop does
+    )
+    assert not missing, f"r1 never {'estopped' if engage else 'released'}"
+
+
 async def test_job_ids_are_printed_whole_and_cancel_takes_a_unique_prefix(
     cell: OpsCell, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cell.hostile.behaviour = "good"
     await _r1_mode(cell, msg.Mode.IDLE)
     with _client(cell) as client:
-        await asyncio.to_thread(client.stop, True, "hold the queue", 10.0)
+        # r1's queue held by the e-stop (r2, no state ever, would never confirm one)
+        await _r1_estop(client, True, "hold the queue")
         long_ids = [f"a-rather-long-job-identifier-{n}" for n in ("one", "two")]
         for job_id in long_ids:
             await asyncio.to_thread(client.dispatch, "r1", "L1", "L2", job_id)
@@ -189,7 +203,7 @@ async def test_job_ids_are_printed_whole_and_cancel_takes_a_unique_prefix(
     assert "job a-rather-long-job-identifier-two cancelled" in _out(capsys.readouterr().out)
     with _client(cell) as client:
         left = await asyncio.to_thread(client.status, "r1")
-        await asyncio.to_thread(client.stop, False, None, 10.0)
+        await _r1_estop(client, False, None)
     assert [e.job_id for e in left["r1"].reply.queue] == [long_ids[0]]
 
 
