@@ -23,9 +23,11 @@ A robot whose problem has no entry in the table is refused with a
 ConfigError naming it (the row would be uncertified).
 
 :func:`parked_blocks` names the faulted tasks whose goal a *parked* peer
-blocks: a robot that has done all its tasks stays at its last task end, and
-a goal within h of it is one the planner (which never comes within h of a
-peer) cannot reach, whatever its strategy.
+blocks: a robot that has done all its tasks stays at its last task end (or,
+with ``WorkloadParams.park``, the default of ``spp reproduce cell``, goes to
+its rest posture, :func:`spp_service.sim.workload.rest_posture`), and a goal
+within h of it is one the planner (which never comes within h of a peer)
+cannot reach, whatever its strategy.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from spp_service.planner.strategy_table import StrategyEntry, StrategyTable, loo
 from spp_service.planner.subspace import STRATEGIES, Strategy
 from spp_service.sim.simulation import BatchResult, RobotSpec, SimSpec, make_workload
 from spp_service.sim.tables import Row, WorkloadParams
+from spp_service.sim.workload import rest_posture
 
 __all__ = [
     "Blocked",
@@ -178,7 +181,8 @@ class Blocked:
 def parked_blocks(spec: SimSpec, seed: int, result: BatchResult) -> tuple[Blocked, ...]:
     """The faulted tasks of ``run_batch(spec, seed)`` (``result``) whose goal lies within h
     of a peer that had finished all its tasks before this task ended, parked at its last
-    task end (its last task reached; a peer whose last task was given up is not counted).
+    task end (its last task reached; a peer whose last task was given up is not counted),
+    or at its rest posture when ``spec.park`` (as if its leg there had arrived).
 
     The goals are the workload's (the same draw as ``run_batch``'s, its first stream).
     """
@@ -202,7 +206,8 @@ def parked_blocks(spec: SimSpec, seed: int, result: BatchResult) -> tuple[Blocke
             if peer == t.robot_id or not last_ok[peer] or done > t.start_tick + t.ticks:
                 continue
             place = spec.cell.placement(peer)
-            q = np.asarray(ends[peer][-1], dtype=np.float64)[None]
+            last = rest_posture(spec.cell.robot) if spec.park else ends[peer][-1]
+            q = np.asarray(last, dtype=np.float64)[None]
             s, e = capsules(spec.cell.robot, np.asarray(place.base_m), place.yaw_rad, q)
             scene = Scene.in_cell(spec.cell, t.robot_id, Capsules(s[0], e[0], radii), boxes=())
             clearance = float(scene.clearance(goal[None])[0])

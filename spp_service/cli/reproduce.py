@@ -105,6 +105,14 @@ def register(subparsers: Any) -> None:
         "--no-pairs", action="store_true", help="cell: skip the rows of each pair alone"
     )
     parser.add_argument(
+        "--finished",
+        choices=("rest", "stay"),
+        default=None,
+        help="where a robot that has done its tasks waits for the others: its rest posture, "
+        "the arm upright over its base (default of cell), or its last task end (default of "
+        "table2 and table3, as the paper's tables were run; docs/reproduction.md)",
+    )
+    parser.add_argument(
         "--tasks", type=int, default=DEFAULT_TASKS, help="tasks per robot per row (default 300)"
     )
     parser.add_argument(
@@ -259,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
             delay_max_s=args.delay_max_s,
             ball_scale=args.ball_scale,
             start=StartMode(args.start),
+            park=args.finished == "rest",
         )
         sweep: tuple[SweepPoint, list[SweepPoint]] | None = None
         central_pf = replace(DEFAULT_CENTRAL_PF, attraction=args.central_attraction)

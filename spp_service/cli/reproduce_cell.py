@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
             delay_max_s=args.delay_max_s,
             ball_scale=args.ball_scale,
             start=StartMode(args.start),
+            park=getattr(args, "finished", None) != "stay",
         )
         rows, choices = cell_rows(cell, table, args.tasks, work, pairs=not args.no_pairs)
         with (
@@ -86,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
             "tasks_per_robot": args.tasks,
             "ball_radius_rad": args.ball_rad,
             "delay_max_s": args.delay_max_s,
+            "finished": "rest" if work.park else "stay",
             "h_m": rows[0].spec.step.h_m,
             "wall_s": round(wall, 3),
             "rows": [

@@ -36,6 +36,12 @@ own random delay before each task) or ``synchronous`` (test i starts for
 every robot at the same tick, after all have finished test i-1 and one
 common random delay): the robots then leave their tables together and cross.
 
+After its last task a robot stays where that task ended, or with
+``SimSpec.park`` goes to its rest posture (:func:`.workload.rest_posture`,
+the arm upright over its base), planned as one more leg with its own planner
+(not a task: no record; given up at the same deadline, when it stays where it
+stands); it is done when the leg ends. The run ends when every robot is done.
+
 An overlap is never a fault: it is a safety defect, counted apart by the audit.
 
 The batch function :func:`run_batch` is pure: a frozen :class:`SimSpec` and
@@ -90,6 +96,7 @@ from spp_service.sim.workload import (
     RobotWorkload,
     Workload,
     make_robot_workload,
+    rest_posture,
 )
 
 Array = NDArray[np.float64]
@@ -164,6 +171,8 @@ class SimSpec:
         prune: leave far peers and boxes out of each tick's scene. The pruning
             is exact (it never changes a decision, see :class:`_Placed` and
             :func:`run_batch`); ``False`` exists to test that claim.
+        park: a robot that has done its tasks goes to its rest posture
+            (module docstring); ``False``: it stays at its last task end.
     """
 
     cell: Cell
@@ -181,6 +190,7 @@ class SimSpec:
     keep_trajectory: bool = False
     audit: bool = True
     prune: bool = True
+    park: bool = False
 
     def __post_init__(self) -> None:
         ids = [r.robot_id for r in self.robots]
@@ -417,6 +427,17 @@ class _Robot:
     at_barrier: bool = False  # synchronous start: finished, waiting for the others
     still_ticks: int = 0  # potential fields: consecutive ticks with a vanishing step
     stuck: bool = False
+    parking: bool = False  # every task done, the leg to the rest posture next or under way
+    rest: Array | None = None  # the rest posture (SimSpec.park)
+
+    @property
+    def goal(self) -> Array:
+        """The goal of the task under way (or next), or the rest posture when parking."""
+        if self.parking:
+            assert self.rest is not None
+            return self.rest
+        goal: Array = self.work.ends[self.task + 1]
+        return goal
 
 
 def run_batch(spec: SimSpec, seed: int) -> BatchResult:
@@ -439,8 +460,9 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     cell = spec.cell
     ids = tuple(r.robot_id for r in spec.robots)
     radii = np.asarray(cell.robot.radii_m, dtype=np.float64)
+    rest = rest_posture(cell.robot) if spec.park else None
     robots = [
-        _Robot(spec=r, work=w, q=w.ends[0].copy(), waiting=int(w.delay_ticks[0]))
+        _Robot(spec=r, work=w, q=w.ends[0].copy(), waiting=int(w.delay_ticks[0]), rest=rest)
         for r, w in zip(spec.robots, workload.robots, strict=True)
     ]
     if spec.start is StartMode.SYNCHRONOUS:
@@ -861,7 +883,7 @@ def _runner(spec: SimSpec) -> LegRunner:
 
 
 def _start_task(spec: SimSpec, rob: _Robot, k: int) -> None:
-    goal = rob.work.ends[rob.task + 1]
+    goal = rob.goal
     rob.moving = True
     runner = _runner(spec)
     rob.leg = runner.start(rob.q, goal, k)
@@ -878,6 +900,11 @@ def _finish_task(
 ) -> None:
     leg = rob.leg
     assert leg is not None
+    if rob.parking:  # the leg to the rest posture: no task, no record
+        rob.moving = rob.arrived = rob.parking = False
+        rob.leg = None
+        rob.done = True
+        return
     ticks = end_tick - leg.start_tick
     causes = _runner(spec).causes(leg, ticks, arrived, stuck=rob.stuck)
     h = spec.step.h_m
@@ -906,7 +933,11 @@ def _finish_task(
     rob.leg = None
     rob.task += 1
     if rob.task >= w.tasks:
-        rob.done = True
+        if spec.park:
+            rob.parking = True
+            rob.waiting = 0
+        else:
+            rob.done = True
     elif spec.start is StartMode.SYNCHRONOUS:
         rob.at_barrier = True
         rob.waiting = 0
@@ -957,7 +988,7 @@ def _decide(
     if fused is not None:
         return _decide_fused(spec, rob, leg, runner, place, fused)
     scene = place.scene(_obstacles(near, caps_now, caps_next, tiled_radii), caps_now[i])
-    goal = rob.work.ends[rob.task + 1]
+    goal = rob.goal
     if spec.planner is PlannerKind.STRATEGY:
         res = runner.step(leg, rob.q, scene).result
         rob.arrived = res.arrived

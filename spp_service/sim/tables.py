@@ -71,13 +71,16 @@ class WorkloadParams:
     """The workload knobs of a table.
 
     Task-end ball radius (rad, or a fraction of each joint's range with
-    ``ball_scale="range"``), longest delay (s), and how tasks start.
+    ``ball_scale="range"``), longest delay (s), how tasks start, and whether a
+    robot that has done its tasks goes to its rest posture (``park``,
+    :attr:`SimSpec.park`) or stays at its last task end.
     """
 
     ball_radius_rad: float = BALL_RADIUS_RAD
     delay_max_s: float = DELAY_MAX_S
     ball_scale: BallScale = "rad"
     start: StartMode = DEFAULT_START
+    park: bool = False
 
     def spec(self, cell: Cell, robots: tuple[RobotSpec, ...], tasks: int, **kw: Any) -> SimSpec:
         """A simulation of ``robots`` on this workload, with the cell robot's own Δ and h."""
@@ -90,6 +93,7 @@ class WorkloadParams:
             ball_scale=self.ball_scale,
             delay_max_s=self.delay_max_s,
             start=self.start,
+            park=self.park,
             **kw,
         )
 

@@ -29,6 +29,13 @@ down to whole ticks; the paper asks for delays short enough that the robots
 still meet often (Section 2.2.3), docs/design.md §3 measured 10–20 % of tasks met
 with 0–2 s.
 
+After its last task a robot either stays where that task ended (the
+paper's tables: ``SimSpec.park`` off) or, as a real cell leaves a robot that
+has done its work, goes to its rest posture (:func:`rest_posture`): the arm
+upright over its base, out of every table and every peer's spot, so that a
+robot that finished early does not stand on a shared table's spot that a
+neighbour still has tasks at.
+
 Everything comes from one ``numpy.random.Generator`` passed in; the draws do
 not depend on the strategy or the planner, so two planners run on one seed
 face exactly the same tasks (common random numbers, docs/design.md §5).
@@ -36,6 +43,7 @@ face exactly the same tasks (common random numbers, docs/design.md §5).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -44,6 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from spp_service.errors import ConfigError
+from spp_service.model.robot import RobotParams, convert_angles
 
 Array = NDArray[np.float64]
 
@@ -58,6 +67,25 @@ DELAY_MAX_S = 2.0
 """Default longest random delay before a task (docs/design.md §3: 0–2 s)."""
 
 _MAX_REDRAWS = 10_000
+
+REST_POSTURE_RELATIVE_RAD = (0.0, math.pi / 2, 0.0, 0.0, 0.0)
+"""The rest posture in relative angles: waist at the robot's yaw, upper arm, forearm and
+tool straight up over the base (the tool tip 0.07 m from the waist axis in the shipped
+geometry)."""
+
+
+def rest_posture(robot: RobotParams) -> Array:
+    """Where a robot that has done its tasks parks (5,), rad, in the robot's own convention.
+
+    :data:`REST_POSTURE_RELATIVE_RAD` read in ``robot.angles`` and held within the joint
+    limits (with absolute angles the forearm rises only to its upper limit, 60° by
+    default: the wrist then stands 0.19 m from the waist axis). Every point of the arm
+    stays within ``a1 + a3 + lt`` of the waist axis and above the shoulder, far from a
+    peer's spot on a table.
+    """
+    q = convert_angles(np.array(REST_POSTURE_RELATIVE_RAD), "relative", robot.angles)
+    out: Array = np.clip(q, np.asarray(robot.lower_rad), np.asarray(robot.upper_rad))
+    return out
 
 
 @dataclass(frozen=True)

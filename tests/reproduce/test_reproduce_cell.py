@@ -110,3 +110,20 @@ def test_every_lost_test_of_the_six_arm_cell_seed_1_is_a_goal_beside_a_parked_pe
     lost = {t.index for t in result.tasks if not t.success}
     assert len(lost) == 10 and len(blocked) == 10
     assert tests_lost_only_to_parking(result, blocked) == 10
+
+
+@pytest.mark.slow
+def test_no_goal_of_the_six_arm_cell_seed_1_is_beside_a_peer_at_rest() -> None:
+    from dataclasses import replace
+
+    from spp_service.cli.reproduce_cell import cell_table_path
+    from spp_service.planner.strategy_table import load_table
+    from spp_service.reproduce_cell import parked_blocks
+    from spp_service.sim.tables import WorkloadParams
+
+    work = WorkloadParams(park=True)
+    rows, _ = cell_rows(LINE6, load_table(cell_table_path("line-6")), 300, work, pairs=False)
+    spec = replace(rows[0].spec, audit=False)
+    result = run_batch(spec, seed=1)
+    assert parked_blocks(spec, 1, result) == ()
+    assert len(result.tasks) == 6 * 300
