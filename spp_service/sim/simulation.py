@@ -646,9 +646,10 @@ def _run_compiled(
     records: list[TaskRecord],
     trajectory: list[Array],
 ) -> int:
-    """:func:`_run_fused` with its eventless ticks in :func:`.compiled_loop.run_ticks`; the
-    ticks with a task's start or expiry, and the arrivals' records, in Python with the
-    very code of :func:`_run_fused`. Returns the ticks run (the trajectory is appended)."""
+    """:func:`_run_fused` with every tick in :func:`.compiled_loop.run_ticks`; the starts
+    and expiries of tasks before a tick (:func:`_begin`) and the arrivals' records after
+    it in Python with the very code of :func:`_run_fused`. Returns the ticks run (the
+    trajectory is appended)."""
     n = len(robots)
     caps = np.empty((4, n, *caps_now[0][0].shape))
     caps[0] = np.stack([c[0] for c in caps_now])
@@ -742,32 +743,12 @@ def _run_compiled(
                     _finish_task(spec, rob, k, arrived=True, records=records)
             to_arrays()
             continue
-        # a tick with a task's start or expiry: _run_fused's tick, in Python
-        has_next, near = flags
-        q_now = [r.q for r in robots]
-        q_next: list[Array] = [qq.copy() for qq in q_now]
+        # A tick with a task's start or expiry: what _decide does before its step, in the
+        # tick's order (a robot's start and expiry read only its own state, which the
+        # robots deciding before it this tick leave alone), then the tick runs compiled: a
+        # leg just started is never given up (its deadline is at least one tick away).
         for i in perms[p].tolist():
-            np.less_equal(gaps[i], reach, out=near)
-            near[i] = False
-            q_next[i] = _decide(spec, robots[i], k, placed[i], i, [], [], [], [], records, fused[i])
-        p += 1
-        moved = has_next.nonzero()[0].tolist()
-        for i, rob in enumerate(robots):
-            rob.q = q_next[i]
-        if moved:
-            for i in moved:
-                caps[0, i] = caps[2, i]
-                caps[1, i] = caps[3, i]
-            has_next[:] = False
-            gaps[:] = compiled.pairwise_clearance(caps[0], caps[1], radii)
-            peers_min[:] = gaps.min(axis=1)
-        for i, rob in enumerate(robots):
-            if rob.moving or rob.arrived:
-                rob.min_clearance = min(rob.min_clearance, float(peers_min[i]))
-            if rob.arrived:
-                _finish_task(spec, rob, k + 1, arrived=True, records=records)
-        traj[k + 1] = np.array(q_next)
-        k += 1
+            _begin(spec, robots[i], k, records)
         to_arrays()
     trajectory[1:] = list(traj[1 : k + 1])
     return k
@@ -943,6 +924,24 @@ def _finish_task(
         rob.waiting = 0
     else:
         rob.waiting = int(w.delay_ticks[rob.task])
+
+
+def _begin(spec: SimSpec, rob: _Robot, k: int, records: list[TaskRecord]) -> None:
+    """What :func:`_decide` does at tick k before the robot's step: its next task's start
+    after the delay, the expiry of the task under way (recorded) and the next one's start.
+    A robot left waiting keeps its count: the tick decrements it."""
+    if rob.done or rob.at_barrier:
+        return
+    if not rob.moving:
+        if rob.waiting > 0:
+            return
+        _start_task(spec, rob, k)
+    assert rob.leg is not None
+    if _runner(spec).expired(rob.leg):
+        _finish_task(spec, rob, k, arrived=False, records=records)
+        if rob.done or rob.at_barrier or rob.waiting > 0:
+            return
+        _start_task(spec, rob, k)
 
 
 def _decide(
