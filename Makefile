@@ -38,7 +38,7 @@ WARM_PARTS := $(VENV)/.compiled-evaluation $(VENV)/.compiled-step
 $(WARM): $(WARM_PARTS)
 	touch $(WARM)
 $(VENV)/.compiled-%: $(STAMP) $(JITTED)
-	$(BIN)/python -c 'from spp_service.planner import static_run; static_run.warm_up(["$*"])'
+	$(BIN)/python -c 'from spp_service.service import warmup; warmup.warm_part("$*"); "$*" == "step" and warmup.warm_part("simulator")'
 	touch $@
 
 # One collection of the suite compiles the bytecode of everything the tests

@@ -17,9 +17,13 @@ before numba is imported:
    reboot (:attr:`CacheChoice.durable` is False: say so).
 
 :func:`warm_up` then compiles, or loads from the cache, every entry point a
-service runs (:func:`spp_service.planner.static_run.warm_up`), in a thread,
-calling back every few seconds while it is not done: a cold cache takes
-30-120 s of CPU, a warm one about a second or two.
+service runs (:func:`spp_service.planner.static_run.warm_up`) and, with
+``simulator``, the simulator's own kernels too
+(:func:`spp_service.sim.simulation.warm_up`: ``spp warm-up``, ``spp
+reproduce``, the EPF stage), in a thread, calling back every few seconds
+while it is not done: a cold cache takes 30-120 s of CPU (the simulator as
+much again), a warm one about a second or two. :func:`warm_part` is one part
+of that, for a build that compiles the parts side by side (the Makefile).
 """
 
 from __future__ import annotations
@@ -91,15 +95,40 @@ def choose_cache_dir(environ: MutableMapping[str, str] | None = None) -> CacheCh
     return CacheChoice(folder, "temporary", durable=False)
 
 
+#: The parts :func:`warm_part` compiles: the planner's two (``static_run.WARM_UP_PARTS``)
+#: and the simulator's.
+PARTS = ("evaluation", "step", "simulator")
+
+
+def warm_part(part: str) -> None:
+    """Compile (or load from the cache) one of :data:`PARTS`; ValueError for another name.
+
+    ``"simulator"`` compiles the planner's step first (its kernels call it).
+    """
+    from spp_service.planner import static_run
+
+    if part not in PARTS:
+        raise ValueError(f"warm-up part must be one of {PARTS}, got {part!r}")
+    if part != "simulator":
+        static_run.warm_up([part])
+        return
+    from spp_service.sim import simulation
+
+    static_run.warm_up(["step"])
+    simulation.warm_up()
+
+
 def warm_up(
     on_progress: Callable[[float], None] | None = None,
     every_s: float = 5.0,
+    simulator: bool = False,
 ) -> float:
     """Compile (or load from the cache) what a service runs; the seconds it took.
 
     ``on_progress(elapsed_s)`` is called from the calling thread every
     ``every_s`` seconds while the compilation runs (a systemd
-    ``EXTEND_TIMEOUT_USEC``, a log line, a progress bar). Re-raises what the
+    ``EXTEND_TIMEOUT_USEC``, a log line, a progress bar). ``simulator``: the
+    simulator's kernels too (:func:`warm_part`). Re-raises what the
     compilation raised.
     """
     from spp_service.planner import static_run
@@ -110,6 +139,8 @@ def warm_up(
     def compile_all() -> None:
         try:
             static_run.warm_up()
+            if simulator:
+                warm_part("simulator")
         except BaseException as exc:  # handed to the caller's thread below
             failure.append(exc)
         finally:

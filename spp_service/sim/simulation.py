@@ -55,7 +55,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -1040,3 +1040,29 @@ def _decide_fused(
     runner.record(leg, StepResult(q_next, COMPILED_BEHAVIOUR[code], clearance, direction, arrived))
     rob.arrived = arrived
     return q_next
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the simulator's own kernels: the strategy tick
+    loop (:mod:`.compiled_loop`, :mod:`.compiled_tick`), the fields' motion test
+    (:mod:`.compiled_field`) and the audit's, by one-task runs of the strategy planner
+    (staggered and synchronous starts) and of both potential fields on the paper's
+    three-robot cell (about a second on a warm cache; a cold one compiles for a minute
+    or two of CPU)."""
+    from spp_service.model.cell import load_cell
+    from spp_service.planner.params import derive_step_params
+    from spp_service.planner.subspace import STRATEGIES
+
+    cell = load_cell("paper-1.1")
+    strategies = (STRATEGIES["fold"], STRATEGIES["fold-r2"], STRATEGIES["fold-r2"])
+    base = SimSpec(
+        cell=cell,
+        robots=tuple(RobotSpec(f"r{i + 1}", s) for i, s in enumerate(strategies)),
+        tasks_per_robot=1,
+        step=derive_step_params(cell.robot),
+    )
+    run_batch(base, 1)  # staggered starts: the compiled loop
+    run_batch(replace(base, start=StartMode.SYNCHRONOUS), 1)  # each decision from Python
+    for planner in (PlannerKind.POTENTIAL_FIELDS, PlannerKind.POTENTIAL_FIELDS_CENTRAL):
+        fields = tuple(RobotSpec(r.robot_id) for r in base.robots)
+        run_batch(SimSpec(cell=cell, robots=fields, planner=planner, tasks_per_robot=1), 1)

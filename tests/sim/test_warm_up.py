@@ -1,0 +1,24 @@
+"""The simulator's kernels are part of the warm-up (``spp warm-up``, the Makefile's step)."""
+
+from __future__ import annotations
+
+import pytest
+
+from spp_service.service.warmup import PARTS, warm_part
+from spp_service.sim import compiled_field, compiled_loop, compiled_tick
+
+
+def test_the_simulator_part_leaves_every_simulator_kernel_compiled() -> None:
+    warm_part("simulator")
+    kernels = (
+        compiled_loop.run_ticks,
+        compiled_tick.decide,
+        compiled_field.motion_clear,
+    )
+    assert all(k.signatures for k in kernels)  # type: ignore[attr-defined]
+
+
+def test_an_unknown_part_is_refused() -> None:
+    assert "simulator" in PARTS
+    with pytest.raises(ValueError, match="simulator"):
+        warm_part("sim")
