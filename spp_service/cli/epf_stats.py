@@ -22,11 +22,11 @@ from spp_service.errors import ConfigError, SppError
 from spp_service.offline.executor import open_executor
 from spp_service.offline.optimize import (
     DEFAULT_FREE,
-    PROBLEM_ROBOTS,
     Estimate,
     OptimizeResult,
     Progress,
     optimize_strategies,
+    problem_robots,
     result_entries,
 )
 from spp_service.offline.stats import n_min
@@ -105,6 +105,19 @@ def register(subparsers: Any) -> None:
     )
     opt.add_argument("--cell", default="paper-1.1", help="cell name or TOML file")
     opt.add_argument(
+        "--robots",
+        default=None,
+        help="the moving robots, a comma list (default: Problem 3 every robot of the cell, "
+        "Problem 2 the first robot and its first interacting peer)",
+    )
+    opt.add_argument(
+        "--finished",
+        choices=("rest", "stay"),
+        default="stay",
+        help="where a robot that has done its batch's tasks waits: its last task end "
+        "(default, as the paper's tables) or its rest posture (docs/reproduction.md)",
+    )
+    opt.add_argument(
         "--delay-max", type=float, default=None, help="longest random delay before a task, s"
     )
     opt.add_argument(
@@ -148,6 +161,8 @@ def _command_line(args: argparse.Namespace) -> str:
         ("--step", args.step),
         ("--bound", args.bound),
         ("--cell", args.cell),
+        ("--robots", args.robots),
+        ("--finished", None if args.finished == "stay" else args.finished),
         ("--delay-max", args.delay_max),
         ("--out", args.out),
         ("--seed", args.seed),
@@ -214,12 +229,15 @@ def _optimize(args: argparse.Namespace) -> int:
 
     log = structlog.get_logger("spp.epf.optimize")
     try:
-        robots = PROBLEM_ROBOTS[args.problem]
+        cell = load_cell(args.cell)
+        named = None if args.robots is None else [r.strip() for r in args.robots.split(",")]
+        robots = problem_robots(cell, args.problem, named)
         start = _start_strategies(args.start, robots)
         free = tuple(n.strip() for n in args.free.split(",") if n.strip())
-        cell = load_cell(args.cell)
         _check_out(args.out, cell.name)  # before minutes of simulation, not after
-        sim_options = {} if args.delay_max is None else {"delay_max_s": args.delay_max}
+        sim_options: dict[str, Any] = {"park": args.finished == "rest"}
+        if args.delay_max is not None:
+            sim_options["delay_max_s"] = args.delay_max
         with open_executor(args.dask, args.workers) as executor:
             log.info("optimize", problem=args.problem, executor=repr(executor), tasks=args.tasks)
             result = optimize_strategies(
@@ -240,6 +258,7 @@ def _optimize(args: argparse.Namespace) -> int:
                 else Progress(args.max_evals, enabled=progress_wanted(args)),
                 sim_options=sim_options,
                 search=not args.manual,
+                robots=robots,
             )
         entries = result_entries(result, "manual" if args.manual else "nelder-mead")
         table = update_table_file(args.out, cell.name, entries, _command_line(args))

@@ -25,7 +25,15 @@ How the search is set up (docs/design.md §5):
   bit-identical on one core, a pool or a Dask cluster.
 - Bounded cost: at most ``max_evals`` distinct objective evaluations
   (``scipy.optimize.minimize(method="Nelder-Mead")`` with ``maxfev``, plus a
-  hard stop; repeated points are served from a cache).
+  hard stop; repeated points are served from a cache). A point without any
+  fault (P = 0, the least P can be) ends the search: no other point can beat
+  it on these tasks.
+- The moving robots (:func:`problem_robots`): the cell's own. Problem 3 moves
+  every robot of the cell (on the paper's triangle r1, r2, r3; in a cell of
+  six, all six, each with every interacting peer moving, as ``spp reproduce
+  cell`` runs its whole cell), Problem 2 a pair of robots that interact
+  (default: the cell's first robot and its first interacting peer, r1 and r2
+  on the triangle); either can be named.
 - Degenerate strategies — v2 all zero, or parallel to some task's direction
   u1 so that no R-subspace exists (``PlanningError`` from the planner) — get
   the penalty :data:`PENALTY` (> any probability) instead of a crash.
@@ -73,13 +81,59 @@ __all__ = [
     "evaluate_batch",
     "nelder_mead",
     "optimize_strategies",
+    "problem_robots",
     "result_entries",
 ]
 
 Array = NDArray[np.float64]
 
-#: The moving robots of each motion problem (paper Section 2.2.1, Fig. 2).
+#: The moving robots of each motion problem on the paper's triangle (Section 2.2.1, Fig. 2);
+#: any other cell: :func:`problem_robots`.
 PROBLEM_ROBOTS: Mapping[int, tuple[str, ...]] = {2: ("r1", "r2"), 3: ("r1", "r2", "r3")}
+
+
+def problem_robots(
+    cell: Cell, problem: int, robots: Sequence[str] | None = None
+) -> tuple[str, ...]:
+    """The moving robots of ``problem`` (2 or 3) in ``cell``: ``robots`` when given, checked,
+    else every robot of the cell (Problem 3) or the first robot and its first interacting
+    peer (Problem 2, :func:`~spp_service.planner.problems.interacting_peers`).
+
+    Raises:
+        ConfigError: an unknown problem; a robot not in the cell or named twice; Problem 2
+            without exactly two robots, or two that do not interact; Problem 3 with fewer
+            than three robots.
+    """
+    from spp_service.planner.problems import interacting_peers
+
+    if problem not in PROBLEM_ROBOTS:
+        raise ConfigError(f"problem must be 2 or 3 (Problem 1 is the sweep), got {problem!r}")
+    ids = tuple(p.id for p in cell.robots)
+    peers = interacting_peers(cell)
+    if robots is None:
+        if problem == 3:
+            chosen = ids
+        else:
+            first = next((r for r in ids if peers[r]), None)
+            if first is None:
+                raise ConfigError(f"cell {cell.name!r}: no two robots interact (Problem 2)")
+            chosen = (first, peers[first][0])
+    else:
+        chosen = tuple(robots)
+    unknown = [r for r in chosen if r not in ids]
+    if unknown or len(set(chosen)) != len(chosen):
+        raise ConfigError(
+            f"robots {list(chosen)}: each must be a robot of cell {cell.name!r} {list(ids)}, once"
+        )
+    if problem == 2 and (len(chosen) != 2 or chosen[1] not in peers[chosen[0]]):
+        raise ConfigError(
+            f"Problem 2 moves two robots that interact (a shared table or a crossing), got "
+            f"{list(chosen)}"
+        )
+    if problem == 3 and len(chosen) < 3:
+        raise ConfigError(f"Problem 3 moves three robots or more, got {list(chosen)}")
+    return chosen
+
 
 #: Names of the components of v2 (docs/design.md §4): waist, shoulder, elbow, wrist pitch, roll.
 PARAM_NAMES: tuple[str, ...] = ("nu", "alpha", "beta", "gamma", "delta")
@@ -384,6 +438,10 @@ class _BudgetSpentError(Exception):
     """Raised inside the objective to stop scipy once the evaluation budget is used."""
 
 
+class _LeastFoundError(Exception):
+    """Raised inside the objective to stop scipy at a point with the least possible value."""
+
+
 @dataclass(frozen=True)
 class SearchResult:
     """The best point seen, its value, the number of evaluations and the value history."""
@@ -402,6 +460,7 @@ def nelder_mead(
     step: float = 0.3,
     bound: float | None = 2.0,
     on_eval: Callable[[int, float], None] | None = None,
+    least: float | None = None,
 ) -> SearchResult:
     """Minimise ``fn`` with scipy's Nelder–Mead, at most ``max_evals`` distinct evaluations.
 
@@ -409,7 +468,9 @@ def nelder_mead(
     the strategies' components, much larger than scipy's 5 % default);
     ``bound`` clips every component to [−bound, bound] (None: unbounded).
     Points scipy asks for twice are not re-evaluated. ``on_eval(count,
-    best)`` is called after each new evaluation (a progress bar).
+    best)`` is called after each new evaluation (a progress bar). ``least``:
+    the smallest value ``fn`` can take (0 for a probability); a point that
+    reaches it ends the search.
 
     Raises:
         ConfigError: ``max_evals`` < 1, ``step`` <= 0, ``bound`` <= 0, or
@@ -450,6 +511,8 @@ def nelder_mead(
             best_x, best = np.array(x, dtype=np.float64), value
         if on_eval is not None:
             on_eval(len(seen), best)
+        if least is not None and value <= least:
+            raise _LeastFoundError
         return value
 
     message = ""
@@ -469,6 +532,8 @@ def nelder_mead(
         message = str(result.message)
     except _BudgetSpentError:
         message = f"stopped after {max_evals} evaluations (max_evals)"
+    except _LeastFoundError:
+        message = f"stopped at a point with the least possible value {least:g}"
     return SearchResult(
         x=best_x, value=best, evaluations=len(seen), history=tuple(history), message=message
     )
@@ -566,12 +631,13 @@ def optimize_strategies(
     progress: Progress | None = None,
     sim_options: Mapping[str, Any] | None = None,
     search: bool = True,
+    robots: Sequence[str] | None = None,
 ) -> OptimizeResult:
     """The Nelder–Mead search of Section 2.2.3 for Problem 2 or 3, then a fresh re-estimate.
 
-    ``start`` gives, per moving robot (``PROBLEM_ROBOTS[problem]`` order), a
-    (name, v2, local_direction) start strategy. ``tasks`` tasks per robot
-    per evaluation (common random numbers, stream 0 of ``seed``);
+    ``start`` gives, per moving robot (:func:`problem_robots` of ``cell``, ``problem``
+    and ``robots``, in that order), a (name, v2, local_direction) start strategy.
+    ``tasks`` tasks per robot per evaluation (common random numbers, stream 0 of ``seed``);
     ``fresh_tasks`` (default ``tasks``) per robot for the final estimates of
     the start and the best strategy (stream 1, audited). ``sim_options``
     are extra :class:`~spp_service.sim.simulation.SimSpec` fields (e.g.
@@ -582,25 +648,23 @@ def optimize_strategies(
 
     Raises:
         ConfigError: an unknown problem, a start list of the wrong length, bad
-            counts (see :func:`batch_sizes`, :func:`nelder_mead`), or a cell
-            without the problem's robots.
+            counts (see :func:`batch_sizes`, :func:`nelder_mead`), or moving robots
+            the cell does not have (:func:`problem_robots`).
     """
     from spp_service.planner.subspace import Strategy
     from spp_service.sim.simulation import RobotSpec, SimSpec
 
-    if problem not in PROBLEM_ROBOTS:
-        raise ConfigError(f"problem must be 2 or 3 (Problem 1 is the sweep), got {problem!r}")
-    robots = PROBLEM_ROBOTS[problem]
-    if len(start) != len(robots):
+    moving = problem_robots(cell, problem, robots)
+    if len(start) != len(moving):
         raise ConfigError(
-            f"start must give one strategy per moving robot {list(robots)}, got {len(start)}"
+            f"start must give one strategy per moving robot {list(moving)}, got {len(start)}"
         )
     fresh = tasks if fresh_tasks is None else fresh_tasks
     batch_sizes(tasks, batch_tasks)
     batch_sizes(fresh, batch_tasks, name="fresh_tasks")
     began = time.monotonic()
     param = Parametrisation(
-        robots=robots,
+        robots=moving,
         base_v2=tuple(tuple(float(c) for c in v2) for _, v2, _ in start),
         local_directions=tuple(int(s) for _, _, s in start),
         free=tuple(free),
@@ -609,7 +673,7 @@ def optimize_strategies(
         cell=cell,
         robots=tuple(
             RobotSpec(r, Strategy(name=name, v2=tuple(v2), local_direction=s))
-            for r, (name, v2, s) in zip(robots, start, strict=True)
+            for r, (name, v2, s) in zip(moving, start, strict=True)
         ),
         audit=False,
         **dict(sim_options or {}),
@@ -620,7 +684,7 @@ def optimize_strategies(
     on_eval = progress.update if progress is not None else None
     if search:
         try:
-            found = nelder_mead(objective, param.x0(), max_evals, step, bound, on_eval)
+            found = nelder_mead(objective, param.x0(), max_evals, step, bound, on_eval, least=0.0)
         finally:
             if progress is not None:
                 progress.close()
@@ -634,7 +698,7 @@ def optimize_strategies(
     return OptimizeResult(
         problem=problem,
         cell=cell.name,
-        robots=robots,
+        robots=moving,
         start_names=tuple(name for name, _, _ in start),
         start_v2=param.base_v2,
         best_v2=best_v2,

@@ -381,6 +381,23 @@ class _Placed:
         return np.array([self.yaw_rad])
 
 
+_PLACED: dict[tuple[str, str, float, float, bool], _Placed] = {}
+_PLACED_MAX = 64
+
+
+def _placed(cell: Cell, robot_id: str, h_m: float, delta_rad: float, prune: bool = True) -> _Placed:
+    """:meth:`_Placed.of`, kept for the next run in this process on a cell of the same content
+    (an optimiser's batches and rows run the same cells again and again; a pool's worker gets
+    each batch's cell as a new object). A _Placed is read only, its caches are the scenes'."""
+    key = (cell.model_dump_json(), robot_id, float(h_m), float(delta_rad), bool(prune))
+    found = _PLACED.get(key)
+    if found is None:
+        if len(_PLACED) >= _PLACED_MAX:
+            _PLACED.clear()
+        found = _PLACED[key] = _Placed.of(cell, robot_id, h_m, delta_rad, prune=prune)
+    return found
+
+
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
     """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order)."""
     cell = spec.cell
@@ -389,7 +406,7 @@ def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
         pl = cell.placement(r.robot_id)
         tables = tuple(pl.tables[:2])
         spots = [cell.spot(r.robot_id, t) for t in tables]
-        scene = _Placed.of(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
+        scene = _placed(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
             Capsules.empty()
         )
         robots.append(
@@ -470,9 +487,7 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     records: list[TaskRecord] = []
     trajectory: list[Array] = [np.stack([r.q for r in robots])]
     n = len(robots)
-    placed = [
-        _Placed.of(cell, rid, spec.step.h_m, spec.step.delta_rad, prune=spec.prune) for rid in ids
-    ]
+    placed = [_placed(cell, rid, spec.step.h_m, spec.step.delta_rad, spec.prune) for rid in ids]
     # A peer farther than this from a robot at the start of a tick cannot change its
     # decision: candidates move at most L·Δ, the peer's command at most L·Δ too, and the
     # planner compares with h (the potential field with its influence distance ρ0).
@@ -668,8 +683,13 @@ def _run_compiled(
     sub = np.zeros((n, 22))
     min_clear = np.full(n, math.inf)
 
-    def to_arrays() -> None:
-        for i, rob in enumerate(robots):
+    # The arrays hold every robot's state while the compiled loop runs; a robot's object is
+    # brought up to date (to_objects) before Python reads it and written back after.
+    everyone = list(range(n))
+
+    def to_arrays(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
             q[i] = rob.q
             waiting[i] = rob.waiting
             moving[i], done[i], barrier[i] = rob.moving, rob.done, rob.at_barrier
@@ -687,8 +707,9 @@ def _run_compiled(
             if leg.subspace is not None:
                 sub[i] = leg.subspace.packed
 
-    def to_objects() -> None:
-        for i, rob in enumerate(robots):
+    def to_objects(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
             rob.q = q[i].copy()
             rob.waiting = int(waiting[i])
             rob.arrived = bool(arrived[i])
@@ -716,15 +737,16 @@ def _run_compiled(
     traj = np.empty((max(64, 16 * n), n, q.shape[1]))
     traj[0] = trajectory[0]
     k = 0
-    to_arrays()
+    to_arrays(everyone)
     rule = spec.faults
+    deadline = float(rule.deadline_factor)
     while True:
         code, k, p = compiled_loop.run_ticks(
             k, p, perms, traj, q, waiting, moving, done, barrier, arrived, planned, direct,
             went_around, dir_changed, local_dir, fault_dir, fault_slow, sub, min_clear,
             peers_min, gaps, caps, flags, radii, robot_packed, sites, boxes, counts, tops,
             margins, reach, spec.step.delta_rad, spec.step.h_m, float(rule.slow_factor),
-            float(rule.deadline_factor),
+            deadline,
         )  # fmt: skip
         if code == compiled_loop.DONE:
             break
@@ -736,20 +758,28 @@ def _run_compiled(
             bigger[: k + 1] = traj[: k + 1]
             traj = bigger
             continue
-        to_objects()
         if code == compiled_loop.ARRIVED:
-            for rob in robots:
-                if rob.arrived:
-                    _finish_task(spec, rob, k, arrived=True, records=records)
-            to_arrays()
+            landed = np.flatnonzero(arrived).tolist()
+            to_objects(landed)
+            for i in landed:
+                _finish_task(spec, robots[i], k, arrived=True, records=records)
+            to_arrays(landed)
             continue
         # A tick with a task's start or expiry: what _decide does before its step, in the
         # tick's order (a robot's start and expiry read only its own state, which the
         # robots deciding before it this tick leave alone), then the tick runs compiled: a
         # leg just started is never given up (its deadline is at least one tick away).
-        for i in perms[p].tolist():
+        # Only the robots that start or give up a task: _begin leaves the others alone.
+        acting = [
+            i
+            for i in perms[p].tolist()
+            if not (done[i] or barrier[i])
+            and (planned[i] >= deadline * direct[i] if moving[i] else waiting[i] <= 0)
+        ]
+        to_objects(acting)
+        for i in acting:
             _begin(spec, robots[i], k, records)
-        to_arrays()
+        to_arrays(acting)
     trajectory[1:] = list(traj[1 : k + 1])
     return k
 
