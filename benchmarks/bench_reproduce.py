@@ -30,6 +30,17 @@ Printed, as one JSON document:
   process pool of ``--workers`` (start-up included), per simulator;
 - the 1-minute load average beside every timing (the machine is shared).
 
+``--commands BEFORE`` instead times the commands themselves, each as a process of its
+own (imports, numba's cache, pool start-up included), alternately with the sources at
+``BEFORE`` (a checkout of the simulator to compare with, e.g. ``git archive <commit> | tar
+-x -C BEFORE``) and this checkout, ``--rounds`` times after one untimed run of each (which
+fills a cold cache): ``spp reproduce table3 --tasks N --json --workers 1`` and ``--workers
+2``, and ``spp reproduce cell --cell line-6 --tasks N --seed 1 --no-pairs --json
+--workers 2`` (``--finished stay`` here: the before's behaviour). Printed per command and
+checkout: the wall and user+system CPU seconds of each round (the process and its
+children), the 1-minute load beside it, and whether the two checkouts' JSON documents are
+the same (``wall_s``, ``finished`` and the strategy table's path left out).
+
 Nothing is asserted.
 """
 
@@ -39,7 +50,10 @@ import argparse
 import dataclasses
 import json
 import os
+import resource
 import statistics
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -116,6 +130,67 @@ def _table(specs: list[SimSpec], seed: int, workers: int, tick: str) -> dict[str
     }
 
 
+def _timed_command(argv: list[str], tree: str) -> tuple[float, float, dict[str, Any]]:
+    """Run ``argv`` with the package at ``tree``: wall s, CPU s (user + system of the
+    process and its children) and its JSON document without the wall times."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([tree, os.path.join(tree, "drivers")])
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, _without_walls(json.loads(done.stdout))
+
+
+_NOT_COMPARED = ("wall_s", "finished", "strategy_table")
+
+
+def _without_walls(doc: Any) -> Any:
+    if isinstance(doc, dict):
+        return {k: _without_walls(v) for k, v in doc.items() if k not in _NOT_COMPARED}
+    if isinstance(doc, list):
+        return [_without_walls(v) for v in doc]
+    return doc
+
+
+def _commands(before: str, tasks: int, rounds: int) -> dict[str, Any]:
+    """The ``--commands`` comparison (module docstring)."""
+    spp = os.path.join(os.path.dirname(sys.executable), "spp")
+    now = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    table3 = [spp, "reproduce", "table3", "--tasks", str(tasks), "--json"]
+    cell = [spp, "reproduce", "cell", "--cell", "line-6", "--tasks", str(tasks)]
+    cell += ["--seed", "1", "--no-pairs", "--json", "--workers", "2"]
+    commands = {
+        "table3, 1 worker": ([*table3, "--workers", "1"], []),
+        "table3, 2 workers": ([*table3, "--workers", "2"], []),
+        "cell line-6, 2 workers": (cell, ["--finished", "stay"]),
+    }
+    out: dict[str, Any] = {"before": before, "now": now, "commands": {}}
+    for name, (argv, now_only) in commands.items():
+        runs: dict[str, list[dict[str, float]]] = {"before": [], "now": []}
+        docs: dict[str, Any] = {}
+        for rnd in range(rounds + 1):
+            for label, tree, extra in (("before", before, []), ("now", now, now_only)):
+                load = _load()
+                wall, cpu, docs[label] = _timed_command(argv + extra, tree)
+                if rnd:  # the first round fills numba's cache
+                    runs[label].append(
+                        {"wall_s": round(wall, 2), "cpu_s": round(cpu, 2), "load_1min": load}
+                    )
+        out["commands"][name] = {
+            "argv": argv[1:],
+            **runs,
+            "median_wall_s": {
+                k: statistics.median(r["wall_s"] for r in v) for k, v in runs.items()
+            },
+            "median_cpu_s": {k: statistics.median(r["cpu_s"] for r in v) for k, v in runs.items()},
+            "same_document": docs["before"] == docs["now"],
+        }
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=300)
@@ -127,7 +202,16 @@ def main() -> None:
     parser.add_argument(
         "--ticks", default=",".join(TICKS), help=f"the simulators compared (of {', '.join(TICKS)})"
     )
+    parser.add_argument(
+        "--commands",
+        metavar="BEFORE",
+        default=None,
+        help="time the commands against the sources at BEFORE instead (module docstring)",
+    )
     args = parser.parse_args()
+    if args.commands is not None:
+        print(json.dumps(_commands(args.commands, args.tasks, args.rounds), indent=2))
+        return
     ticks_run = tuple(t for t in args.ticks.split(",") if t)
     if not ticks_run or any(t not in TICKS for t in ticks_run):
         parser.error(f"--ticks: a comma-separated choice of {', '.join(TICKS)}")
