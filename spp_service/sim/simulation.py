@@ -398,6 +398,40 @@ def _placed(cell: Cell, robot_id: str, h_m: float, delta_rad: float, prune: bool
     return found
 
 
+_WORKLOADS: dict[tuple[object, ...], Workload] = {}
+_WORKLOADS_MAX = 256
+
+
+def _workload(spec: SimSpec, seed: int, work_ss: np.random.SeedSequence) -> Workload:
+    """:func:`make_workload` from the seed's first stream, kept for the next run in this
+    process of the same workload: the tasks and delays depend only on the cell, the moving
+    robots, the task count and the workload's knobs, not on the planner or the strategies
+    (an optimiser runs the same batches for every point it tries). Its arrays are read
+    only."""
+    key = (
+        spec.cell.model_dump_json(),
+        tuple(r.robot_id for r in spec.robots),
+        spec.tasks_per_robot,
+        spec.tick_s,
+        spec.ball_radius_rad,
+        spec.ball_scale,
+        spec.delay_max_s,
+        spec.step.h_m,
+        spec.step.delta_rad,
+        seed,
+    )
+    found = _WORKLOADS.get(key)
+    if found is None:
+        found = make_workload(spec, np.random.default_rng(work_ss))
+        for w in found.robots:
+            w.ends.setflags(write=False)
+            w.delay_ticks.setflags(write=False)
+        if len(_WORKLOADS) >= _WORKLOADS_MAX:
+            _WORKLOADS.clear()
+        _WORKLOADS[key] = found
+    return found
+
+
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
     """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order)."""
     cell = spec.cell
@@ -472,7 +506,7 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     work_ss, order_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = _workload(spec, int(seed), work_ss)
     order_rng = np.random.default_rng(order_ss)
     cell = spec.cell
     ids = tuple(r.robot_id for r in spec.robots)
