@@ -804,12 +804,8 @@ def _run_compiled(
         # robots deciding before it this tick leave alone), then the tick runs compiled: a
         # leg just started is never given up (its deadline is at least one tick away).
         # Only the robots that start or give up a task: _begin leaves the others alone.
-        acting = [
-            i
-            for i in perms[p].tolist()
-            if not (done[i] or barrier[i])
-            and (planned[i] >= deadline * direct[i] if moving[i] else waiting[i] <= 0)
-        ]
+        due = ~(done | barrier) & np.where(moving, planned >= deadline * direct, waiting <= 0)
+        acting = [i for i in perms[p].tolist() if due[i]]
         to_objects(acting)
         for i in acting:
             _begin(spec, robots[i], k, records)
