@@ -8,6 +8,7 @@ import json
 import pytest
 
 from spp_service.cli import epf_stats
+from spp_service.cli.common import configure_logging
 
 
 def _run(argv: list[str]) -> int:
@@ -38,3 +39,27 @@ def test_nmin_bad_parameter_is_named_on_stderr(capsys: pytest.CaptureFixture[str
     captured = capsys.readouterr()
     assert captured.out == ""
     assert "alpha must be in the open interval (0, 1), got 1.3" in captured.err
+
+
+def test_optimize_refuses_robots_that_make_no_problem_2(
+    capsys: pytest.CaptureFixture[str], tmp_path: object
+) -> None:
+    out = f"{tmp_path}/table.json"
+    argv = ["optimize", "--cell", "line-6", "--problem", "2", "--robots", "r1,r6", "--out", out]
+    assert _run([*argv, "--workers", "1"]) == 2
+    assert "interact" in capsys.readouterr().err
+
+
+def test_optimize_moves_the_named_robots_of_a_cell_of_six(
+    capsys: pytest.CaptureFixture[str], tmp_path: object
+) -> None:
+    configure_logging()  # as spp's main does: logs on stderr, results on stdout
+    out = f"{tmp_path}/table.json"
+    argv = ["optimize", "--cell", "line-6", "--problem", "2", "--robots", "r1,r4"]
+    argv += ["--tasks", "2", "--batch-tasks", "2", "--manual", "--finished", "rest"]
+    assert _run([*argv, "--out", out, "--workers", "1", "--json"]) == 0
+    document = json.loads(capsys.readouterr().out)
+    assert document["robots"] == ["r1", "r4"]
+    assert [e["robot"] for e in document["entries"]] == ["r1", "r4"]
+    assert "--robots r1,r4" in document["created_by"]
+    assert "--finished rest" in document["created_by"]
