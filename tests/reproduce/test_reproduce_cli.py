@@ -34,6 +34,18 @@ def test_the_six_arm_cell_runs_with_its_shipped_table() -> None:
     assert choices["r2"]["problem"] == "p3" and choices["r2"]["case"] == "r1+r3+r5"
 
 
+def test_the_finished_robots_rest_by_default_and_stay_when_asked() -> None:
+    argv = ["reproduce", "cell", "--cell", "line-6", "--tasks", "1", "--no-pairs"]
+    argv += ["--workers", "1", "--json", "--quiet"]
+    status, rest = _run(argv)
+    assert status == 0 and rest["finished"] == "rest"
+    status, stay = _run([*argv, "--finished", "stay"])
+    assert status == 0 and stay["finished"] == "stay"
+    # the same one task each; resting adds the legs to the rest posture
+    assert [r["robot_tasks"] for r in rest["rows"]] == [6, 6]
+    assert all(a["ticks"] > b["ticks"] for a, b in zip(rest["rows"], stay["rows"], strict=True))
+
+
 def test_a_cell_without_a_table_is_refused(tmp_path: Path) -> None:
     status, _ = _run(["reproduce", "cell", "--cell", "ring-8", "--tasks", "1", "--json", "--quiet"])
     assert status == 2
