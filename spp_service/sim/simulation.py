@@ -36,6 +36,12 @@ own random delay before each task) or ``synchronous`` (test i starts for
 every robot at the same tick, after all have finished test i-1 and one
 common random delay): the robots then leave their tables together and cross.
 
+After its last task a robot stays where that task ended, or with
+``SimSpec.park`` goes to its rest posture (:func:`.workload.rest_posture`,
+the arm upright over its base), planned as one more leg with its own planner
+(not a task: no record; given up at the same deadline, when it stays where it
+stands); it is done when the leg ends. The run ends when every robot is done.
+
 An overlap is never a fault: it is a safety defect, counted apart by the audit.
 
 The batch function :func:`run_batch` is pure: a frozen :class:`SimSpec` and
@@ -49,7 +55,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -90,6 +96,7 @@ from spp_service.sim.workload import (
     RobotWorkload,
     Workload,
     make_robot_workload,
+    rest_posture,
 )
 
 Array = NDArray[np.float64]
@@ -164,6 +171,8 @@ class SimSpec:
         prune: leave far peers and boxes out of each tick's scene. The pruning
             is exact (it never changes a decision, see :class:`_Placed` and
             :func:`run_batch`); ``False`` exists to test that claim.
+        park: a robot that has done its tasks goes to its rest posture
+            (module docstring); ``False``: it stays at its last task end.
     """
 
     cell: Cell
@@ -181,6 +190,7 @@ class SimSpec:
     keep_trajectory: bool = False
     audit: bool = True
     prune: bool = True
+    park: bool = False
 
     def __post_init__(self) -> None:
         ids = [r.robot_id for r in self.robots]
@@ -371,6 +381,57 @@ class _Placed:
         return np.array([self.yaw_rad])
 
 
+_PLACED: dict[tuple[str, str, float, float, bool], _Placed] = {}
+_PLACED_MAX = 64
+
+
+def _placed(cell: Cell, robot_id: str, h_m: float, delta_rad: float, prune: bool = True) -> _Placed:
+    """:meth:`_Placed.of`, kept for the next run in this process on a cell of the same content
+    (an optimiser's batches and rows run the same cells again and again; a pool's worker gets
+    each batch's cell as a new object). A _Placed is read only, its caches are the scenes'."""
+    key = (cell.model_dump_json(), robot_id, float(h_m), float(delta_rad), bool(prune))
+    found = _PLACED.get(key)
+    if found is None:
+        if len(_PLACED) >= _PLACED_MAX:
+            _PLACED.clear()
+        found = _PLACED[key] = _Placed.of(cell, robot_id, h_m, delta_rad, prune=prune)
+    return found
+
+
+_WORKLOADS: dict[tuple[object, ...], Workload] = {}
+_WORKLOADS_MAX = 256
+
+
+def _workload(spec: SimSpec, seed: int, work_ss: np.random.SeedSequence) -> Workload:
+    """:func:`make_workload` from the seed's first stream, kept for the next run in this
+    process of the same workload: the tasks and delays depend only on the cell, the moving
+    robots, the task count and the workload's knobs, not on the planner or the strategies
+    (an optimiser runs the same batches for every point it tries). Its arrays are read
+    only."""
+    key = (
+        spec.cell.model_dump_json(),
+        tuple(r.robot_id for r in spec.robots),
+        spec.tasks_per_robot,
+        spec.tick_s,
+        spec.ball_radius_rad,
+        spec.ball_scale,
+        spec.delay_max_s,
+        spec.step.h_m,
+        spec.step.delta_rad,
+        seed,
+    )
+    found = _WORKLOADS.get(key)
+    if found is None:
+        found = make_workload(spec, np.random.default_rng(work_ss))
+        for w in found.robots:
+            w.ends.setflags(write=False)
+            w.delay_ticks.setflags(write=False)
+        if len(_WORKLOADS) >= _WORKLOADS_MAX:
+            _WORKLOADS.clear()
+        _WORKLOADS[key] = found
+    return found
+
+
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
     """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order)."""
     cell = spec.cell
@@ -379,7 +440,7 @@ def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
         pl = cell.placement(r.robot_id)
         tables = tuple(pl.tables[:2])
         spots = [cell.spot(r.robot_id, t) for t in tables]
-        scene = _Placed.of(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
+        scene = _placed(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
             Capsules.empty()
         )
         robots.append(
@@ -417,6 +478,17 @@ class _Robot:
     at_barrier: bool = False  # synchronous start: finished, waiting for the others
     still_ticks: int = 0  # potential fields: consecutive ticks with a vanishing step
     stuck: bool = False
+    parking: bool = False  # every task done, the leg to the rest posture next or under way
+    rest: Array | None = None  # the rest posture (SimSpec.park)
+
+    @property
+    def goal(self) -> Array:
+        """The goal of the task under way (or next), or the rest posture when parking."""
+        if self.parking:
+            assert self.rest is not None
+            return self.rest
+        goal: Array = self.work.ends[self.task + 1]
+        return goal
 
 
 def run_batch(spec: SimSpec, seed: int) -> BatchResult:
@@ -434,13 +506,14 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     work_ss, order_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = _workload(spec, int(seed), work_ss)
     order_rng = np.random.default_rng(order_ss)
     cell = spec.cell
     ids = tuple(r.robot_id for r in spec.robots)
     radii = np.asarray(cell.robot.radii_m, dtype=np.float64)
+    rest = rest_posture(cell.robot) if spec.park else None
     robots = [
-        _Robot(spec=r, work=w, q=w.ends[0].copy(), waiting=int(w.delay_ticks[0]))
+        _Robot(spec=r, work=w, q=w.ends[0].copy(), waiting=int(w.delay_ticks[0]), rest=rest)
         for r, w in zip(spec.robots, workload.robots, strict=True)
     ]
     if spec.start is StartMode.SYNCHRONOUS:
@@ -448,9 +521,7 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
     records: list[TaskRecord] = []
     trajectory: list[Array] = [np.stack([r.q for r in robots])]
     n = len(robots)
-    placed = [
-        _Placed.of(cell, rid, spec.step.h_m, spec.step.delta_rad, prune=spec.prune) for rid in ids
-    ]
+    placed = [_placed(cell, rid, spec.step.h_m, spec.step.delta_rad, spec.prune) for rid in ids]
     # A peer farther than this from a robot at the start of a tick cannot change its
     # decision: candidates move at most L·Δ, the peer's command at most L·Δ too, and the
     # planner compares with h (the potential field with its influence distance ρ0).
@@ -624,9 +695,10 @@ def _run_compiled(
     records: list[TaskRecord],
     trajectory: list[Array],
 ) -> int:
-    """:func:`_run_fused` with its eventless ticks in :func:`.compiled_loop.run_ticks`; the
-    ticks with a task's start or expiry, and the arrivals' records, in Python with the
-    very code of :func:`_run_fused`. Returns the ticks run (the trajectory is appended)."""
+    """:func:`_run_fused` with every tick in :func:`.compiled_loop.run_ticks`; the starts
+    and expiries of tasks before a tick (:func:`_begin`) and the arrivals' records after
+    it in Python with the very code of :func:`_run_fused`. Returns the ticks run (the
+    trajectory is appended)."""
     n = len(robots)
     caps = np.empty((4, n, *caps_now[0][0].shape))
     caps[0] = np.stack([c[0] for c in caps_now])
@@ -645,8 +717,13 @@ def _run_compiled(
     sub = np.zeros((n, 22))
     min_clear = np.full(n, math.inf)
 
-    def to_arrays() -> None:
-        for i, rob in enumerate(robots):
+    # The arrays hold every robot's state while the compiled loop runs; a robot's object is
+    # brought up to date (to_objects) before Python reads it and written back after.
+    everyone = list(range(n))
+
+    def to_arrays(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
             q[i] = rob.q
             waiting[i] = rob.waiting
             moving[i], done[i], barrier[i] = rob.moving, rob.done, rob.at_barrier
@@ -664,8 +741,9 @@ def _run_compiled(
             if leg.subspace is not None:
                 sub[i] = leg.subspace.packed
 
-    def to_objects() -> None:
-        for i, rob in enumerate(robots):
+    def to_objects(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
             rob.q = q[i].copy()
             rob.waiting = int(waiting[i])
             rob.arrived = bool(arrived[i])
@@ -693,15 +771,16 @@ def _run_compiled(
     traj = np.empty((max(64, 16 * n), n, q.shape[1]))
     traj[0] = trajectory[0]
     k = 0
-    to_arrays()
+    to_arrays(everyone)
     rule = spec.faults
+    deadline = float(rule.deadline_factor)
     while True:
         code, k, p = compiled_loop.run_ticks(
             k, p, perms, traj, q, waiting, moving, done, barrier, arrived, planned, direct,
             went_around, dir_changed, local_dir, fault_dir, fault_slow, sub, min_clear,
             peers_min, gaps, caps, flags, radii, robot_packed, sites, boxes, counts, tops,
             margins, reach, spec.step.delta_rad, spec.step.h_m, float(rule.slow_factor),
-            float(rule.deadline_factor),
+            deadline,
         )  # fmt: skip
         if code == compiled_loop.DONE:
             break
@@ -713,40 +792,24 @@ def _run_compiled(
             bigger[: k + 1] = traj[: k + 1]
             traj = bigger
             continue
-        to_objects()
         if code == compiled_loop.ARRIVED:
-            for rob in robots:
-                if rob.arrived:
-                    _finish_task(spec, rob, k, arrived=True, records=records)
-            to_arrays()
+            landed = np.flatnonzero(arrived).tolist()
+            to_objects(landed)
+            for i in landed:
+                _finish_task(spec, robots[i], k, arrived=True, records=records)
+            to_arrays(landed)
             continue
-        # a tick with a task's start or expiry: _run_fused's tick, in Python
-        has_next, near = flags
-        q_now = [r.q for r in robots]
-        q_next: list[Array] = [qq.copy() for qq in q_now]
-        for i in perms[p].tolist():
-            np.less_equal(gaps[i], reach, out=near)
-            near[i] = False
-            q_next[i] = _decide(spec, robots[i], k, placed[i], i, [], [], [], [], records, fused[i])
-        p += 1
-        moved = has_next.nonzero()[0].tolist()
-        for i, rob in enumerate(robots):
-            rob.q = q_next[i]
-        if moved:
-            for i in moved:
-                caps[0, i] = caps[2, i]
-                caps[1, i] = caps[3, i]
-            has_next[:] = False
-            gaps[:] = compiled.pairwise_clearance(caps[0], caps[1], radii)
-            peers_min[:] = gaps.min(axis=1)
-        for i, rob in enumerate(robots):
-            if rob.moving or rob.arrived:
-                rob.min_clearance = min(rob.min_clearance, float(peers_min[i]))
-            if rob.arrived:
-                _finish_task(spec, rob, k + 1, arrived=True, records=records)
-        traj[k + 1] = np.array(q_next)
-        k += 1
-        to_arrays()
+        # A tick with a task's start or expiry: what _decide does before its step, in the
+        # tick's order (a robot's start and expiry read only its own state, which the
+        # robots deciding before it this tick leave alone), then the tick runs compiled: a
+        # leg just started is never given up (its deadline is at least one tick away).
+        # Only the robots that start or give up a task: _begin leaves the others alone.
+        due = ~(done | barrier) & np.where(moving, planned >= deadline * direct, waiting <= 0)
+        acting = [i for i in perms[p].tolist() if due[i]]
+        to_objects(acting)
+        for i in acting:
+            _begin(spec, robots[i], k, records)
+        to_arrays(acting)
     trajectory[1:] = list(traj[1 : k + 1])
     return k
 
@@ -861,7 +924,7 @@ def _runner(spec: SimSpec) -> LegRunner:
 
 
 def _start_task(spec: SimSpec, rob: _Robot, k: int) -> None:
-    goal = rob.work.ends[rob.task + 1]
+    goal = rob.goal
     rob.moving = True
     runner = _runner(spec)
     rob.leg = runner.start(rob.q, goal, k)
@@ -878,6 +941,11 @@ def _finish_task(
 ) -> None:
     leg = rob.leg
     assert leg is not None
+    if rob.parking:  # the leg to the rest posture: no task, no record
+        rob.moving = rob.arrived = rob.parking = False
+        rob.leg = None
+        rob.done = True
+        return
     ticks = end_tick - leg.start_tick
     causes = _runner(spec).causes(leg, ticks, arrived, stuck=rob.stuck)
     h = spec.step.h_m
@@ -906,12 +974,34 @@ def _finish_task(
     rob.leg = None
     rob.task += 1
     if rob.task >= w.tasks:
-        rob.done = True
+        if spec.park:
+            rob.parking = True
+            rob.waiting = 0
+        else:
+            rob.done = True
     elif spec.start is StartMode.SYNCHRONOUS:
         rob.at_barrier = True
         rob.waiting = 0
     else:
         rob.waiting = int(w.delay_ticks[rob.task])
+
+
+def _begin(spec: SimSpec, rob: _Robot, k: int, records: list[TaskRecord]) -> None:
+    """What :func:`_decide` does at tick k before the robot's step: its next task's start
+    after the delay, the expiry of the task under way (recorded) and the next one's start.
+    A robot left waiting keeps its count: the tick decrements it."""
+    if rob.done or rob.at_barrier:
+        return
+    if not rob.moving:
+        if rob.waiting > 0:
+            return
+        _start_task(spec, rob, k)
+    assert rob.leg is not None
+    if _runner(spec).expired(rob.leg):
+        _finish_task(spec, rob, k, arrived=False, records=records)
+        if rob.done or rob.at_barrier or rob.waiting > 0:
+            return
+        _start_task(spec, rob, k)
 
 
 def _decide(
@@ -957,7 +1047,7 @@ def _decide(
     if fused is not None:
         return _decide_fused(spec, rob, leg, runner, place, fused)
     scene = place.scene(_obstacles(near, caps_now, caps_next, tiled_radii), caps_now[i])
-    goal = rob.work.ends[rob.task + 1]
+    goal = rob.goal
     if spec.planner is PlannerKind.STRATEGY:
         res = runner.step(leg, rob.q, scene).result
         rob.arrived = res.arrived
@@ -1010,3 +1100,29 @@ def _decide_fused(
     runner.record(leg, StepResult(q_next, COMPILED_BEHAVIOUR[code], clearance, direction, arrived))
     rob.arrived = arrived
     return q_next
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the simulator's own kernels: the strategy tick
+    loop (:mod:`.compiled_loop`, :mod:`.compiled_tick`), the fields' motion test
+    (:mod:`.compiled_field`) and the audit's, by one-task runs of the strategy planner
+    (staggered and synchronous starts) and of both potential fields on the paper's
+    three-robot cell (about a second on a warm cache; a cold one compiles for a minute
+    or two of CPU)."""
+    from spp_service.model.cell import load_cell
+    from spp_service.planner.params import derive_step_params
+    from spp_service.planner.subspace import STRATEGIES
+
+    cell = load_cell("paper-1.1")
+    strategies = (STRATEGIES["fold"], STRATEGIES["fold-r2"], STRATEGIES["fold-r2"])
+    base = SimSpec(
+        cell=cell,
+        robots=tuple(RobotSpec(f"r{i + 1}", s) for i, s in enumerate(strategies)),
+        tasks_per_robot=1,
+        step=derive_step_params(cell.robot),
+    )
+    run_batch(base, 1)  # staggered starts: the compiled loop
+    run_batch(replace(base, start=StartMode.SYNCHRONOUS), 1)  # each decision from Python
+    for planner in (PlannerKind.POTENTIAL_FIELDS, PlannerKind.POTENTIAL_FIELDS_CENTRAL):
+        fields = tuple(RobotSpec(r.robot_id) for r in base.robots)
+        run_batch(SimSpec(cell=cell, robots=fields, planner=planner, tasks_per_robot=1), 1)
