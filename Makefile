@@ -33,7 +33,9 @@ $(STAMP): pyproject.toml $(LOCK)
 # files, so an edit of one compiles again here, not in every process the
 # tests start.
 WARM := $(VENV)/.compiled
-JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py
+JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py \
+	spp_service/sim/compiled_loop.py spp_service/sim/compiled_tick.py \
+	spp_service/sim/compiled_field.py spp_service/sim/audit.py
 WARM_PARTS := $(VENV)/.compiled-evaluation $(VENV)/.compiled-step
 $(WARM): $(WARM_PARTS)
 	touch $(WARM)

@@ -32,7 +32,12 @@ settings.load_profile("spp")
 
 ROOT = Path(__file__).resolve().parents[1]
 
-_WARM_UP = "from spp_service.planner import static_run; static_run.warm_up([{part!r}])"
+#: One part compiled per process, as the Makefile's step does (the simulator's kernels
+#: after the planner's step part: the two processes take about as long).
+_WARM_UP = (
+    "from spp_service.service import warmup; warmup.warm_part({part!r}); "
+    "{part!r} == 'step' and warmup.warm_part('simulator')"
+)
 #: pytest's cache entry: :func:`_compiled_key` when the planner was last compiled or loaded.
 _COMPILED_KEY = "spp/compiled-planner"
 
