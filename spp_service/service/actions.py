@@ -52,10 +52,13 @@ class RelayEstop:
 
 @dataclass(frozen=True)
 class SendWaypoint:
-    """Command the arm to ``q`` (rad) in ``duration_s``; report with ``moved``."""
+    """Command the arm to ``q`` (rad) in ``duration_s``; report with ``moved``,
+    ``skipped`` or ``unsent``. ``epoch``: the controller's restart points when it was
+    planned (one queued across a restart point is stale and never sent)."""
 
     q: Array
     duration_s: float
+    epoch: int = 0
 
 
 @dataclass(frozen=True)

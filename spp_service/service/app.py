@@ -12,8 +12,10 @@ what systemd sees is :mod:`spp_service.service.supervision`.
 One lifecycle (:meth:`Service.run`): an :class:`contextlib.AsyncExitStack`
 opens the journal (on its own thread, the only one that touches SQLite), the
 arm and Zenoh in that order, and a :class:`asyncio.TaskGroup` nested in it
-runs the tasks ``tick`` (absolute deadlines; the state goes out before the
-line is used), ``driver`` (reconnects after a link fault, with backoff),
+runs the tasks ``tick`` (absolute deadlines; the state goes out first, the
+line actions are handed to ``line`` and never waited for), ``line`` (the
+courier: the only task that uses the serial line,
+:mod:`spp_service.service.courier`), ``driver`` (reconnects after a link fault, with backoff),
 ``notify`` (systemd READY/STATUS) and ``stopper`` (ends the group on
 :meth:`Service.request_stop`). Whatever ends the group, the stack unwinds in
 one order: the arm stopped, the liveliness token withdrawn, Zenoh closed, the
@@ -37,6 +39,7 @@ from spp_service.service.arm import Arm, ArmFaultError
 from spp_service.service.arm_link import ArmLink
 from spp_service.service.config import ServiceConfig
 from spp_service.service.controller import RobotController
+from spp_service.service.courier import LineStats
 from spp_service.service.executor import LINE_ACTIONS, Executor
 from spp_service.service.inbound import bridge_handlers
 from spp_service.service.journal import Journal, JournalThread
@@ -131,6 +134,11 @@ class Service:
             update={"serial_bytes_last": bytes_, "serial_s_last": seconds}
         )
 
+    @property
+    def line_stats(self) -> LineStats:
+        """The line's lateness (the courier's counts; ticks held: ``controller.stats``)."""
+        return self._run.courier.stats
+
     async def run(self) -> None:
         """Run until :meth:`request_stop`; raises ServiceError when startup fails."""
         try:
@@ -142,6 +150,7 @@ class Service:
                     async with asyncio.TaskGroup() as tg:
                         self._run.start(tg)
                         tg.create_task(self._tick_task(), name="tick")
+                        tg.create_task(self._run.courier_forever(), name="line")
                         tg.create_task(self._run.reconnect_forever(), name="driver")
                         tg.create_task(self._notify_task(), name="notify")
                         tg.create_task(self._stopper_task(), name="stopper")
@@ -235,9 +244,10 @@ class Service:
                 started = time.perf_counter()
                 actions = self.controller.tick(woke, deadline)
                 self._run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
+                # the line's courier carries the line actions out: the tick never waits
+                self._run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])
                 compute_s = max(0.0, time.perf_counter() - started)
                 clock.record_compute(compute_s)
-                await self._run.line([a for a in actions if isinstance(a, LINE_ACTIONS)])
                 self._serial_last = self._link.take_usage()
                 self._run.tick_done(
                     compute_s, woke - deadline, clock.overruns, self._serial_last, loop.time()

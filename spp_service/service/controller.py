@@ -60,6 +60,9 @@ log = structlog.get_logger(__name__)
 
 #: A tick that wakes this many periods late was paused (SIGSTOP, a clock jump).
 PAUSE_TICKS = 2.0
+#: Waypoints handed to the line and not yet reported back (one being sent, one queued)
+#: beyond which a tick plans nothing and holds at the last command.
+LINE_DEPTH = 2
 
 _Then = Callable[[bool, object, str | None], None]
 
@@ -81,6 +84,8 @@ class ControllerStats:
 
     targets_refused: int = 0
     waypoints_skipped: int = 0
+    waypoints_unsent: int = 0  #: handed to the line, never sent (a stop, a fault, a restart)
+    line_holds: int = 0  #: ticks that planned nothing: the line still had a waypoint queued
     reads_failed: int = 0
     confirmations: int = 0
     aborts: int = 0
@@ -161,6 +166,8 @@ class RobotController:
         self._then: dict[int, _Then] = {}
         self._out: list[act.Action] = []
         self._now = 0.0
+        self.line_out = 0  # waypoints handed to the line, not yet reported back
+        self.epoch = 0  # restart points so far: a waypoint planned before one is stale
 
     # --- helpers ----------------------------------------------------------------------
 
@@ -221,7 +228,10 @@ class RobotController:
 
     def _restart_point(self, forget: bool = False, resync: bool = True) -> None:
         """The arm's position must be confirmed again before any move (``forget``: the
-        arm was homed; ``resync``: the reading check forgets the previous reading)."""
+        arm was homed; ``resync``: the reading check forgets the previous reading).
+        Waypoints planned before it and still queued for the line are stale
+        (:meth:`may_send`)."""
+        self.epoch += 1
         self.confirmation.restart()
         if forget:  # homed: the previous position says nothing about the new one
             self.confirmation = Confirmation(self._lower, self._upper, self._speed)
@@ -454,6 +464,7 @@ class RobotController:
     def moved(self, now: float, reading: Reading | None) -> list[act.Action]:
         """A waypoint was sent; ``reading`` came with it (or None)."""
         self._now = now
+        self._line_done()
         self._use(reading, now)
         return self._take()
 
@@ -462,10 +473,34 @@ class RobotController:
         goes: hold, confirm where it stands, and restart the waypoints there (the job
         goes on)."""
         self._now = now
+        self._line_done()
         self.stats.waypoints_skipped += 1
         log.warning("tick.waypoint_skipped", reason=why)
         self._restart_point()
         return self._take()
+
+    def may_send(self, waypoint: act.SendWaypoint) -> bool:
+        """Whether a waypoint queued for the line may still go out: planned since the
+        last restart point (so from a command that went out or is queued before it)
+        and the robot may move. The line asks just before it sends; a False is
+        followed by :meth:`unsent`."""
+        return waypoint.epoch == self.epoch and self.safety.may_move
+
+    def unsent(self, now: float, waypoint: act.SendWaypoint, why: str) -> list[act.Action]:
+        """A waypoint handed to the line was never sent (:meth:`may_send` said no, the
+        line was gone, or a newer one came while one was still queued). If no restart
+        point came since it was planned, the last command is not where the arm goes:
+        a restart point, as :meth:`skipped`."""
+        self._now = now
+        self._line_done()
+        self.stats.waypoints_unsent += 1
+        if waypoint.epoch == self.epoch:
+            log.warning("tick.waypoint_unsent", reason=why)
+            self._restart_point()
+        return self._take()
+
+    def _line_done(self) -> None:
+        self.line_out = max(0, self.line_out - 1)
 
     def read_failed(self, now: float, message: str) -> list[act.Action]:
         """A reading could not be taken (a garbled line the driver gave up on, no fault
@@ -932,6 +967,8 @@ class RobotController:
         if not isinstance(line, act.SendWaypoint):
             self._clearance = _finite_or_none(self.planner.clearance(q_next, view))
         self._publish_state(q_next)
+        if isinstance(line, act.SendWaypoint):
+            self.line_out += 1
         if line is not None:
             self._out.append(line)
         self.tick_index += 1
@@ -985,6 +1022,12 @@ class RobotController:
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first
+        if self.line_out >= LINE_DEPTH:
+            # the line is still sending one waypoint and has the next queued: plan
+            # nothing (a target is planned from a command that is on its way), ask
+            # nothing of the line, hold at the last command
+            self.stats.line_holds += 1
+            return moving, hold, None
         leg = self.planner.leg
         if leg is None:
             task = f"{self._at_table or '*'}->{active.table}"
@@ -1041,7 +1084,7 @@ class RobotController:
                 self._at_table = active.pick
             self._advance(active, active.arrived())
         q_next = self.waypoints.next(target)
-        return mode, q_next, act.SendWaypoint(q_next, self.period_s)
+        return mode, q_next, act.SendWaypoint(q_next, self.period_s, self.epoch)
 
     def _settle(self) -> None:
         """At a spot (after a fresh reading): grip once the arm is really there."""

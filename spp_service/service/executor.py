@@ -4,8 +4,10 @@
 :class:`~spp_service.service.controller.RobotController` method returned and
 does them: puts on Zenoh, replies, journal calls on the journal's own thread
 (submitted in order, reported back as events), the abort (never behind the
-arm's lock), a reset's reconnect, and the tick's serial exchanges
-(:meth:`Executor.line`), the reconnects after a link fault
+arm's lock), a reset's reconnect, and the tick's serial exchanges: handed to
+the line's courier (:meth:`Executor.submit_line`, never waited for; one task,
+:meth:`Executor.courier_forever`, carries them out with :meth:`Executor.line`),
+the reconnects after a link fault
 (:meth:`Executor.reconnect_forever`), feeding every outcome back to the
 controller. No decision is taken here.
 
@@ -13,7 +15,10 @@ The metrics (:class:`~spp_service.metrics.ServiceMetrics`) are counted here
 too, where the actions are carried out: every event put, every ``busy``
 reply, every driver fault (``driver_<kind>``), and once a tick
 (:meth:`Executor.tick_done`) the tick's times, the mode, the queue, the
-serial line's use and the peers' ages.
+serial line's use and the peers' ages; the line's lateness
+(:class:`~spp_service.service.courier.LineStats`, the controller's
+``line_holds`` and ``waypoints_unsent``) as ``spp_line_*`` counters in the same
+registry.
 """
 
 from __future__ import annotations
@@ -23,13 +28,15 @@ from collections.abc import Awaitable, Callable, Coroutine, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import structlog
+from prometheus_client import Counter
 
 from spp_service.errors import ServiceError
 from spp_service.metrics import ServiceMetrics
 from spp_service.service import actions as act
 from spp_service.service.arm import Arm, ArmFaultError, Array, Reading, WaypointSkippedError
 from spp_service.service.arm_link import ArmLink
-from spp_service.service.controller import RobotController
+from spp_service.service.controller import ControllerStats, RobotController
+from spp_service.service.courier import LineAction, LineCourier
 from spp_service.service.intake import Intake, take_job
 from spp_service.service.journal import Journal, JournalThread
 from spp_service.service.retry import Backoff
@@ -38,7 +45,7 @@ from spp_service.wire import messages as msg
 
 log = structlog.get_logger(__name__)
 
-#: Actions that use the serial line: only the tick carries them out.
+#: Actions that use the serial line: only the line's courier carries them out.
 LINE_ACTIONS = (act.SendWaypoint, act.ReadArm, act.Grip)
 _LINE = LINE_ACTIONS
 #: First pause between reconnection attempts after a driver fault, s (doubles to 4 s).
@@ -72,6 +79,8 @@ class Executor:
         self.tasks: asyncio.TaskGroup | None = None
         self.deferred: list[act.Action] = []
         self.reconnects: asyncio.Queue[int] = asyncio.Queue()
+        self.courier = LineCourier(self._carry, self._drop, _loop_time)
+        self._line_metrics = _LineMetrics(self.metrics)
 
     def start(self, tasks: asyncio.TaskGroup) -> None:
         """The tasks run: carry out what waited for them."""
@@ -215,19 +224,50 @@ class Executor:
                 self.do(self.controller.connected(ticket, loop.time(), opened, None))
                 break
 
+    def submit_line(self, actions: Sequence[act.Action]) -> None:
+        """Hand the tick's line actions to the courier; never waits for the line."""
+        for action in actions:
+            if isinstance(action, _LINE):
+                self.courier.submit(action)
+
+    async def courier_forever(self) -> None:
+        """The ``line`` task: the courier, the only caller of the line's exchanges."""
+        await self.courier.run()
+
+    async def _carry(self, action: LineAction) -> None:
+        await self.line([action])
+
+    def _drop(self, action: LineAction, why: str) -> None:
+        """A line action that will never be carried out, reported to the controller."""
+        ctl = self.controller
+        now = _loop_time()
+        if isinstance(action, act.SendWaypoint):
+            self.do(ctl.unsent(now, action, why))
+        elif isinstance(action, act.ReadArm):
+            self.do(ctl.read(now, None, action.purpose))
+        else:
+            self.do(ctl.gripped(now, action.job_id, False))
+
     async def line(self, actions: Sequence[act.Action]) -> None:
-        """The tick's serial exchanges (after the state went out), and what follows them."""
+        """Serial exchanges, in order (the courier's, after the state went out), and
+        what follows them. Every waypoint is reported back exactly once: ``moved``,
+        ``skipped`` (the driver's gap) or ``unsent`` (not sent: a restart point
+        since it was planned, the robot may not move, a line fault)."""
         ctl = self.controller
         loop = asyncio.get_running_loop()
         for action in actions:
             try:
                 if isinstance(action, act.SendWaypoint):
-                    if not ctl.safety.may_move:  # an e-stop or a fault came meanwhile
+                    if not ctl.may_send(action):  # a stop, a fault or a restart point came
+                        self.do(ctl.unsent(loop.time(), action, "not sent: may not move"))
                         continue
                     try:
                         reading = await self.link.exchange(_mover(action.q, action.duration_s))
                     except WaypointSkippedError as exc:
                         more = ctl.skipped(loop.time(), str(exc))
+                    except ArmFaultError:
+                        self.do(ctl.unsent(loop.time(), action, "a line fault"))
+                        raise
                     else:
                         more = ctl.moved(loop.time(), reading)
                 elif isinstance(action, act.ReadArm):
@@ -271,6 +311,7 @@ class Executor:
         metrics.set_mode(str(ctl.mode))
         metrics.serial(usage[0], usage[1], ctl.period_s)
         metrics.set_queue_depth(len(ctl.queue))
+        self._line_metrics.sync(self.courier.stats.waypoints_waited, ctl.stats)
         if self.bridge is not None:
             metrics.sync_admission_busy(self.bridge.refused_busy)
         for robot, peer in ctl.peers.peers.items():
@@ -284,6 +325,38 @@ class Executor:
         if peer is None or peer.received != received or peer.state is None:
             return
         self.metrics.peer_state(robot, 0.0, wall_now - peer.state.stamp)
+
+
+def _loop_time() -> float:
+    return asyncio.get_running_loop().time()
+
+
+class _LineMetrics:
+    """The line's lateness as counters in the service's registry: waypoints that
+    waited for the line, ticks that held because the line had one queued, waypoints
+    handed to the line and never sent."""
+
+    def __init__(self, metrics: ServiceMetrics) -> None:
+        r = metrics.registry
+        self._waited = Counter(
+            "spp_line_waypoints_waited", "Waypoints that found the line busy.", registry=r
+        )
+        self._held = Counter(
+            "spp_line_ticks_held", "Ticks that planned nothing: the line was full.", registry=r
+        )
+        self._unsent = Counter(
+            "spp_line_waypoints_unsent", "Waypoints handed to the line, never sent.", registry=r
+        )
+        self._seen = (0, 0, 0)
+
+    def sync(self, waited: int, stats: ControllerStats) -> None:
+        now = (waited, stats.line_holds, stats.waypoints_unsent)
+        for counter, before, after in zip(
+            (self._waited, self._held, self._unsent), self._seen, now, strict=True
+        ):
+            if after > before:
+                counter.inc(after - before)
+        self._seen = now
 
 
 def _log_late_failure(future: asyncio.Future[Any]) -> None:
