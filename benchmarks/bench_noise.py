@@ -10,7 +10,9 @@ long as its option says:
 
 1. ``noise`` (``--noise-s`` per rate of ``--rates``, default 1 % and 5 %): the
    given share of bytes garbled in both directions while jobs run. Jobs done
-   and failed, tick overruns (the service's tick clock), the service's mode
+   and failed, tick overruns (the tick's own work: the service's tick clock), the
+   line's lateness (waypoints that waited for the line, ticks held with the line
+   full, waypoints never sent), the service's mode
    and fault at the end, and how many ``A`` the controller heard after the
    fault latched (each open of the line writes ``A`` first: a reconnect loop
    shows as many).
@@ -247,6 +249,22 @@ class Soak:
         stats = self.service.tick_stats
         return 0 if stats is None else stats.overruns
 
+    def ticks(self) -> int:
+        stats = self.service.tick_stats
+        return 0 if stats is None else stats.ticks
+
+    def line(self) -> dict[str, float]:
+        """The line's lateness so far: waypoints that waited for the line, ticks that
+        held because the line had one queued, waypoints never sent, the longest wait."""
+        line, ctl = self.service.line_stats, self.service.controller.stats
+        return {
+            "waypoints_waited": line.waypoints_waited,
+            "ticks_held": ctl.line_holds,
+            "waypoints_unsent": ctl.waypoints_unsent,
+            "waypoints_skipped": ctl.waypoints_skipped,
+            "wait_s_max": round(line.wait_s_max, 3),
+        }
+
 
 def _first_abort(sim: SimController, since: float) -> float | None:
     return next((e.t for e in sim.trace(since) if e.kind == "abort"), None)
@@ -277,6 +295,7 @@ async def _noise(soak: Soak, rate: float, seconds: float, seed: int) -> dict[str
     await soak.keep_queued()
     await soak.wait_mode(lambda md: md is m.Mode.MOVING, 60)
     done0, failed0, over0 = soak.done, soak.failed, soak.overruns()
+    ticks0, line0 = soak.ticks(), soak.line()
     t0 = time.monotonic()
     sim.set_faults(garble_rate=rate, input_garble_rate=rate, seed=seed)
     latched_at: float | None = None
@@ -315,6 +334,8 @@ async def _noise(soak: Soak, rate: float, seconds: float, seed: int) -> dict[str
         "jobs_done": soak.done - done0,
         "jobs_failed": soak.failed - failed0,
         "overruns": soak.overruns() - over0,
+        "ticks": soak.ticks() - ticks0,
+        "line": {k: (v if k == "wait_s_max" else v - line0[k]) for k, v in soak.line().items()},
         "mode_at_end": str(soak.mode),
         "fault_at_end": soak.service.fault,
         "faulted_after_s": None if latched_at is None else latched_at - t0,

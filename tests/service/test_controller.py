@@ -101,6 +101,8 @@ class Rig:
     held_aborts: list[act.Abort] = field(default_factory=list)
     lose_waypoints: int = 0  # waypoints the line loses (the driver finds out after the call)
     gap: bool = False  # a lost waypoint the driver reports at the next waypoint call
+    slow_line: bool = False  # waypoints wait on the line until ``deliver`` (a busy courier)
+    on_line: list[act.SendWaypoint] = field(default_factory=list)
 
     # --- the shell's part -------------------------------------------------------------
 
@@ -145,6 +147,9 @@ class Rig:
             else:
                 self._journal(action)
         elif isinstance(action, act.SendWaypoint):
+            if self.slow_line:
+                self.on_line.append(action)
+                return
             before = self.arm.reading(self.now)
             if self.gap:  # as the driver does: nothing of this one is sent
                 self.gap = False
@@ -185,6 +190,21 @@ class Rig:
             self.run(ctl.journal_done(action.ticket, False, None, str(exc)))
         else:
             self.run(ctl.journal_done(action.ticket, True, result, None))
+
+    def deliver(self, skip: bool = False) -> None:
+        """The line takes the oldest waypoint it holds: sends it if the controller still
+        may (``may_send``), else reports it unsent; ``skip``: the driver's gap."""
+        action = self.on_line.pop(0)
+        ctl = self.ctl
+        if skip:
+            self.run(ctl.skipped(self.now, "an earlier waypoint did not reach the arm"))
+        elif not ctl.may_send(action):
+            self.run(ctl.unsent(self.now, action, "stale"))
+        else:
+            before = self.arm.reading(self.now)
+            self.sent.append(action.q.copy())
+            self.arm.q = action.q.copy()
+            self.run(ctl.moved(self.now, before))
 
     def release_journal(self) -> None:
         held, self.held_journal = self.held_journal, []
@@ -870,3 +890,68 @@ def test_a_line_that_garbles_is_not_reopened_until_a_reset(rig: Rig, kind: str) 
     rig.connect()
     rig.tick(2)
     assert rig.ctl.condition is Condition.READY
+
+
+# --- a line slower than the tick ----------------------------------------------------------
+
+
+def test_a_tick_plans_nothing_while_one_waypoint_is_sent_and_the_next_waits(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 3)
+    rig.slow_line = True
+    rig.tick(2)  # two waypoints handed to the line: one being sent, one queued
+    assert len(rig.on_line) == 2 and rig.ctl.line_out == 2
+    holds = rig.ctl.stats.line_holds
+    rig.tick(3)  # the line is full: nothing planned, the state says the last command
+    assert len(rig.on_line) == 2 and rig.ctl.stats.line_holds == holds + 3
+    assert np.allclose(rig.states[-1].q_cmd, rig.on_line[-1].q)
+    assert rig.mode is m.Mode.MOVING and rig.ctl.fault is None
+    rig.deliver()
+    rig.tick()  # room on the line: the next target, within Δ of the last one queued
+    assert len(rig.on_line) == 2 and rig.ctl.line_out == 2
+    delta = rig.ctl.waypoints.delta_rad
+    assert np.linalg.norm(rig.on_line[1].q - rig.on_line[0].q) <= delta + 1e-9
+    assert np.linalg.norm(rig.on_line[0].q - rig.sent[-1]) <= delta + 1e-9
+
+
+def test_a_waypoint_queued_behind_one_that_did_not_go_out_is_never_sent(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 3)
+    rig.slow_line = True
+    rig.tick(2)
+    stood = rig.arm.q.copy()
+    sent = len(rig.sent)
+    rig.deliver(skip=True)  # the first did not reach the arm: a restart point
+    assert rig.ctl.condition is Condition.CONFIRMING
+    assert not rig.ctl.may_send(rig.on_line[0])  # planned from the one that failed
+    rig.deliver()
+    assert len(rig.sent) == sent and rig.ctl.line_out == 0
+    assert rig.ctl.stats.waypoints_unsent == 1 and rig.ctl.stats.waypoints_skipped == 1
+    rig.slow_line = False
+    rig.until(lambda: len(rig.sent) > sent)  # confirmed where it stands, then on from there
+    assert np.linalg.norm(rig.sent[sent] - stood) <= rig.ctl.waypoints.delta_rad + 1e-9
+    rig.until(lambda: "done" in rig.kinds())
+    assert "failed" not in rig.kinds() and rig.ctl.fault is None
+
+
+def test_a_waypoint_dropped_by_the_line_is_a_restart_point(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 3)
+    rig.slow_line = True
+    rig.tick()
+    dropped = rig.on_line.pop()
+    rig.run(rig.ctl.unsent(rig.now, dropped, "the line was gone"))  # never sent, fresh
+    assert rig.ctl.condition is Condition.CONFIRMING and rig.ctl.line_out == 0
+
+
+def test_no_waypoint_queued_for_the_line_goes_out_after_an_estop(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 3)
+    rig.slow_line = True
+    rig.tick(2)
+    sent = len(rig.sent)
+    rig.estop(True)
+    assert rig.aborts[-1] == "estop"
+    rig.deliver()
+    rig.deliver()
+    assert len(rig.sent) == sent and rig.ctl.line_out == 0
