@@ -242,7 +242,8 @@ class Service:
                 deadline = await clock.wait()
                 woke = loop.time()
                 started = time.perf_counter()
-                actions = self.controller.tick(woke, deadline)
+                line_full = self._run.courier.full
+                actions = self.controller.tick(woke, deadline, line_full=line_full)
                 self._run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
                 # the line's courier carries the line actions out: the tick never waits
                 self._run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])

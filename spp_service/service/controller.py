@@ -60,9 +60,6 @@ log = structlog.get_logger(__name__)
 
 #: A tick that wakes this many periods late was paused (SIGSTOP, a clock jump).
 PAUSE_TICKS = 2.0
-#: Waypoints handed to the line and not yet reported back (one being sent, one queued)
-#: beyond which a tick plans nothing and holds at the last command.
-LINE_DEPTH = 2
 
 _Then = Callable[[bool, object, str | None], None]
 
@@ -166,7 +163,7 @@ class RobotController:
         self._then: dict[int, _Then] = {}
         self._out: list[act.Action] = []
         self._now = 0.0
-        self.line_out = 0  # waypoints handed to the line, not yet reported back
+        self._line_full = False  # this tick: the line has a waypoint waiting to go out
         self.epoch = 0  # restart points so far: a waypoint planned before one is stale
 
     # --- helpers ----------------------------------------------------------------------
@@ -464,7 +461,6 @@ class RobotController:
     def moved(self, now: float, reading: Reading | None) -> list[act.Action]:
         """A waypoint was sent; ``reading`` came with it (or None)."""
         self._now = now
-        self._line_done()
         self._use(reading, now)
         return self._take()
 
@@ -473,7 +469,6 @@ class RobotController:
         goes: hold, confirm where it stands, and restart the waypoints there (the job
         goes on)."""
         self._now = now
-        self._line_done()
         self.stats.waypoints_skipped += 1
         log.warning("tick.waypoint_skipped", reason=why)
         self._restart_point()
@@ -492,15 +487,11 @@ class RobotController:
         point came since it was planned, the last command is not where the arm goes:
         a restart point, as :meth:`skipped`."""
         self._now = now
-        self._line_done()
         self.stats.waypoints_unsent += 1
         if waypoint.epoch == self.epoch:
             log.warning("tick.waypoint_unsent", reason=why)
             self._restart_point()
         return self._take()
-
-    def _line_done(self) -> None:
-        self.line_out = max(0, self.line_out - 1)
 
     def read_failed(self, now: float, message: str) -> list[act.Action]:
         """A reading could not be taken (a garbled line the driver gave up on, no fault
@@ -954,10 +945,18 @@ class RobotController:
 
     # --- the tick ---------------------------------------------------------------------
 
-    def tick(self, now: float, deadline: float | None = None) -> list[act.Action]:
+    def tick(
+        self, now: float, deadline: float | None = None, *, line_full: bool = False
+    ) -> list[act.Action]:
         """One tick at loop time ``now`` (woken for ``deadline``): decide, publish the state,
-        then what the line does (a waypoint, a reading for the grip, or a reading)."""
+        then what the line does (a waypoint, a reading for the grip, or a reading).
+
+        ``line_full``: the line is still busy and has a waypoint (or a grip) waiting
+        to go out after the one in hand; a moving job then plans nothing this tick
+        and holds at the last command (``stats.line_holds``), so that no waypoint
+        is ever queued behind one that waits."""
         self._now = now
+        self._line_full = line_full
         if deadline is not None and now - deadline > PAUSE_TICKS * self.period_s:
             log.warning("tick.resync_after_pause", late_s=round(now - deadline, 3))
             self.check.resync()
@@ -967,8 +966,6 @@ class RobotController:
         if not isinstance(line, act.SendWaypoint):
             self._clearance = _finite_or_none(self.planner.clearance(q_next, view))
         self._publish_state(q_next)
-        if isinstance(line, act.SendWaypoint):
-            self.line_out += 1
         if line is not None:
             self._out.append(line)
         self.tick_index += 1
@@ -1022,7 +1019,7 @@ class RobotController:
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first
-        if self.line_out >= LINE_DEPTH:
+        if self._line_full:
             # the line is still sending one waypoint and has the next queued: plan
             # nothing (a target is planned from a command that is on its way), ask
             # nothing of the line, hold at the last command

@@ -12,8 +12,8 @@ step twice Δ from the last waypoint that went out). What comes while the slot
 holds a waypoint is given to ``drop`` with why (a waypoint: reported unsent, a
 restart point; a reading: reported as no reading). A reading in the slot
 gives way to whatever comes next. The controller keeps the slot from filling
-twice (it plans nothing while one waypoint is being sent and the next waits:
-``RobotController.line_out``, :data:`~spp_service.service.controller.LINE_DEPTH`).
+twice: it plans nothing while a waypoint waits in the slot (:attr:`LineCourier.full`,
+the tick's ``line_full``).
 
 The e-stop never passes through here: the abort goes to the arm link at once
 (:meth:`~spp_service.service.arm_link.ArmLink.abort_soon` abandons the
@@ -76,6 +76,11 @@ class LineCourier:
     def waiting(self) -> LineAction | None:
         """The action in the slot (not started yet), or None."""
         return self._slot[0] if self._slot is not None else None
+
+    @property
+    def full(self) -> bool:
+        """Whether a waypoint or a grip waits in the slot (a newer one would be dropped)."""
+        return isinstance(self.waiting, act.SendWaypoint | act.Grip)
 
     def submit(self, action: LineAction) -> None:
         """Hand ``action`` to the line; returns at once (see the module docstring)."""

@@ -272,6 +272,7 @@ class Executor:
                         more = ctl.moved(loop.time(), reading)
                 elif isinstance(action, act.ReadArm):
                     if not self.link.connected:
+                        self.do(ctl.read(loop.time(), None, action.purpose))
                         continue
                     try:
                         reading = await self.link.exchange(_read)

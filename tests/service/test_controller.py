@@ -230,7 +230,8 @@ class Rig:
         for _ in range(n):
             self.now += PERIOD_S
             self.wall += PERIOD_S
-            self.run(self.ctl.tick(self.now, self.now))
+            # a line busy with one waypoint, the next waiting behind it, is full
+            self.run(self.ctl.tick(self.now, self.now, line_full=len(self.on_line) >= 2))
 
     def until(self, done: Callable[[], bool], limit: int = 2000) -> int:
         for k in range(limit):
@@ -900,7 +901,7 @@ def test_a_tick_plans_nothing_while_one_waypoint_is_sent_and_the_next_waits(rig:
     rig.until(lambda: len(rig.sent) >= 3)
     rig.slow_line = True
     rig.tick(2)  # two waypoints handed to the line: one being sent, one queued
-    assert len(rig.on_line) == 2 and rig.ctl.line_out == 2
+    assert len(rig.on_line) == 2
     holds = rig.ctl.stats.line_holds
     rig.tick(3)  # the line is full: nothing planned, the state says the last command
     assert len(rig.on_line) == 2 and rig.ctl.stats.line_holds == holds + 3
@@ -908,7 +909,7 @@ def test_a_tick_plans_nothing_while_one_waypoint_is_sent_and_the_next_waits(rig:
     assert rig.mode is m.Mode.MOVING and rig.ctl.fault is None
     rig.deliver()
     rig.tick()  # room on the line: the next target, within Δ of the last one queued
-    assert len(rig.on_line) == 2 and rig.ctl.line_out == 2
+    assert len(rig.on_line) == 2
     delta = rig.ctl.waypoints.delta_rad
     assert np.linalg.norm(rig.on_line[1].q - rig.on_line[0].q) <= delta + 1e-9
     assert np.linalg.norm(rig.on_line[0].q - rig.sent[-1]) <= delta + 1e-9
@@ -925,7 +926,7 @@ def test_a_waypoint_queued_behind_one_that_did_not_go_out_is_never_sent(rig: Rig
     assert rig.ctl.condition is Condition.CONFIRMING
     assert not rig.ctl.may_send(rig.on_line[0])  # planned from the one that failed
     rig.deliver()
-    assert len(rig.sent) == sent and rig.ctl.line_out == 0
+    assert len(rig.sent) == sent and not rig.on_line
     assert rig.ctl.stats.waypoints_unsent == 1 and rig.ctl.stats.waypoints_skipped == 1
     rig.slow_line = False
     rig.until(lambda: len(rig.sent) > sent)  # confirmed where it stands, then on from there
@@ -941,7 +942,7 @@ def test_a_waypoint_dropped_by_the_line_is_a_restart_point(rig: Rig) -> None:
     rig.tick()
     dropped = rig.on_line.pop()
     rig.run(rig.ctl.unsent(rig.now, dropped, "the line was gone"))  # never sent, fresh
-    assert rig.ctl.condition is Condition.CONFIRMING and rig.ctl.line_out == 0
+    assert rig.ctl.condition is Condition.CONFIRMING and not rig.on_line
 
 
 def test_no_waypoint_queued_for_the_line_goes_out_after_an_estop(rig: Rig) -> None:
@@ -954,4 +955,4 @@ def test_no_waypoint_queued_for_the_line_goes_out_after_an_estop(rig: Rig) -> No
     assert rig.aborts[-1] == "estop"
     rig.deliver()
     rig.deliver()
-    assert len(rig.sent) == sent and rig.ctl.line_out == 0
+    assert len(rig.sent) == sent and not rig.on_line

@@ -177,7 +177,7 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
 
     def tick() -> list[act.Action]:
         """The service's tick: decide, carry out what needs no line, hand the rest over."""
-        actions = ctl.tick(loop.time(), loop.time())
+        actions = ctl.tick(loop.time(), loop.time(), line_full=run.courier.full)
         run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
         run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])
         return actions
@@ -204,5 +204,5 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
         assert arm.stopped_while_moving or not arm.moving
         await _until(lambda: not run.courier.busy and run.courier.waiting is None)
         assert len(arm.moves) == 1  # the queued waypoint never went out after the stop
-        assert ctl.stats.waypoints_unsent >= 1 and ctl.line_out == 0
+        assert ctl.stats.waypoints_unsent >= 1
         courier.cancel()
