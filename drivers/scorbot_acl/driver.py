@@ -127,6 +127,11 @@ _READ_ROUNDS = 3
 _GARBLED_REFUSALS = ("*** UNKNOWN COMMAND", "*** POSITION NOT DEFINED", "*** BAD PARAMETER")
 
 
+#: A reading confirms the one before it (for the encoder-jump check) only if within the
+#: joints' reach of this long at most (s): after a long stand any reading is within reach.
+_VOUCH_WITHIN_S = 0.5
+
+
 def _one_char_off(a: str, b: str) -> bool:
     """Whether ``a`` is ``b`` with at most one character changed, dropped or added."""
     if abs(len(a) - len(b)) > 1:
@@ -141,6 +146,20 @@ def _garbled_copy(a: Sequence[int], b: Sequence[int]) -> bool:
     """Whether ``a`` and ``b`` differ in one axis only, by one character of its number."""
     differ = [(x, y) for x, y in zip(a, b, strict=True) if x != y]
     return len(differ) == 1 and _one_char_off(str(differ[0][0]), str(differ[0][1]))
+
+
+def _one_char_variants(value: int) -> list[int]:
+    """The numbers ``value`` could have been before one character of it was garbled into
+    another (a digit into a digit, a sign into a digit or back)."""
+    text = str(value)
+    out: list[int] = []
+    for i, char in enumerate(text):
+        for other in "-0123456789":
+            if other == char:
+                continue
+            with contextlib.suppress(ValueError):
+                out.append(int(text[:i] + other + text[i + 1 :]))
+    return out
 
 
 def _refused_as_garbled(exc: ControllerError) -> bool:
@@ -1571,6 +1590,39 @@ class ScorbotDriver(ArmDriver):
             for a, (c, r) in enumerate(zip(counts, ref[0], strict=True))
         )
 
+    def _garbled_reference(
+        self, ref: tuple[tuple[int, ...], float], counts: Sequence[int], now: float
+    ) -> bool:
+        """Whether ``ref`` is beyond reach of ``counts`` in one axis only, and one
+        character of that axis's number changed would bring it within reach: a
+        digit or sign garbled in the reference (the arm may have moved since)."""
+        if _garbled_copy(ref[0], counts):
+            return True
+        beyond = [a for a in range(len(counts)) if not self._plausible_axis(ref, a, counts[a], now)]
+        if len(beyond) != 1:
+            return False
+        axis = beyond[0]
+        return any(
+            self._plausible_axis((ref[0], ref[1]), axis, counts[axis], now, value=v)
+            for v in _one_char_variants(ref[0][axis])
+        )
+
+    def _plausible_axis(
+        self,
+        ref: tuple[tuple[int, ...], float],
+        axis: int,
+        count: int,
+        now: float,
+        *,
+        value: int | None = None,
+    ) -> bool:
+        """Whether axis ``axis`` (0-based) could have gone from ``ref`` (or ``value``,
+        in its place) to ``count`` by ``now``."""
+        cfg = self.config
+        reach_deg = cfg.max_joint_speed_deg_s * max(0.0, now - ref[1]) + cfg.jump_margin_deg
+        start = ref[0][axis] if value is None else value
+        return abs(count - start) <= abs(self.calibration.axes[axis].counts_per_deg) * reach_deg
+
     def _check_jump(self, counts: Sequence[int], now: float) -> None:
         """An encoder jump: a reading the joints cannot have reached since the last one.
 
@@ -1578,19 +1630,24 @@ class ScorbotDriver(ArmDriver):
         with the last accepted one drops it (digits garbled into digits); one that
         agrees with it confirms a jump -- the controller restarted and its encoders
         count from its power-up pose (a latched restart; the reading is kept) --
-        unless the last accepted reading was never confirmed by a next one and is
-        one character off the two that agree (one axis: a garbled digit or sign
-        in the reference itself), which is then replaced.
+        unless the last accepted reading was never confirmed by a next one and
+        one character of it changed (one axis: a garbled digit or sign in the
+        reference itself) puts it within reach of the two that agree, the arm
+        moving or not; the reference is then replaced.
         """
         ref = self._jump_ref
         if ref is None or self._plausible(ref, counts, now):
             self._jump_candidate = None
-            self._jump_ref_confirmed = ref is not None
+            # the new reading vouches for the last one only if within the reach of a
+            # short time: after a long stand any digits are within reach
+            self._jump_ref_confirmed = ref is not None and self._plausible(
+                ref, counts, min(now, ref[1] + _VOUCH_WITHIN_S)
+            )
             return
         candidate = self._jump_candidate
         if candidate is not None and self._plausible(candidate, counts, now):
             self._jump_candidate = None
-            if not self._jump_ref_confirmed and _garbled_copy(ref[0], counts):
+            if not self._jump_ref_confirmed and self._garbled_reference(ref, counts, now):
                 # the reference was a one-off: read once, one character off the two
                 # readings that agree since (a digit garbled into a digit or a sign)
                 _log.info("acl.reading_garbled_reference", ref=list(ref[0]), now=list(counts))

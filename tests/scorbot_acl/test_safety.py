@@ -412,3 +412,35 @@ async def test_a_garbled_digit_in_the_first_reading_is_replaced_not_taken_for_a_
             second = await arm.read_joints()  # held once, then two agree: the first was wrong
             assert second.counts[1] == true
             assert arm.fault is None and arm.homed is not False
+
+
+def _jump_check(driver: ScorbotDriver, counts: list[int], at: float) -> bool:
+    """Feed one reading to the driver's encoder-jump check; False when it was held."""
+    try:
+        driver._check_jump(counts, at)
+    except AclIOError:
+        return False
+    driver._jump_ref = (tuple(counts), at)
+    return True
+
+
+def test_a_garbled_digit_in_a_reference_is_replaced_while_the_arm_moves() -> None:
+    driver = ScorbotDriver("/dev/null")
+    assert _jump_check(driver, [63046, 39339, -100386, -36254, 0], 0.0)
+    assert _jump_check(driver, [63046, 39339, -100386, -36254, 0], 0.2)
+    # after a long stand, one digit of axis 3 garbled (-100386 read as -800386): within
+    # the reach of so long a time, so taken (nothing to tell it by yet)
+    assert _jump_check(driver, [63046, 39339, -800386, -36254, 0], 60.0)
+    # the arm moved axis 1 meanwhile: the next reading is held, the one after agrees
+    assert not _jump_check(driver, [62046, 39339, -100386, -36258, 0], 60.2)
+    assert _jump_check(driver, [61046, 39339, -100386, -36258, 0], 60.4)
+    assert driver.fault is None and driver.homed is not False
+
+
+def test_encoders_counting_from_a_power_up_pose_are_still_a_restart() -> None:
+    driver = ScorbotDriver("/dev/null")
+    assert _jump_check(driver, [303046, 239339, -300386, -36254, 0], 0.0)
+    assert _jump_check(driver, [303046, 239339, -300386, -36254, 0], 0.2)
+    assert not _jump_check(driver, [0, 0, 12, 0, 0], 0.4)
+    _jump_check(driver, [0, 0, 12, 0, 0], 0.6)
+    assert driver.fault is not None and driver.fault.kind == "controller_restarted"
