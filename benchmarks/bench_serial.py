@@ -232,11 +232,22 @@ async def _abort_case(
     return result
 
 
+#: ``--write-ahead``: the driver's ``write_ahead_bytes`` for every run (None: its default).
+_WRITE_AHEAD: list[int] = []
+
+
+def _config(**options: Any) -> DriverConfig:
+    """A driver config with ``options`` (and ``--write-ahead``, when given)."""
+    if _WRITE_AHEAD:
+        options["write_ahead_bytes"] = _WRITE_AHEAD[0]
+    return DriverConfig(**options)
+
+
 ABORT_CASES = ("idle", "mid_exchange", "streaming", "silent", "garbling")
 
 
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
-    config = DriverConfig(baud=args.baud, tick_period_s=TICK_S, read_every=args.read_every)
+    config = _config(baud=args.baud, tick_period_s=TICK_S, read_every=args.read_every)
     results: dict[str, Any] = {"paths": {}, "grip": {}, "abort": {}}
     sim_config = SimConfig(baud=args.baud, homing_s=0.2)
     with tempfile.TemporaryDirectory() as tmp:
@@ -309,7 +320,7 @@ async def _noise_run(
     unchecked move.
     """
     rng = random.Random(seed)
-    config = DriverConfig(
+    config = _config(
         tick_period_s=TICK_S,
         timeout_s=1.0,
         connect_timeout_s=5.0,
@@ -470,7 +481,7 @@ async def _restart_trial(
 
 async def _restarts(sim: SimController, n: int, seed: int, delta: float) -> dict[str, Any]:
     rng = random.Random(seed)
-    config = DriverConfig(tick_period_s=TICK_S, timeout_s=1.0, connect_timeout_s=5.0)
+    config = _config(tick_period_s=TICK_S, timeout_s=1.0, connect_timeout_s=5.0)
     per_variant: dict[str, list[int]] = {"banner": [], "banner_lost": []}
     async with ScorbotDriver(sim.port, config=config) as arm:
         await arm.connect()
@@ -499,7 +510,7 @@ async def _stop_latency(
     service's owed-abort courier does): the latency is from the line's return.
     """
     rng = random.Random(seed)
-    config = DriverConfig(tick_period_s=TICK_S, timeout_s=0.5, connect_timeout_s=5.0)
+    config = _config(tick_period_s=TICK_S, timeout_s=0.5, connect_timeout_s=5.0)
     latencies: list[float] = []
     lost = 0
     async with ScorbotDriver(sim.port, config=config) as arm:
@@ -731,7 +742,15 @@ def main() -> int:
     parser.add_argument(
         "--only-stop", action="store_true", help="--faults: only the e-stop latency cases"
     )
+    parser.add_argument(
+        "--write-ahead",
+        type=int,
+        default=None,
+        help="the driver's write_ahead_bytes (default: the driver's default)",
+    )
     args = parser.parse_args()
+    if args.write_ahead is not None:
+        _WRITE_AHEAD.append(args.write_ahead)
     if args.faults:
         faults = asyncio.run(_faults_main(args))
         if args.json:

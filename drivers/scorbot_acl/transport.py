@@ -225,7 +225,8 @@ class SerialTransport:
                         continue
                 # The line is full: wait (outside the lock, and woken by an urgent
                 # write) until a few bytes have room, so as not to wake per byte.
-                wanted = min(_PACED_CHUNK, self._ahead)
+                # (half the write-ahead at most: the rest keeps the line busy meanwhile)
+                wanted = max(1, min(_PACED_CHUNK, self._ahead // 2))
                 self._urgent_flag.wait((queued - self._ahead + wanted) * self._byte_s)
             return True
 
