@@ -85,11 +85,11 @@ class DriverConfig(BaseModel):
         default=2, ge=1, le=100, description="consecutive timeouts that report the arm faulted"
     )
     write_ahead_bytes: int = Field(
-        default=32,
+        default=12,
         ge=1,
         le=65536,
         description="bytes handed to the OS ahead of the line at most: an abort waits behind "
-        "no more than these (32 bytes: 33 ms at 9600 baud)",
+        "no more than these (12 bytes: 12.5 ms at 9600 baud)",
     )
     garbled_fault_after: int = Field(
         default=24,

@@ -109,7 +109,7 @@ class SerialTransport:
         write_timeout_s: float,
         on_data: Callable[[bytes], None],
         on_error: Callable[[BaseException], None],
-        write_ahead_bytes: int = 32,
+        write_ahead_bytes: int = 12,
     ) -> SerialTransport:
         """Open ``url`` (8N1) and start reading; writes keep ``write_ahead_bytes`` ahead.
 
