@@ -209,6 +209,18 @@ class _OpenTick:
 
 
 @dataclass(frozen=True)
+class _AbortStart:
+    """An abort begun: its bytes, and what the urgent write made of them so far."""
+
+    requested: float
+    data: bytes
+    preempt: bool
+    waiter: asyncio.Future[Reply]
+    syncs: int
+    written: tuple[float, str | None, bytes] | None  # (written at, flush error, rest)
+
+
+@dataclass(frozen=True)
 class AbortReport:
     """The last :meth:`ScorbotDriver.abort`, for diagnostics and benchmarks.
 
@@ -280,6 +292,7 @@ class ScorbotDriver(ArmDriver):
         self._move_point_defined = False
         self._aborts = 0  # abort() calls so far: a call started before one is abandoned
         self._abort_reply: tuple[Command, asyncio.Future[Reply]] | None = None
+        self._abort_started: _AbortStart | None = None  # abort_now() wrote; abort() confirms
         self._syncs = 0  # successful syncs so far (one after an abort confirms it)
         self._resync_pending = False  # a pause was seen: drain and sync before the next exchange
         self._connected_once = False
@@ -1058,6 +1071,10 @@ class ScorbotDriver(ArmDriver):
                 line: a ``no_answer`` fault is latched).
             AclIOError: the write failed (a ``link_lost`` fault is latched).
         """
+        started, self._abort_started = self._abort_started, None
+        if started is not None:
+            await self._finish_abort(started)
+            return
         requested = time.monotonic()
         self._aborts += 1
         if self._closed:
@@ -1080,6 +1097,40 @@ class ScorbotDriver(ArmDriver):
             )
             self._event.set()
             raise DriverUnavailable(f"abort: serial link {self.url!r} is down", self.history)
+        await self._finish_abort(self._begin_abort(requested, transport))
+
+    def abort_now(self) -> None:
+        """Write the abort's ``A`` at once, from this call, when the port takes it
+        without waiting (no ordinary write holds the line, a plain device or pty);
+        the :meth:`abort` that must follow confirms it (and writes what the port did
+        not take). Does nothing when the link is down, a connect runs or an abort
+        began already (then :meth:`abort` alone does it all). Never raises: a
+        failed write is :meth:`abort`'s to report. It saves the abort the wait
+        for a task of its own to start on a busy event loop."""
+        transport = self._transport
+        if (
+            self._abort_started is not None
+            or self._closed
+            or transport is None
+            or self._link_error is not None
+            or self._connecting
+        ):
+            return
+        requested = time.monotonic()
+        self._aborts += 1
+        self._ring.forget()
+        self._move_ring.forget()
+        self._open_tick = None
+        self._gap = None
+        self._abort_pending = True
+        self._abort_requested_at = requested
+        self._abort_started = self._begin_abort(requested, transport, write_now=True)
+
+    def _begin_abort(
+        self, requested: float, transport: SerialTransport, *, write_now: bool = False
+    ) -> _AbortStart:
+        """The abort's bytes, the session put out of step or the reply awaited, and
+        (``write_now``) the urgent write tried at once."""
         session = self._session
         preempt = session.state is not SessionState.READY or self._connecting
         first, second = dialect.abort(), dialect.abort()
@@ -1093,14 +1144,31 @@ class ScorbotDriver(ArmDriver):
         waiter: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
         if not preempt:
             self._abort_reply = (second, waiter)
-        syncs = self._syncs
+        written: tuple[float, str | None, bytes] | None = None
+        if write_now:
+            with contextlib.suppress(AclIOError):  # the abort that follows writes it all
+                written = transport.write_urgent_now(data)
+        return _AbortStart(requested, data, preempt, waiter, self._syncs, written)
+
+    async def _finish_abort(self, start: _AbortStart) -> None:
+        """Write what is left of the abort's bytes, then confirm it (see :meth:`abort`)."""
+        transport = self._transport
+        data, session = start.data, self._session
         try:
-            written_at, flush_error = await transport.write_urgent(data)
+            if transport is None:
+                raise AclIOError("the port is closed")
+            if start.written is None:
+                written_at, flush_error = await transport.write_urgent(data)
+            else:
+                written_at, flush_error, rest = start.written
+                if rest:
+                    written_at, _ = await transport.write_urgent(rest)
         except AclIOError as exc:
             self._link_error = exc
             session.fail(str(exc))
             self._set_fault("link_lost", f"abort could not be written: {exc}", latch=True)
             raise AclIOError(f"abort: {exc.message}", self.history) from exc
+        requested, preempt = start.requested, start.preempt
         self._tx_count += len(data)
         self._stats.count_bytes(out=len(data))
         self._stats.aborts_sent += 2
@@ -1109,11 +1177,11 @@ class ScorbotDriver(ArmDriver):
             return  # the connect under way sends a confirming A after its sync
         confirmed = False
         if not preempt:
-            confirmed = await self._await_abort_reply(waiter, len(data))
+            confirmed = await self._await_abort_reply(start.waiter, len(data))
         if confirmed:
             self._abort_pending = False
         else:
-            await self._confirm_by_sync(syncs)
+            await self._confirm_by_sync(start.syncs)
         self.last_abort = AbortReport(requested, written_at, preempt, True, flush_error)
 
     async def _await_abort_reply(self, waiter: asyncio.Future[Reply], sent: int) -> bool:

@@ -291,6 +291,24 @@ class SerialTransport:
         self.bytes_written += len(data)
         return result
 
+    def write_urgent_now(self, data: bytes) -> tuple[float, str | None, bytes] | None:
+        """The urgent write's first step, on the calling thread: ordinary writes not
+        yet made are dropped, and ``data`` is flushed and written non-blocking if no
+        ordinary write holds the line and the port is a plain device or pty.
+
+        Returns None when it could not try (:meth:`write_urgent` then writes it all),
+        else when it returned, why the flush failed (or None), and what the OS did
+        not take (for :meth:`write_urgent`).
+
+        Raises:
+            AclIOError: the port is closed or the write failed.
+        """
+        if self._closed:
+            raise AclIOError("write on a closed port")
+        self._generation += 1
+        self._urgent_flag.set()
+        return self._write_inline(data)
+
     def _write_inline(self, data: bytes) -> tuple[float, str | None, bytes] | None:
         """Flush and write ``data`` on the calling thread, non-blocking, if no ordinary
         write holds the line and the port is a plain device or pty.

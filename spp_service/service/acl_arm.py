@@ -182,6 +182,9 @@ class AclArm:
     async def stop(self) -> None:
         await self._call("abort", self._driver.abort())
 
+    def stop_now(self) -> None:
+        self._driver.abort_now()
+
     def take_usage(self) -> tuple[int, float]:
         stats = self._driver.stats
         total = stats.total_bytes_out + stats.total_bytes_in

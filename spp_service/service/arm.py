@@ -15,7 +15,7 @@ on an operator's reset.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -142,4 +142,14 @@ class Arm(Protocol):
 
     def take_usage(self) -> tuple[int, float]:
         """Bytes (both ways) and seconds used on the line since the last call."""
+        ...
+
+
+@runtime_checkable
+class StopsAtOnce(Protocol):
+    """An arm that can write its abort from the caller at once (before the task that
+    runs :meth:`Arm.stop` starts): :meth:`stop_now`, then :meth:`Arm.stop` confirms."""
+
+    def stop_now(self) -> None:
+        """Write the abort now if the line takes it without waiting; never raises."""
         ...

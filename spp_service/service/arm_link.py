@@ -5,12 +5,13 @@ one after each reconnect), the lock that orders the tick's exchanges against
 a reconnect or a reset, and the exchange in flight. The e-stop never takes
 that lock: :meth:`ArmLink.abort_soon` abandons the exchange in flight (its
 task is cancelled, which frees the driver) and sends the abort in a task of
-its own, so ``A`` goes out at once. With no arm at all (a reconnect gap: the
-old one closed, no new one yet) the abort is owed: a task of its own opens
-the line as soon as it can (every arm writes ``A`` first when it opens; the
-port is tried every 10 ms, never backing off) and reports where the arm
-stopped; an arm being opened is aborted without
-waiting for its open.
+its own, so ``A`` goes out at once (an arm that can, :class:`~.arm.StopsAtOnce`,
+writes it from the call itself: a busy loop does not delay it until that task
+starts). With no arm at all (a reconnect gap: the old one closed, no new one
+yet) the abort is owed: a task of its own opens the line as soon as it can
+(every arm writes ``A`` first when it opens; the port is tried every 10 ms,
+never backing off) and reports where the arm stopped; an arm being opened is
+aborted without waiting for its open.
 
 Reconnects are bounded: every exchange that fails counts, a good one resets
 the count. After ``max_failures`` in a row the next failing exchange raises a
@@ -28,7 +29,7 @@ from typing import TypeVar
 
 import structlog
 
-from spp_service.service.arm import Arm, ArmFaultError, Opened, Reading
+from spp_service.service.arm import Arm, ArmFaultError, Opened, Reading, StopsAtOnce
 
 log = structlog.get_logger(__name__)
 
@@ -202,6 +203,8 @@ class ArmLink:
                     self._deliver_owed_abort(why, stopped), name="abort-owed"
                 )
             return
+        if isinstance(arm, StopsAtOnce):
+            arm.stop_now()  # the A goes out now, not when the abort's task starts
         self._aborting = tasks.create_task(
             self._abort(arm, why, stopped, failed, tasks), name="abort"
         )

@@ -444,3 +444,58 @@ def test_encoders_counting_from_a_power_up_pose_are_still_a_restart() -> None:
     assert not _jump_check(driver, [0, 0, 12, 0, 0], 0.4)
     _jump_check(driver, [0, 0, 12, 0, 0], 0.6)
     assert driver.fault is not None and driver.fault.kind == "controller_restarted"
+
+
+async def test_abort_now_writes_the_a_from_the_call_and_abort_confirms_it(
+    arm: ScorbotDriver, sim: SimController
+) -> None:
+    await arm.servo(True)
+
+    async def stream() -> None:
+        k = 0
+        while True:
+            k += 1
+            await arm.send_waypoint([0.001 * k, 0.0, 0.0, 0.0, 0.0], 0.2)
+
+    streaming = asyncio.create_task(stream(), name="test-stream")
+    await asyncio.to_thread(sim.wait_for, lambda s: _commands(s).count("MOVE W[2] 20") > 0, 5.0)
+    sent = arm.stats.aborts_sent
+    arm.abort_now()  # no await: the A goes out from the call (or from abort() below)
+    await arm.abort()  # confirms the A, writes no second pair
+    with pytest.raises(AclAborted):
+        await streaming
+    assert arm.stats.aborts_sent - sent <= 3  # two written, at most one more to confirm
+    report = arm.last_abort
+    assert report is not None and report.confirmed
+    after = _after_last_abort(sim)
+    assert not [c for c in after if c.startswith("MOVE")], after
+    assert not sim.state()["moving"] and arm.fault is None
+
+
+async def test_abort_now_on_a_closed_link_leaves_it_all_to_abort(tmp_path: Path) -> None:
+    arm = ScorbotDriver(str(tmp_path / "missing"), config=SLOW)
+    arm.abort_now()  # no port: nothing written, nothing raised
+    assert arm._abort_started is None and not arm.abort_pending
+
+
+async def test_abort_now_is_written_before_the_call_returns(tmp_path: Path) -> None:
+    with SimController(SimConfig(homing_s=0.2), link=tmp_path / "r") as sim:
+        assert sim.wait_for(lambda s: s.idle, 5.0)
+        async with ScorbotDriver(sim.port, config=SLOW) as arm:
+            await arm.connect()
+            sim.set_faults(delay_s=HOLD_S)  # the LISTPV reply comes back late
+            read = asyncio.create_task(arm.read_joints(), name="test-read")
+            await _wait_for_command(sim, "LISTPV POSITION")
+            transport = arm._transport
+            assert transport is not None
+            before = transport.bytes_written
+            arm.abort_now()  # the line is idle (the reply is awaited): written inline
+            assert transport.bytes_written == before + len(b"\rA\rA\r")
+            await _wait_for_command(sim, "A")  # before anything else is awaited here
+            await arm.abort()
+            with pytest.raises(AclAborted):
+                await read
+            report = arm.last_abort
+            assert report is not None and report.preempted and report.confirmed
+            sim.clear_faults()
+            assert arm.fault is None
