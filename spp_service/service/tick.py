@@ -7,6 +7,13 @@ counted and logged, the next tick starts at once, and when more than a whole
 period was lost the missed deadlines are skipped (never a burst of
 catch-up ticks: each tick moves the arm by at most one step).
 
+A tick's work is its own (deciding, publishing, handing the line action
+over): the serial exchanges are the line's courier's
+(:mod:`spp_service.service.courier`), never waited for by the tick, so a
+line slower than the tick is not an overrun; its lateness is counted apart
+(:class:`~spp_service.service.courier.LineStats`, the controller's
+``line_holds``).
+
 Per tick the clock records the compute time (work, s) and the wake-up
 jitter (wake time minus deadline, s); :meth:`TickClock.stats` summarises the
 last :data:`WINDOW` ticks in microseconds for the status reply.
