@@ -108,8 +108,11 @@ class AclArm:
             fault = self._driver.fault
             if fault is None:
                 raise ArmFaultError(f"{what}: {exc}", needs_home=self._driver.needs_home) from exc
+            # a fault the driver latched says why first (garbled, no answer, ...), the
+            # exchange that met it after
+            text = f"{what}: {fault.kind}: {fault.detail} ({exc})" if fault.latched else None
             raise ArmFaultError(
-                f"{what}: {exc}",
+                text or f"{what}: {exc}",
                 fault.kind,
                 fault.latched,
                 needs_home=self._needs_home(fault.kind),
