@@ -24,6 +24,7 @@ registry.
 from __future__ import annotations
 
 import asyncio
+import weakref
 from collections.abc import Awaitable, Callable, Coroutine, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -332,22 +333,36 @@ def _loop_time() -> float:
     return asyncio.get_running_loop().time()
 
 
+_LINE_COUNTERS: weakref.WeakKeyDictionary[ServiceMetrics, tuple[Counter, Counter, Counter]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
 class _LineMetrics:
     """The line's lateness as counters in the service's registry: waypoints that
     waited for the line, ticks that held because the line had one queued, waypoints
     handed to the line and never sent."""
 
     def __init__(self, metrics: ServiceMetrics) -> None:
-        r = metrics.registry
-        self._waited = Counter(
-            "spp_line_waypoints_waited", "Waypoints that found the line busy.", registry=r
-        )
-        self._held = Counter(
-            "spp_line_ticks_held", "Ticks that planned nothing: the line was full.", registry=r
-        )
-        self._unsent = Counter(
-            "spp_line_waypoints_unsent", "Waypoints handed to the line, never sent.", registry=r
-        )
+        counters = _LINE_COUNTERS.get(metrics)
+        if counters is None:  # one set per registry (a second executor shares it)
+            r = metrics.registry
+            counters = _LINE_COUNTERS[metrics] = (
+                Counter(
+                    "spp_line_waypoints_waited", "Waypoints that found the line busy.", registry=r
+                ),
+                Counter(
+                    "spp_line_ticks_held",
+                    "Ticks that planned nothing: the line was full.",
+                    registry=r,
+                ),
+                Counter(
+                    "spp_line_waypoints_unsent",
+                    "Waypoints handed to the line, never sent.",
+                    registry=r,
+                ),
+            )
+        self._waited, self._held, self._unsent = counters
         self._seen = (0, 0, 0)
 
     def sync(self, waited: int, stats: ControllerStats) -> None:

@@ -205,4 +205,8 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
         await _until(lambda: not run.courier.busy and run.courier.waiting is None)
         assert len(arm.moves) == 1  # the queued waypoint never went out after the stop
         assert ctl.stats.waypoints_unsent >= 1
+        run.tick_done(0.001, 0.0, 0, (0, 0.0), loop.time())  # the line's counts, exposed
+        exposed = run.metrics.exposition().decode()
+        assert "spp_line_waypoints_waited_total 1.0" in exposed
+        assert f"spp_line_waypoints_unsent_total {float(ctl.stats.waypoints_unsent)}" in exposed
         courier.cancel()
