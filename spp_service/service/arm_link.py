@@ -181,13 +181,14 @@ class ArmLink:
         self,
         tasks: asyncio.TaskGroup,
         why: str,
-        stopped: Callable[[Reading], None],
+        stopped: Callable[[Reading | None], None],
         failed: Callable[[ArmFaultError], None],
     ) -> None:
         """Abandon the exchange in flight and send the abort in its own task; then
-        ``stopped(reading)`` with where the arm stands, or ``failed(fault)`` (a dead
-        line). An arm still being opened (homing, say) is aborted too; with no arm
-        at all it does nothing (a new one aborts on open)."""
+        ``stopped(reading)`` with where the arm stands (None: the abort went through
+        but the reading after it failed), or ``failed(fault)`` (a dead line). An arm
+        still being opened (homing, say) is aborted too; with no arm at all it does
+        nothing (a new one aborts on open)."""
         self.abandon()
         if self._arm is None and self._opening is not None:
             # being opened: its first write is the A (the open aborts first); aborting it
@@ -219,7 +220,7 @@ class ArmLink:
             self._aborting = None
 
     async def _deliver_owed_abort(
-        self, why: str, stopped: Callable[[Reading], None], dead: Arm | None = None
+        self, why: str, stopped: Callable[[Reading | None], None], dead: Arm | None = None
     ) -> None:
         """No arm (a reconnect gap): open one as soon as the line lets us (its first
         write is ``A``), then report where the arm stopped. Ends when an arm is open
@@ -264,17 +265,26 @@ class ArmLink:
         self,
         arm: Arm,
         why: str,
-        stopped: Callable[[Reading], None],
+        stopped: Callable[[Reading | None], None],
         failed: Callable[[ArmFaultError], None],
         tasks: asyncio.TaskGroup,
     ) -> None:
+        stood = False
         try:
             await arm.stop()
             log.info("driver.aborted", why=why)
+            stood = True
             async with self._lock:
                 if self._arm is arm:
                     stopped(await arm.read())
         except ArmFaultError as exc:
+            if stood and exc.kind is None and not exc.latched and not exc.needs_home:
+                # the A was confirmed; only the reading after it failed (a garbled
+                # reply, or a newer abort cut it short): no line fault -- where the arm
+                # stands is confirmed afresh by readings before anything moves
+                log.warning("driver.read_after_abort_failed", why=why, error=str(exc))
+                stopped(None)
+                return
             failed(exc)
             if exc.kind == "link_lost" and self._courier is None and self._arm is arm:
                 # the arm's line is gone (a reconnect not tried yet): the abort is owed
@@ -283,7 +293,8 @@ class ArmLink:
                     self._deliver_owed_abort(why, stopped, dead=arm), name="abort-owed"
                 )
         finally:
-            self._aborting = None
+            if self._aborting is asyncio.current_task():  # not a newer abort's task
+                self._aborting = None
 
     async def stop(self) -> None:
         """Abandon the exchange in flight and abort motion (at shutdown); a failure is

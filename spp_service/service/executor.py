@@ -178,7 +178,7 @@ class Executor:
         loop = asyncio.get_running_loop()
         generation = action.generation
 
-        def stopped(reading: Reading) -> None:
+        def stopped(reading: Reading | None) -> None:
             self.do(ctl.aborted(loop.time(), reading, generation))
 
         def failed(exc: ArmFaultError) -> None:

@@ -21,7 +21,7 @@ import pytest
 from spp_service.model.cell import Cell
 from spp_service.planner.step import StepParams
 from spp_service.service import actions as act
-from spp_service.service.arm import Opened, Reading
+from spp_service.service.arm import ArmFaultError, Opened, Reading
 from spp_service.service.arm_link import ArmLink
 from spp_service.service.build import load_parts
 from spp_service.service.config import parse_config
@@ -210,3 +210,43 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
         assert "spp_line_waypoints_waited_total 1.0" in exposed
         assert f"spp_line_waypoints_unsent_total {float(ctl.stats.waypoints_unsent)}" in exposed
         courier.cancel()
+
+
+class _ReadFailsAfterStop(SlowArm):
+    """Its abort goes through; the reading after it fails with ``fault``."""
+
+    fault: ArmFaultError | None = None
+
+    async def read(self) -> Reading:
+        if self.fault is not None and self.stops:
+            raise self.fault
+        return self._reading()
+
+
+@pytest.mark.parametrize(
+    ("fault", "reported"),
+    [
+        (ArmFaultError("read joints: garbled reply"), "stopped"),
+        (ArmFaultError("read joints: the port failed", "link_lost"), "failed"),
+        (ArmFaultError("read joints: garbled", "garbled", latched=True), "failed"),
+    ],
+)
+async def test_a_reading_that_fails_after_a_confirmed_abort_is_no_line_fault(
+    fault: ArmFaultError, reported: str
+) -> None:
+    arm = _ReadFailsAfterStop(np.zeros(5))
+    arm.fault = fault
+    link = ArmLink(lambda: arm)
+    await link.connect(servo_on=False, home=False)
+    outcome: list[tuple[str, object]] = []
+    async with asyncio.TaskGroup() as tg:
+        link.abort_soon(
+            tg,
+            "test",
+            lambda reading: outcome.append(("stopped", reading)),
+            lambda exc: outcome.append(("failed", exc)),
+        )
+    assert outcome[0][0] == reported  # (a lost line then owes the abort to a new arm)
+    if reported == "stopped":
+        assert outcome == [("stopped", None)]  # where it stands: confirmed by readings
+    assert not link.aborting
