@@ -258,7 +258,16 @@ async def test_spy_url(sim: SimController, config: DriverConfig, tmp_path: Path)
     async with ScorbotDriver(f"spy://{sim.port}?file={log}", config=config) as arm:
         await arm.connect()
         await arm.read_joints()
-    assert "LISTPV POSITION" in log.read_text()
+    # the spy logs each write's bytes (in hex) as it is made; paced writes split a command
+    sent = bytearray()
+    for line in log.read_text().splitlines():
+        fields = line.split()
+        if len(fields) > 3 and fields[1] == "TX":
+            for token in fields[3:]:
+                if len(token) != 2 or any(c not in "0123456789ABCDEF" for c in token):
+                    break
+                sent.append(int(token, 16))
+    assert b"LISTPV POSITION" in bytes(sent)
 
 
 async def test_unopenable_port_is_driver_unavailable(tmp_path: Path) -> None:
