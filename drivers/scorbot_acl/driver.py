@@ -127,6 +127,11 @@ _READ_ROUNDS = 3
 _GARBLED_REFUSALS = ("*** UNKNOWN COMMAND", "*** POSITION NOT DEFINED", "*** BAD PARAMETER")
 
 
+#: A reading confirms the one before it (for the encoder-jump check) only if within the
+#: joints' reach of this long at most (s): after a long stand any reading is within reach.
+_VOUCH_WITHIN_S = 0.5
+
+
 def _one_char_off(a: str, b: str) -> bool:
     """Whether ``a`` is ``b`` with at most one character changed, dropped or added."""
     if abs(len(a) - len(b)) > 1:
@@ -141,6 +146,20 @@ def _garbled_copy(a: Sequence[int], b: Sequence[int]) -> bool:
     """Whether ``a`` and ``b`` differ in one axis only, by one character of its number."""
     differ = [(x, y) for x, y in zip(a, b, strict=True) if x != y]
     return len(differ) == 1 and _one_char_off(str(differ[0][0]), str(differ[0][1]))
+
+
+def _one_char_variants(value: int) -> list[int]:
+    """The numbers ``value`` could have been before one character of it was garbled into
+    another (a digit into a digit, a sign into a digit or back)."""
+    text = str(value)
+    out: list[int] = []
+    for i, char in enumerate(text):
+        for other in "-0123456789":
+            if other == char:
+                continue
+            with contextlib.suppress(ValueError):
+                out.append(int(text[:i] + other + text[i + 1 :]))
+    return out
 
 
 def _refused_as_garbled(exc: ControllerError) -> bool:
@@ -187,6 +206,18 @@ class _OpenTick:
     commands: int
     read: bool
     waited_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _AbortStart:
+    """An abort begun: its bytes, and what the urgent write made of them so far."""
+
+    requested: float
+    data: bytes
+    preempt: bool
+    waiter: asyncio.Future[Reply]
+    syncs: int
+    written: tuple[float, str | None, bytes] | None  # (written at, flush error, rest)
 
 
 @dataclass(frozen=True)
@@ -261,6 +292,7 @@ class ScorbotDriver(ArmDriver):
         self._move_point_defined = False
         self._aborts = 0  # abort() calls so far: a call started before one is abandoned
         self._abort_reply: tuple[Command, asyncio.Future[Reply]] | None = None
+        self._abort_started: _AbortStart | None = None  # abort_now() wrote; abort() confirms
         self._syncs = 0  # successful syncs so far (one after an abort confirms it)
         self._resync_pending = False  # a pause was seen: drain and sync before the next exchange
         self._connected_once = False
@@ -1039,6 +1071,10 @@ class ScorbotDriver(ArmDriver):
                 line: a ``no_answer`` fault is latched).
             AclIOError: the write failed (a ``link_lost`` fault is latched).
         """
+        started, self._abort_started = self._abort_started, None
+        if started is not None:
+            await self._finish_abort(started)
+            return
         requested = time.monotonic()
         self._aborts += 1
         if self._closed:
@@ -1061,6 +1097,40 @@ class ScorbotDriver(ArmDriver):
             )
             self._event.set()
             raise DriverUnavailable(f"abort: serial link {self.url!r} is down", self.history)
+        await self._finish_abort(self._begin_abort(requested, transport))
+
+    def abort_now(self) -> None:
+        """Write the abort's ``A`` at once, from this call, when the port takes it
+        without waiting (no ordinary write holds the line, a plain device or pty);
+        the :meth:`abort` that must follow confirms it (and writes what the port did
+        not take). Does nothing when the link is down, a connect runs or an abort
+        began already (then :meth:`abort` alone does it all). Never raises: a
+        failed write is :meth:`abort`'s to report. It saves the abort the wait
+        for a task of its own to start on a busy event loop."""
+        transport = self._transport
+        if (
+            self._abort_started is not None
+            or self._closed
+            or transport is None
+            or self._link_error is not None
+            or self._connecting
+        ):
+            return
+        requested = time.monotonic()
+        self._aborts += 1
+        self._ring.forget()
+        self._move_ring.forget()
+        self._open_tick = None
+        self._gap = None
+        self._abort_pending = True
+        self._abort_requested_at = requested
+        self._abort_started = self._begin_abort(requested, transport, write_now=True)
+
+    def _begin_abort(
+        self, requested: float, transport: SerialTransport, *, write_now: bool = False
+    ) -> _AbortStart:
+        """The abort's bytes, the session put out of step or the reply awaited, and
+        (``write_now``) the urgent write tried at once."""
         session = self._session
         preempt = session.state is not SessionState.READY or self._connecting
         first, second = dialect.abort(), dialect.abort()
@@ -1074,14 +1144,31 @@ class ScorbotDriver(ArmDriver):
         waiter: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
         if not preempt:
             self._abort_reply = (second, waiter)
-        syncs = self._syncs
+        written: tuple[float, str | None, bytes] | None = None
+        if write_now:
+            with contextlib.suppress(AclIOError):  # the abort that follows writes it all
+                written = transport.write_urgent_now(data)
+        return _AbortStart(requested, data, preempt, waiter, self._syncs, written)
+
+    async def _finish_abort(self, start: _AbortStart) -> None:
+        """Write what is left of the abort's bytes, then confirm it (see :meth:`abort`)."""
+        transport = self._transport
+        data, session = start.data, self._session
         try:
-            written_at, flush_error = await transport.write_urgent(data)
+            if transport is None:
+                raise AclIOError("the port is closed")
+            if start.written is None:
+                written_at, flush_error = await transport.write_urgent(data)
+            else:
+                written_at, flush_error, rest = start.written
+                if rest:
+                    written_at, _ = await transport.write_urgent(rest)
         except AclIOError as exc:
             self._link_error = exc
             session.fail(str(exc))
             self._set_fault("link_lost", f"abort could not be written: {exc}", latch=True)
             raise AclIOError(f"abort: {exc.message}", self.history) from exc
+        requested, preempt = start.requested, start.preempt
         self._tx_count += len(data)
         self._stats.count_bytes(out=len(data))
         self._stats.aborts_sent += 2
@@ -1090,11 +1177,11 @@ class ScorbotDriver(ArmDriver):
             return  # the connect under way sends a confirming A after its sync
         confirmed = False
         if not preempt:
-            confirmed = await self._await_abort_reply(waiter, len(data))
+            confirmed = await self._await_abort_reply(start.waiter, len(data))
         if confirmed:
             self._abort_pending = False
         else:
-            await self._confirm_by_sync(syncs)
+            await self._confirm_by_sync(start.syncs)
         self.last_abort = AbortReport(requested, written_at, preempt, True, flush_error)
 
     async def _await_abort_reply(self, waiter: asyncio.Future[Reply], sent: int) -> bool:
@@ -1571,6 +1658,39 @@ class ScorbotDriver(ArmDriver):
             for a, (c, r) in enumerate(zip(counts, ref[0], strict=True))
         )
 
+    def _garbled_reference(
+        self, ref: tuple[tuple[int, ...], float], counts: Sequence[int], now: float
+    ) -> bool:
+        """Whether ``ref`` is beyond reach of ``counts`` in one axis only, and one
+        character of that axis's number changed would bring it within reach: a
+        digit or sign garbled in the reference (the arm may have moved since)."""
+        if _garbled_copy(ref[0], counts):
+            return True
+        beyond = [a for a in range(len(counts)) if not self._plausible_axis(ref, a, counts[a], now)]
+        if len(beyond) != 1:
+            return False
+        axis = beyond[0]
+        return any(
+            self._plausible_axis((ref[0], ref[1]), axis, counts[axis], now, value=v)
+            for v in _one_char_variants(ref[0][axis])
+        )
+
+    def _plausible_axis(
+        self,
+        ref: tuple[tuple[int, ...], float],
+        axis: int,
+        count: int,
+        now: float,
+        *,
+        value: int | None = None,
+    ) -> bool:
+        """Whether axis ``axis`` (0-based) could have gone from ``ref`` (or ``value``,
+        in its place) to ``count`` by ``now``."""
+        cfg = self.config
+        reach_deg = cfg.max_joint_speed_deg_s * max(0.0, now - ref[1]) + cfg.jump_margin_deg
+        start = ref[0][axis] if value is None else value
+        return abs(count - start) <= abs(self.calibration.axes[axis].counts_per_deg) * reach_deg
+
     def _check_jump(self, counts: Sequence[int], now: float) -> None:
         """An encoder jump: a reading the joints cannot have reached since the last one.
 
@@ -1578,19 +1698,24 @@ class ScorbotDriver(ArmDriver):
         with the last accepted one drops it (digits garbled into digits); one that
         agrees with it confirms a jump -- the controller restarted and its encoders
         count from its power-up pose (a latched restart; the reading is kept) --
-        unless the last accepted reading was never confirmed by a next one and is
-        one character off the two that agree (one axis: a garbled digit or sign
-        in the reference itself), which is then replaced.
+        unless the last accepted reading was never confirmed by a next one and
+        one character of it changed (one axis: a garbled digit or sign in the
+        reference itself) puts it within reach of the two that agree, the arm
+        moving or not; the reference is then replaced.
         """
         ref = self._jump_ref
         if ref is None or self._plausible(ref, counts, now):
             self._jump_candidate = None
-            self._jump_ref_confirmed = ref is not None
+            # the new reading vouches for the last one only if within the reach of a
+            # short time: after a long stand any digits are within reach
+            self._jump_ref_confirmed = ref is not None and self._plausible(
+                ref, counts, min(now, ref[1] + _VOUCH_WITHIN_S)
+            )
             return
         candidate = self._jump_candidate
         if candidate is not None and self._plausible(candidate, counts, now):
             self._jump_candidate = None
-            if not self._jump_ref_confirmed and _garbled_copy(ref[0], counts):
+            if not self._jump_ref_confirmed and self._garbled_reference(ref, counts, now):
                 # the reference was a one-off: read once, one character off the two
                 # readings that agree since (a digit garbled into a digit or a sign)
                 _log.info("acl.reading_garbled_reference", ref=list(ref[0]), now=list(counts))

@@ -109,7 +109,7 @@ class SerialTransport:
         write_timeout_s: float,
         on_data: Callable[[bytes], None],
         on_error: Callable[[BaseException], None],
-        write_ahead_bytes: int = 32,
+        write_ahead_bytes: int = 12,
     ) -> SerialTransport:
         """Open ``url`` (8N1) and start reading; writes keep ``write_ahead_bytes`` ahead.
 
@@ -225,7 +225,8 @@ class SerialTransport:
                         continue
                 # The line is full: wait (outside the lock, and woken by an urgent
                 # write) until a few bytes have room, so as not to wake per byte.
-                wanted = min(_PACED_CHUNK, self._ahead)
+                # (half the write-ahead at most: the rest keeps the line busy meanwhile)
+                wanted = max(1, min(_PACED_CHUNK, self._ahead // 2))
                 self._urgent_flag.wait((queued - self._ahead + wanted) * self._byte_s)
             return True
 
@@ -289,6 +290,24 @@ class SerialTransport:
             raise AclIOError(f"serial write failed: {exc}") from exc
         self.bytes_written += len(data)
         return result
+
+    def write_urgent_now(self, data: bytes) -> tuple[float, str | None, bytes] | None:
+        """The urgent write's first step, on the calling thread: ordinary writes not
+        yet made are dropped, and ``data`` is flushed and written non-blocking if no
+        ordinary write holds the line and the port is a plain device or pty.
+
+        Returns None when it could not try (:meth:`write_urgent` then writes it all),
+        else when it returned, why the flush failed (or None), and what the OS did
+        not take (for :meth:`write_urgent`).
+
+        Raises:
+            AclIOError: the port is closed or the write failed.
+        """
+        if self._closed:
+            raise AclIOError("write on a closed port")
+        self._generation += 1
+        self._urgent_flag.set()
+        return self._write_inline(data)
 
     def _write_inline(self, data: bytes) -> tuple[float, str | None, bytes] | None:
         """Flush and write ``data`` on the calling thread, non-blocking, if no ordinary
