@@ -23,6 +23,9 @@ Series (every name starts ``spp_``; seconds and bytes in base units)::
     spp_peer_state_latency_seconds{peer}          histogram: stamp to receipt
     spp_serial_bytes_total                        bytes on the RS-232 line, both ways
     spp_serial_line_share                         histogram: share of the tick period on the line
+    spp_line_waypoints_waited_total               waypoints that found the line busy
+    spp_line_ticks_held_total                     ticks a moving job held for a waiting waypoint
+    spp_line_waypoints_unsent_total               waypoints never sent (a restart point came first)
     spp_estop_events_total{action}                e-stop engaged / released
 """
 
