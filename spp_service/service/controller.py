@@ -83,6 +83,7 @@ class ControllerStats:
     waypoints_skipped: int = 0
     waypoints_unsent: int = 0  #: handed to the line, never sent (a stop, a fault, a restart)
     line_holds: int = 0  #: ticks that planned nothing: the line still had a waypoint queued
+    peer_holds: int = 0  #: ticks a moving job held for a stale or conflicted neighbour
     reads_failed: int = 0
     confirmations: int = 0
     aborts: int = 0
@@ -1016,6 +1017,7 @@ class RobotController:
         if waiting:
             if self.mode is not msg.Mode.HOLDING:
                 log.warning("tick.hold_stale_peers", peers=waiting)
+            self.stats.peer_holds += 1
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first

@@ -45,6 +45,7 @@ def test_a_silent_robot_across_the_ring_holds_nobody(
     _moving_with(rig, "r5")
     assert rig.sent, "r1 held for a robot that cannot reach it"
     assert m.Mode.MOVING in {s.mode for s in rig.states}
+    assert rig.ctl.stats.peer_holds == 0
 
 
 def test_a_silent_neighbour_holds_the_robot(
@@ -54,3 +55,4 @@ def test_a_silent_neighbour_holds_the_robot(
     _moving_with(rig, "r2")
     assert not rig.sent
     assert rig.states[-1].mode is m.Mode.HOLDING
+    assert rig.ctl.stats.peer_holds > 0

@@ -386,8 +386,9 @@ async def test_gone_peer_is_a_stopped_obstacle(
             await obs.state(record, wait_s=60)
             done = await obs.event(lambda e: e.event in (m.EventKind.DONE, m.EventKind.FAILED))
             assert done.event is m.EventKind.DONE
-            not_moving = [s.mode.value for s in seen if s.mode is not m.Mode.MOVING]
-            assert not not_moving, not_moving
+            # held for no peer (a slow line or an old reading may hold it a tick: not r2)
+            assert service.controller.stats.peer_holds == 0
+            assert any(s.mode is m.Mode.MOVING for s in seen)
             assert all(s.problem is m.Problem.P1 for s in seen if s.problem is not None)
             clearances = [s.clearance for s in seen if s.clearance is not None]
             assert clearances and min(clearances) > 0.0
