@@ -150,15 +150,20 @@ def _garbled_copy(a: Sequence[int], b: Sequence[int]) -> bool:
 
 def _one_char_variants(value: int) -> list[int]:
     """The numbers ``value`` could have been before one character of it was garbled into
-    another (a digit into a digit, a sign into a digit or back)."""
+    another (a digit into a digit, a sign into a digit or back). Only numbers the
+    controller prints: a variant with a leading zero (``-000386`` from ``-100386``) is
+    not one, so a jump of many counts is never taken for one garbled character."""
     text = str(value)
     out: list[int] = []
     for i, char in enumerate(text):
         for other in "-0123456789":
             if other == char:
                 continue
+            variant = text[:i] + other + text[i + 1 :]
             with contextlib.suppress(ValueError):
-                out.append(int(text[:i] + other + text[i + 1 :]))
+                number = int(variant)
+                if str(number) == variant:
+                    out.append(number)
     return out
 
 

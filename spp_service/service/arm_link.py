@@ -205,7 +205,10 @@ class ArmLink:
                 )
             return
         if isinstance(arm, StopsAtOnce):
-            arm.stop_now()  # the A goes out now, not when the abort's task starts
+            try:
+                arm.stop_now()  # the A goes out now, not when the abort's task starts
+            except Exception as exc:  # the abort's task below writes it again anyway
+                log.warning("driver.stop_now_failed", why=why, error=str(exc))
         self._aborting = tasks.create_task(
             self._abort(arm, why, stopped, failed, tasks), name="abort"
         )
@@ -217,7 +220,8 @@ class ArmLink:
         except ArmFaultError as exc:  # the open under way writes the A first anyway
             log.info("driver.abort_owed", why=why, error=str(exc))
         finally:
-            self._aborting = None
+            if self._aborting is asyncio.current_task():  # not a newer abort's task
+                self._aborting = None
 
     async def _deliver_owed_abort(
         self, why: str, stopped: Callable[[Reading | None], None], dead: Arm | None = None

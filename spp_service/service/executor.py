@@ -263,14 +263,17 @@ class Executor:
                         self.do(ctl.unsent(loop.time(), action, "not sent: may not move"))
                         continue
                     try:
-                        reading = await self.link.exchange(_mover(action.q, action.duration_s))
+                        sent = await self.link.exchange(_mover(action.q, action.duration_s))
                     except WaypointSkippedError as exc:
                         more = ctl.skipped(loop.time(), str(exc))
                     except ArmFaultError:
                         self.do(ctl.unsent(loop.time(), action, "a line fault"))
                         raise
                     else:
-                        more = ctl.moved(loop.time(), reading)
+                        if sent is None:  # abandoned, or an abort was on the line
+                            more = ctl.unsent(loop.time(), action, "an abort came first")
+                        else:
+                            more = ctl.moved(loop.time(), sent[0])
                 elif isinstance(action, act.ReadArm):
                     if not self.link.connected:
                         self.do(ctl.read(loop.time(), None, action.purpose))
@@ -412,9 +415,9 @@ def _read(arm: Arm) -> Awaitable[Reading]:
     return arm.read()
 
 
-def _mover(q: Array, duration_s: float) -> Callable[[Arm], Awaitable[Reading | None]]:
-    def move(arm: Arm) -> Awaitable[Reading | None]:
-        return arm.move(q, duration_s)
+def _mover(q: Array, duration_s: float) -> Callable[[Arm], Awaitable[tuple[Reading | None]]]:
+    async def move(arm: Arm) -> tuple[Reading | None]:
+        return (await arm.move(q, duration_s),)  # None alone would mean abandoned
 
     return move
 

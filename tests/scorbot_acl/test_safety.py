@@ -461,6 +461,7 @@ async def test_abort_now_writes_the_a_from_the_call_and_abort_confirms_it(
     await asyncio.to_thread(sim.wait_for, lambda s: _commands(s).count("MOVE W[2] 20") > 0, 5.0)
     sent = arm.stats.aborts_sent
     arm.abort_now()  # no await: the A goes out from the call (or from abort() below)
+    assert arm._abort_started is not None  # begun by the call, not by abort()
     await arm.abort()  # confirms the A, writes no second pair
     with pytest.raises(AclAborted):
         await streaming
@@ -499,3 +500,14 @@ async def test_abort_now_is_written_before_the_call_returns(tmp_path: Path) -> N
             assert report is not None and report.preempted and report.confirmed
             sim.clear_faults()
             assert arm.fault is None
+
+
+def test_a_garbled_reading_is_only_one_the_controller_could_print() -> None:
+    """One character garbled: never a leading zero, so a jump is never taken for noise."""
+    from scorbot_acl.driver import _one_char_variants
+
+    variants = _one_char_variants(-100386)
+    assert -100387 in variants and -900386 in variants and 8100386 in variants
+    assert -386 not in variants  # '-000386' is not a number the controller prints
+    assert all(str(v) != "-100386" for v in variants)
+    assert -36254 in _one_char_variants(136254)  # a sign read as a digit

@@ -201,10 +201,12 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
         engage = json.dumps({"engage": True, "reason": "test"}).encode()
         run.do(ctl.estop(engage, "op"))  # the e-stop does not wait for the line
         await _until(lambda: arm.stops == 1)
-        assert arm.stopped_while_moving or not arm.moving
+        # the first waypoint's call never ended on its own: the stop did not wait for it
+        assert not arm.release.is_set()
         await _until(lambda: not run.courier.busy and run.courier.waiting is None)
         assert len(arm.moves) == 1  # the queued waypoint never went out after the stop
-        assert ctl.stats.waypoints_unsent >= 1
+        # both unsent: the second never went out, the first was abandoned for the abort
+        assert ctl.stats.waypoints_unsent == 2
         run.tick_done(0.001, 0.0, 0, (0, 0.0), loop.time())  # the line's counts, exposed
         exposed = run.metrics.exposition().decode()
         assert "spp_line_waypoints_waited_total 1.0" in exposed
