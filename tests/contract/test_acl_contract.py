@@ -193,6 +193,9 @@ class ContractController:
         self.heard_while_busy = bytearray()  # received while HOME/MOVED ran
         self._rng = random.Random(7)
         self.unknown: list[str] = []
+        #: the rest of a command a power cycle cut in two (its head was lost with the power)
+        self.cut_tails: list[str] = []
+        self._cut = False
         self.fail_next: dict[str, str] = {}
         self._line = bytearray(stale_input)
         self._input: deque[int] = deque()
@@ -229,6 +232,7 @@ class ContractController:
         with self._lock:
             self.echo, self.servo, self.homed = True, False, False
             self.points.clear()
+            self._cut = bool(self._line or self._input)  # a command was coming in
             self._line.clear()
             self._input.clear()
             self._busy = None
@@ -351,6 +355,11 @@ class ContractController:
             self._emit([self.fail_next.pop(verb)])
             return
         handler = getattr(self, f"_cmd_{verb.lower()}", None) if verb in TABLE_VERBS else None
+        cut, self._cut = self._cut, False
+        if handler is None and cut:
+            self.cut_tails.append(line)  # answered as the real controller would
+            self._emit(["*** UNKNOWN COMMAND"])
+            return
         if handler is None:
             self.unknown.append(line)
             self._emit(["*** UNKNOWN COMMAND"])
