@@ -99,6 +99,7 @@ def unchecked_steps(
     previous: tuple[float, ...] | None = None
     unchecked = restarts_checked = moves = 0
     worst = 0.0
+    where: list[dict[str, Any]] = []  # each unchecked move: when, how far, the arm standing
     for event in events:
         if event.kind in ("abort", "power_up"):
             previous = None  # the arm stopped where it was: the next move restarts
@@ -118,12 +119,21 @@ def unchecked_steps(
                 restarts_checked += 1
             else:
                 unchecked += 1
+                where.append(
+                    {
+                        "t": event.t,
+                        "step_rad": step,
+                        "from_arm_rad": math.dist(target, here),
+                        "standing": event.standing,
+                    }
+                )
         previous = target
     return {
         "moves": moves,
         "unchecked": unchecked,
         "restarts_from_standing": restarts_checked,
         "max_step_rad": worst,
+        "unchecked_at": where,
     }
 
 
