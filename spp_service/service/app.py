@@ -13,8 +13,8 @@ One lifecycle (:meth:`Service.run`): an :class:`contextlib.AsyncExitStack`
 opens the journal (on its own thread, the only one that touches SQLite), the
 arm and Zenoh in that order, and a :class:`asyncio.TaskGroup` nested in it
 runs the tasks ``tick`` (absolute deadlines; the state goes out first, the
-line actions are handed to ``line`` and never waited for), ``line`` (the
-courier: the only task that uses the serial line,
+line actions are handed to ``line``, whose outcome the tick waits for),
+``line`` (the courier, the task that carries the tick's line actions,
 :mod:`spp_service.service.courier`), ``driver`` (reconnects after a link fault, with backoff),
 ``notify`` (systemd READY/STATUS) and ``stopper`` (ends the group on
 :meth:`Service.request_stop`). Whatever ends the group, the stack unwinds in
@@ -248,10 +248,12 @@ class Service:
                 line_full = self._run.courier.full
                 actions = self.controller.tick(woke, deadline, line_full=line_full)
                 self._run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
-                # the line's courier carries the line actions out: the tick never waits
                 self._run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])
                 compute_s = max(0.0, time.perf_counter() - started)
                 clock.record_compute(compute_s)
+                # the next tick decides once the line's outcome is known: a target is
+                # never planned while the previous one, or a reading, is on the line
+                await self._run.courier.idle()
                 self._serial_last = self._link.take_usage()
                 self._run.tick_done(
                     compute_s, woke - deadline, clock.overruns, self._serial_last, loop.time()

@@ -1,4 +1,4 @@
-"""The line's courier: one task carries out the line actions, so no tick waits on the line.
+"""The line's courier: one task carries out the line actions; the e-stop never waits on it.
 
 A tick hands its line action (a waypoint, a reading, at most one a tick) to
 :meth:`LineCourier.submit`, which never waits: the action is started at once
@@ -65,6 +65,8 @@ class LineCourier:
         self._slot: tuple[LineAction, float] | None = None
         self._busy = False
         self._wake = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
         self.stats = LineStats()
 
     @property
@@ -100,11 +102,19 @@ class LineCourier:
             if isinstance(action, act.SendWaypoint):
                 self.stats.waypoints_waited += 1
         self._slot = (action, self._time())
+        self._idle.clear()
         self._wake.set()
+
+    async def idle(self) -> None:
+        """Return once nothing is on the line or waiting for it (what was handed over
+        is carried out, or dropped)."""
+        await self._idle.wait()
 
     def clear(self, why: str) -> None:
         """Drop the action in the slot (reported with ``drop``)."""
         held, self._slot = self._slot, None
+        if not self._busy:
+            self._idle.set()
         if held is not None:
             self.stats.dropped += 1
             self._drop(held[0], why)
@@ -127,5 +137,7 @@ class LineCourier:
                         await self._carry(action)
                     finally:
                         self._busy = False
+                self._idle.set()
         finally:
             self.clear("the line's courier stopped")
+            self._idle.set()

@@ -5,7 +5,7 @@
 does them: puts on Zenoh, replies, journal calls on the journal's own thread
 (submitted in order, reported back as events), the abort (never behind the
 arm's lock), a reset's reconnect, and the tick's serial exchanges: handed to
-the line's courier (:meth:`Executor.submit_line`, never waited for; one task,
+the line's courier (:meth:`Executor.submit_line`; one task,
 :meth:`Executor.courier_forever`, carries them out with :meth:`Executor.line`),
 the reconnects after a link fault
 (:meth:`Executor.reconnect_forever`), feeding every outcome back to the

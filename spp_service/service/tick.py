@@ -7,10 +7,11 @@ counted and logged, the next tick starts at once, and when more than a whole
 period was lost the missed deadlines are skipped (never a burst of
 catch-up ticks: each tick moves the arm by at most one step).
 
-A tick's work is its own (deciding, publishing, handing the line action
-over): the serial exchanges are the line's courier's
-(:mod:`spp_service.service.courier`), never waited for by the tick, so a
-line slower than the tick is not an overrun; its lateness is counted apart
+A tick's work is deciding, publishing, handing the line action over to
+the line's courier (:mod:`spp_service.service.courier`) and waiting until
+the courier has carried it out, so the next tick plans with its outcome
+known: a line slower than the tick makes the tick an overrun. The line's
+lateness is also counted apart
 (:class:`~spp_service.service.courier.LineStats`, the controller's
 ``line_holds``).
 
