@@ -17,7 +17,10 @@ import zenoh
 from sim_backend.config import SimConfig
 from sim_backend.pty_controller import SimController
 from spp_service.model.cell import Cell
+from spp_service.planner.step import StepParams
+from spp_service.service.build import load_parts
 from spp_service.service.config import ServiceConfig, ZenohConfig, parse_config
+from spp_service.service.motion import StrategyLookup
 from spp_service.wire.zenoh_config import session_config
 
 
@@ -146,3 +149,19 @@ def spp_config_cli() -> Callable[[list[str]], int]:
         return status
 
     return run
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory: pytest.TempPathFactory) -> tuple[Cell, StrategyLookup, StepParams]:
+    """Robot r1's cell, strategy lookup and step parameters (paper-1.1, a 0.2 s tick)."""
+    config = parse_config(
+        {
+            "robot": "r1",
+            "state_dir": str(tmp_path_factory.mktemp("parts")),
+            "cell": {"name": "t", "layout": "paper-1.1"},
+            "serial": {"port": "/dev/null", "baud": 115200},
+            "zenoh": {"mode": "peer", "listen": ["tcp/127.0.0.1:1"]},
+            "tick": {"period_s": 0.2},
+        }
+    )
+    return load_parts(config)

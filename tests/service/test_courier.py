@@ -23,8 +23,6 @@ from spp_service.planner.step import StepParams
 from spp_service.service import actions as act
 from spp_service.service.arm import ArmFaultError, Opened, Reading
 from spp_service.service.arm_link import ArmLink
-from spp_service.service.build import load_parts
-from spp_service.service.config import parse_config
 from spp_service.service.controller import RobotController
 from spp_service.service.courier import LineAction, LineCourier
 from spp_service.service.executor import LINE_ACTIONS, Executor
@@ -33,21 +31,6 @@ from spp_service.service.safety import Condition
 
 Parts = tuple[Cell, StrategyLookup, StepParams]
 PERIOD_S = 0.2
-
-
-@pytest.fixture(scope="module")
-def parts(tmp_path_factory: pytest.TempPathFactory) -> Parts:
-    config = parse_config(
-        {
-            "robot": "r1",
-            "state_dir": str(tmp_path_factory.mktemp("parts")),
-            "cell": {"name": "t", "layout": "paper-1.1"},
-            "serial": {"port": "/dev/null", "baud": 115200},
-            "zenoh": {"mode": "peer", "listen": ["tcp/127.0.0.1:1"]},
-            "tick": {"period_s": PERIOD_S},
-        }
-    )
-    return load_parts(config)
 
 
 async def _until(done: Callable[[], bool], steps: int = 10_000) -> None:

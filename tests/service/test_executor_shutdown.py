@@ -18,8 +18,6 @@ from spp_service.planner.step import StepParams
 from spp_service.service import actions as act
 from spp_service.service.arm import Arm
 from spp_service.service.arm_link import ArmLink
-from spp_service.service.build import load_parts
-from spp_service.service.config import parse_config
 from spp_service.service.controller import RobotController
 from spp_service.service.executor import Executor
 from spp_service.service.journal import Journal, JournalThread
@@ -30,21 +28,6 @@ Parts = tuple[Cell, StrategyLookup, StepParams]
 
 class _StopError(Exception):
     """Ends the task group, as the service's stopper does."""
-
-
-@pytest.fixture(scope="module")
-def parts(tmp_path_factory: pytest.TempPathFactory) -> Parts:
-    config = parse_config(
-        {
-            "robot": "r1",
-            "state_dir": str(tmp_path_factory.mktemp("parts")),
-            "cell": {"name": "t", "layout": "paper-1.1"},
-            "serial": {"port": "/dev/null", "baud": 115200},
-            "zenoh": {"mode": "peer", "listen": ["tcp/127.0.0.1:1"]},
-            "tick": {"period_s": 0.2},
-        }
-    )
-    return load_parts(config)
 
 
 def _no_arm() -> Arm:
