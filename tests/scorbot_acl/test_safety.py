@@ -94,7 +94,8 @@ async def test_abort_does_not_wait_for_the_exchange_in_flight(tmp_path: Path) ->
             await arm.read_joints()  # in step again
 
 
-async def test_no_move_follows_the_abort(arm: ScorbotDriver, sim: SimController) -> None:
+async def _streaming(arm: ScorbotDriver, sim: SimController) -> asyncio.Task[None]:
+    """Servo on, then a task sending a waypoint a tick for ever, once its moves run."""
     await arm.servo(True)
 
     async def stream() -> None:
@@ -105,6 +106,11 @@ async def test_no_move_follows_the_abort(arm: ScorbotDriver, sim: SimController)
 
     streaming = asyncio.create_task(stream(), name="test-stream")
     await asyncio.to_thread(sim.wait_for, lambda s: _commands(s).count("MOVE W[2] 20") > 0, 5.0)
+    return streaming
+
+
+async def test_no_move_follows_the_abort(arm: ScorbotDriver, sim: SimController) -> None:
+    streaming = await _streaming(arm, sim)
     await arm.abort()
     with pytest.raises(AclAborted):
         await streaming
@@ -449,16 +455,7 @@ def test_encoders_counting_from_a_power_up_pose_are_still_a_restart() -> None:
 async def test_abort_now_writes_the_a_from_the_call_and_abort_confirms_it(
     arm: ScorbotDriver, sim: SimController
 ) -> None:
-    await arm.servo(True)
-
-    async def stream() -> None:
-        k = 0
-        while True:
-            k += 1
-            await arm.send_waypoint([0.001 * k, 0.0, 0.0, 0.0, 0.0], 0.2)
-
-    streaming = asyncio.create_task(stream(), name="test-stream")
-    await asyncio.to_thread(sim.wait_for, lambda s: _commands(s).count("MOVE W[2] 20") > 0, 5.0)
+    streaming = await _streaming(arm, sim)
     sent = arm.stats.aborts_sent
     arm.abort_now()  # no await: the A goes out from the call (or from abort() below)
     assert arm._abort_started is not None  # begun by the call, not by abort()

@@ -338,6 +338,42 @@ def _can_run_journald() -> str | None:
     return None
 
 
+def _config_with_its_metrics_port_taken(
+    stack: contextlib.ExitStack,
+    tmp_path: Path,
+    endpoint: str,
+    sim_controller: Callable[..., SimController],
+) -> tuple[Path, int]:
+    """r1's config file on an emulated controller and its metrics port, held by a socket
+    of ``stack`` (the service logs that as an error while it runs)."""
+    sim = stack.enter_context(sim_controller(load_cell("paper-1.1"), tmp_path))
+    taken = stack.enter_context(socket.socket())
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    config = tmp_path / "service.toml"
+    config.write_text(
+        "\n".join(
+            [
+                'robot = "r1"',
+                f'state_dir = "{tmp_path / "state"}"',
+                "[cell]",
+                'name = "journal"',
+                "[serial]",
+                f'port = "{sim.port}"',
+                "baud = 115200",
+                "[zenoh]",
+                f'listen = ["{endpoint}"]',
+                "multicast_scouting = false",
+                "[metrics]",
+                f"port = {port}",
+                "",
+            ]
+        )
+    )
+    return config, port
+
+
 @pytest.mark.skipif(_can_run_journald() is not None, reason=_can_run_journald() or "")
 @pytest.mark.timeout(600)
 def test_the_journal_reads_each_line_field_by_field(
@@ -345,32 +381,9 @@ def test_the_journal_reads_each_line_field_by_field(
 ) -> None:
     """A service (info, a warning, an error while it runs) and a refused config under journald:
     every entry's PRIORITY, MESSAGE, SYSLOG_IDENTIFIER and the event's fields."""
-    cell = load_cell("paper-1.1")
     with contextlib.ExitStack() as stack:
-        sim = stack.enter_context(sim_controller(cell, tmp_path))
-        taken = stack.enter_context(socket.socket())
-        taken.bind(("127.0.0.1", 0))  # the metrics port is in use: logged as an error
-        taken.listen()
-        port = taken.getsockname()[1]
-        config = tmp_path / "service.toml"
-        config.write_text(
-            "\n".join(
-                [
-                    'robot = "r1"',
-                    f'state_dir = "{tmp_path / "state"}"',
-                    "[cell]",
-                    'name = "journal"',
-                    "[serial]",
-                    f'port = "{sim.port}"',
-                    "baud = 115200",
-                    "[zenoh]",
-                    f'listen = ["{endpoint}"]',
-                    "multicast_scouting = false",
-                    "[metrics]",
-                    f"port = {port}",
-                    "",
-                ]
-            )
+        config, port = _config_with_its_metrics_port_taken(
+            stack, tmp_path, endpoint, sim_controller
         )
         plan: list[dict[str, object]] = [
             {"identifier": "spp", "unit": "spp@r1.service", "env": ENV,
@@ -425,32 +438,9 @@ def test_the_native_journal_has_each_event_field_by_field(
     """``--log-format journal`` under a real journald: each event an entry of its own, by the
     native socket, with PRIORITY (error 3, warning 4, info 6), MESSAGE, SYSLOG_IDENTIFIER,
     CODE_* and every key of the event as a field; nothing on the stream."""
-    cell = load_cell("paper-1.1")
     with contextlib.ExitStack() as stack:
-        sim = stack.enter_context(sim_controller(cell, tmp_path))
-        taken = stack.enter_context(socket.socket())
-        taken.bind(("127.0.0.1", 0))  # the metrics port is in use: logged as an error
-        taken.listen()
-        port = taken.getsockname()[1]
-        config = tmp_path / "service.toml"
-        config.write_text(
-            "\n".join(
-                [
-                    'robot = "r1"',
-                    f'state_dir = "{tmp_path / "state"}"',
-                    "[cell]",
-                    'name = "journal"',
-                    "[serial]",
-                    f'port = "{sim.port}"',
-                    "baud = 115200",
-                    "[zenoh]",
-                    f'listen = ["{endpoint}"]',
-                    "multicast_scouting = false",
-                    "[metrics]",
-                    f"port = {port}",
-                    "",
-                ]
-            )
+        config, port = _config_with_its_metrics_port_taken(
+            stack, tmp_path, endpoint, sim_controller
         )
         journal = "--log-format=journal"
         raises = tmp_path / "raises.py"
