@@ -82,7 +82,7 @@ class ControllerStats:
     targets_refused: int = 0
     waypoints_skipped: int = 0
     waypoints_unsent: int = 0  #: handed to the line, never sent (a stop, a fault, a restart)
-    line_holds: int = 0  #: ticks that planned nothing: the line still had a waypoint queued
+    line_holds: int = 0  #: ticks of a moving job that planned nothing: the line was still busy
     peer_holds: int = 0  #: ticks a moving job held for a stale or conflicted neighbour
     reads_failed: int = 0
     confirmations: int = 0
@@ -164,7 +164,7 @@ class RobotController:
         self._then: dict[int, _Then] = {}
         self._out: list[act.Action] = []
         self._now = 0.0
-        self._line_full = False  # this tick: the line has a waypoint waiting to go out
+        self._line_busy = False  # this tick: the line still carries the last line action
         self.epoch = 0  # restart points so far: a waypoint planned before one is stale
 
     # --- helpers ----------------------------------------------------------------------
@@ -947,22 +947,24 @@ class RobotController:
     # --- the tick ---------------------------------------------------------------------
 
     def tick(
-        self, now: float, deadline: float | None = None, *, line_full: bool = False
+        self, now: float, deadline: float | None = None, *, line_busy: bool = False
     ) -> list[act.Action]:
         """One tick at loop time ``now`` (woken for ``deadline``): decide, publish the state,
         then what the line does (a waypoint, a reading for the grip, or a reading).
 
-        ``line_full``: the line is still busy and has a waypoint (or a grip) waiting
-        to go out after the one in hand; a moving job then plans nothing this tick
-        and holds at the last command (``stats.line_holds``), so that no waypoint
-        is ever queued behind one that waits."""
+        ``line_busy``: the line is still carrying out the last line action handed to
+        it (or one waits for it). The tick then asks nothing of the line: a moving
+        job plans nothing and holds at the last command (``stats.line_holds``), so a
+        target is only ever planned once the outcome of the one before it is known,
+        and no reading queues up behind a waypoint."""
         self._now = now
-        self._line_full = line_full
+        self._line_busy = line_busy
         if deadline is not None and now - deadline > PAUSE_TICKS * self.period_s:
             log.warning("tick.resync_after_pause", late_s=round(now - deadline, 3))
             self.check.resync()
         view = self.peers.view(now, self.stale_after_s)
-        line: act.Action | None = act.ReadArm(act.Purpose.TRACK) if self.link_up else None
+        asks = self.link_up and not line_busy
+        line: act.Action | None = act.ReadArm(act.Purpose.TRACK) if asks else None
         self.mode, q_next, line = self._decide(view, line)
         if not isinstance(line, act.SendWaypoint):
             self._clearance = _finite_or_none(self.planner.clearance(q_next, view))
@@ -1011,7 +1013,8 @@ class RobotController:
         if self._durable_wait:
             return moving, hold, track  # in its task; the stage is not durable yet
         if not active.moving:
-            return moving, hold, act.ReadArm(act.Purpose.SETTLE) if self.link_up else None
+            asks = self.link_up and not self._line_busy
+            return moving, hold, act.ReadArm(act.Purpose.SETTLE) if asks else None
         # only a neighbour can reach this robot's workspace: only its state is waited for
         waiting = [r for r in view.stale if r in self.planner.neighbours]
         if waiting:
@@ -1021,10 +1024,9 @@ class RobotController:
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first
-        if self._line_full:
-            # the line is still sending one waypoint and has the next queued: plan
-            # nothing (a target is planned from a command that is on its way), ask
-            # nothing of the line, hold at the last command
+        if self._line_busy:
+            # the line still carries the last waypoint: plan nothing (the next target
+            # is planned from its outcome), hold at the last command
             self.stats.line_holds += 1
             return moving, hold, None
         leg = self.planner.leg

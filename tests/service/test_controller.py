@@ -230,8 +230,8 @@ class Rig:
         for _ in range(n):
             self.now += PERIOD_S
             self.wall += PERIOD_S
-            # a line busy with one waypoint, the next waiting behind it, is full
-            self.run(self.ctl.tick(self.now, self.now, line_full=len(self.on_line) >= 2))
+            # a waypoint still on the line makes it busy
+            self.run(self.ctl.tick(self.now, self.now, line_busy=bool(self.on_line)))
 
     def until(self, done: Callable[[], bool], limit: int = 2000) -> int:
         for k in range(limit):
@@ -896,43 +896,75 @@ def test_a_line_that_garbles_is_not_reopened_until_a_reset(rig: Rig, kind: str) 
 # --- a line slower than the tick ----------------------------------------------------------
 
 
-def test_a_tick_plans_nothing_while_one_waypoint_is_sent_and_the_next_waits(rig: Rig) -> None:
+def test_a_tick_plans_nothing_while_the_line_is_busy(rig: Rig) -> None:
     rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
     rig.until(lambda: len(rig.sent) >= 3)
     rig.slow_line = True
-    rig.tick(2)  # two waypoints handed to the line: one being sent, one queued
-    assert len(rig.on_line) == 2
-    holds = rig.ctl.stats.line_holds
-    rig.tick(3)  # the line is full: nothing planned, the state says the last command
-    assert len(rig.on_line) == 2 and rig.ctl.stats.line_holds == holds + 3
-    assert np.allclose(rig.states[-1].q_cmd, rig.on_line[-1].q)
+    rig.tick()  # one waypoint handed to the line, still being sent
+    assert len(rig.on_line) == 1
+    holds, states = rig.ctl.stats.line_holds, len(rig.states)
+    rig.tick(3)  # the line is busy: nothing planned, the state says the last command
+    assert len(rig.on_line) == 1 and rig.ctl.stats.line_holds == holds + 3
+    assert len(rig.states) == states + 3  # the ticks go on: a state each
+    assert np.allclose(rig.states[-1].q_cmd, rig.on_line[0].q)
     assert rig.mode is m.Mode.MOVING and rig.ctl.fault is None
     rig.deliver()
-    rig.tick()  # room on the line: the next target, within Δ of the last one queued
-    assert len(rig.on_line) == 2
-    delta = rig.ctl.waypoints.delta_rad
-    assert np.linalg.norm(rig.on_line[1].q - rig.on_line[0].q) <= delta + 1e-9
-    assert np.linalg.norm(rig.on_line[0].q - rig.sent[-1]) <= delta + 1e-9
+    rig.tick()  # the line is free: the next target, within Δ of the one that went out
+    assert len(rig.on_line) == 1
+    assert np.linalg.norm(rig.on_line[0].q - rig.sent[-1]) <= rig.ctl.waypoints.delta_rad + 1e-9
 
 
-def test_a_waypoint_queued_behind_one_that_did_not_go_out_is_never_sent(rig: Rig) -> None:
+def test_a_waypoint_that_did_not_reach_the_arm_is_met_before_the_next_is_planned(
+    rig: Rig,
+) -> None:
     rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
     rig.until(lambda: len(rig.sent) >= 3)
     rig.slow_line = True
-    rig.tick(2)
+    rig.tick(3)  # one on the line, two ticks held behind it
     stood = rig.arm.q.copy()
     sent = len(rig.sent)
-    rig.deliver(skip=True)  # the first did not reach the arm: a restart point
-    assert rig.ctl.condition is Condition.CONFIRMING
-    assert not rig.ctl.may_send(rig.on_line[0])  # planned from the one that failed
-    rig.deliver()
-    assert len(rig.sent) == sent and not rig.on_line
-    assert rig.ctl.stats.waypoints_unsent == 1 and rig.ctl.stats.waypoints_skipped == 1
+    rig.deliver(skip=True)  # it did not reach the arm: a restart point, nothing behind it
+    assert rig.ctl.condition is Condition.CONFIRMING and not rig.on_line
+    assert rig.ctl.stats.waypoints_skipped == 1 and rig.ctl.stats.waypoints_unsent == 0
     rig.slow_line = False
     rig.until(lambda: len(rig.sent) > sent)  # confirmed where it stands, then on from there
     assert np.linalg.norm(rig.sent[sent] - stood) <= rig.ctl.waypoints.delta_rad + 1e-9
     rig.until(lambda: "done" in rig.kinds())
     assert "failed" not in rig.kinds() and rig.ctl.fault is None
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(steps=st.lists(st.sampled_from(["tick", "deliver", "skip"]), min_size=20, max_size=120))
+def test_on_a_line_of_any_pace_every_target_is_planned_from_the_last_outcome(
+    parts: tuple[Cell, StrategyLookup, StepParams],
+    tmp_path_factory: pytest.TempPathFactory,
+    steps: list[str],
+) -> None:
+    """A line that takes any number of ticks per waypoint, and sometimes loses one:
+    never two on the line, and each waypoint sent is within Δ of the one sent before
+    it, or of where the arm stood after a loss."""
+    rig = make_rig(parts, tmp_path_factory.mktemp("pace"))
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.until(lambda: len(rig.sent) >= 1)
+    rig.slow_line = True
+    delta = rig.ctl.waypoints.delta_rad + 1e-9
+    previous = rig.sent[-1]
+    for step in steps:
+        if step == "tick" or not rig.on_line:
+            rig.tick()
+            assert len(rig.on_line) <= 1
+            continue
+        sent = len(rig.sent)
+        stood = rig.arm.q.copy()
+        rig.deliver(skip=step == "skip")
+        if step == "skip":
+            previous = stood  # the next target restarts from where the arm stands
+        elif len(rig.sent) > sent:
+            assert np.linalg.norm(rig.sent[-1] - previous) <= delta
+            previous = rig.sent[-1]
+    assert rig.ctl.fault is None
 
 
 def test_a_waypoint_dropped_by_the_line_is_a_restart_point(rig: Rig) -> None:
@@ -953,6 +985,5 @@ def test_no_waypoint_queued_for_the_line_goes_out_after_an_estop(rig: Rig) -> No
     sent = len(rig.sent)
     rig.estop(True)
     assert rig.aborts[-1] == "estop"
-    rig.deliver()
     rig.deliver()
     assert len(rig.sent) == sent and not rig.on_line

@@ -160,7 +160,7 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
 
     def tick() -> list[act.Action]:
         """The service's tick: decide, carry out what needs no line, hand the rest over."""
-        actions = ctl.tick(loop.time(), loop.time(), line_full=run.courier.full)
+        actions = ctl.tick(loop.time(), loop.time(), line_busy=run.courier.occupied)
         run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
         run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])
         return actions
@@ -178,7 +178,7 @@ async def test_the_tick_goes_on_while_the_line_is_busy_and_the_estop_does_not_wa
         await _until(lambda: arm.moving)
         run.submit_line([second])  # waits: the line is busy with the first
         for _ in range(3):  # ticks go on while the first waypoint is on the line
-            tick()
+            assert not [a for a in tick() if isinstance(a, LINE_ACTIONS)]  # nothing handed over
         assert arm.moving and len(arm.moves) == 1 and run.courier.waiting is second
         assert run.courier.stats.waypoints_waited == 1
         engage = json.dumps({"engage": True, "reason": "test"}).encode()
