@@ -41,6 +41,10 @@ log = structlog.get_logger(__name__)
 PROGRESS_EVERY_S = 5.0
 #: How far each ``EXTEND_TIMEOUT_USEC`` pushes systemd's start timeout, s.
 EXTEND_S = 30.0
+#: How long one thread keeps the interpreter while another waits for it, s (Python's
+#: default is 0.005): an e-stop arriving on a Zenoh thread, and the hand-over to the
+#: loop that writes the abort, each wait at most about this long for a busy loop.
+SWITCH_INTERVAL_S = 0.001
 
 
 async def _serve(service: Service) -> int:
@@ -161,6 +165,7 @@ def _run(args: argparse.Namespace) -> int:
         service = build_service(config)
     except ConfigError as exc:
         return fail(str(exc))
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     return asyncio.run(_serve(service))
 
 
