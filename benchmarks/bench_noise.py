@@ -48,6 +48,7 @@ import json
 import math
 import random
 import socket
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -59,6 +60,7 @@ import zenoh
 
 from sim_backend import SimConfig, SimController, TraceEvent
 from spp_service.cli.common import configure_logging
+from spp_service.cli.service import SWITCH_INTERVAL_S
 from spp_service.model.cell import load_cell
 from spp_service.service.build import build_service
 from spp_service.service.config import parse_config
@@ -522,6 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON document at the end")
     args = parser.parse_args(argv)
     configure_logging(0)  # warnings on stderr: stdout carries the numbers
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # the service runs here as under `spp service`
     results = asyncio.run(_main(args))
     if args.json:
         print(json.dumps(results))
