@@ -103,7 +103,7 @@ from spp_service.model import compiled
 from spp_service.model.geometry import Box, box_set
 from spp_service.model.robot import joint_points
 from spp_service.model.scene import Scene
-from spp_service.sim import compiled_field
+from spp_service.sim import compiled_field, compiled_fields
 
 Array = NDArray[np.float64]
 
@@ -276,6 +276,8 @@ def field_step(
     """
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
+    if _compiles(scene, q):
+        return _compiled_step(compiled_fields.PER_ROBOT, scene, q, goal, params, delta_rad, h_m)
 
     def gradient() -> Array:
         if scene.compiled:
@@ -296,6 +298,67 @@ def field_step(
         return out
 
     return _bounded_step(scene, q, goal, gradient, delta_rad, h_m)
+
+
+COMPILED_FIELD_STEP = True
+"""Whether :func:`field_step` and :func:`central_step` run as one compiled call on a compiled
+scene (:func:`spp_service.sim.compiled_fields.field_step`, the same arithmetic; only with
+:data:`COMPILED_MOTION_TEST` and where the compiled dot products agree with numpy's,
+:func:`~spp_service.sim.compiled_fields.dots_agree`). ``False``: the Python step below,
+the reference."""
+
+
+def _compiles(scene: Scene, q: Array) -> bool:
+    """Whether the step of ``scene`` from ``q`` runs compiled (:data:`COMPILED_FIELD_STEP`)."""
+    return (
+        COMPILED_FIELD_STEP
+        and COMPILED_MOTION_TEST
+        and scene.compiled
+        and q.shape == (5,)
+        and compiled_fields.dots_agree()
+    )
+
+
+def _compiled_step(
+    kind: int,
+    scene: Scene,
+    q: Array,
+    goal: Array,
+    params: PotentialFieldParams,
+    delta_rad: float,
+    h_m: float,
+    tables: tuple[Box, ...] = (),
+) -> FieldStep:
+    """The step of :func:`_bounded_step` with the gradient of ``kind`` as one compiled call."""
+    robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
+    q_next, clearance, arrived, held, blocked = compiled_fields.field_step(
+        kind,
+        np.ascontiguousarray(q, dtype=np.float64),
+        np.ascontiguousarray(goal, dtype=np.float64),
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        boxes,
+        compiled_field.floor_boxes(scene.boxes),
+        box_set(tables).packed,
+        _point_radii(scene.robot.radii_m),
+        _field_constants(params),
+        params.attraction == "operational",
+        _rules(),
+        float(delta_rad),
+        float(h_m),
+    )
+    return FieldStep(q_next, float(clearance), bool(arrived), bool(held), bool(blocked))
+
+
+@functools.cache
+def _rules() -> Array:
+    """The step's rules as :func:`compiled_fields.field_step` takes them."""
+    return compiled_fields.pack_rules(
+        _SAMPLES, _SURFACE_MARGIN_M, _HALVINGS, _SLIDE_ROUNDS, _JAC_EPS, _CURVATURE_M_PER_RAD2
+    )
 
 
 def _bounded_step(
@@ -585,6 +648,10 @@ def central_step(
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     tables = scene.boxes if boxes is None else boxes
+    if _compiles(scene, q):
+        return _compiled_step(
+            compiled_fields.CENTRAL, scene, q, goal, params, delta_rad, h_m, tuple(tables)
+        )
 
     def gradient() -> Array:
         if scene.compiled:
