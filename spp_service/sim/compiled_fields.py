@@ -32,9 +32,11 @@ from numpy.typing import NDArray
 
 from spp_service.model import compiled
 from spp_service.model.compiled import jit
-from spp_service.sim import compiled_field
+from spp_service.sim import compiled_field, compiled_loop
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 __all__ = [
     "CENTRAL",
@@ -42,6 +44,7 @@ __all__ = [
     "dots_agree",
     "field_step",
     "pack_rules",
+    "run_field_ticks",
 ]
 
 #: :func:`field_step`'s ``kind``: the per-robot field (joint well and point repulsion)
@@ -363,3 +366,215 @@ def field_step(
         straight[0, d] = q_next[d]
     clearance, _valid = compiled.evaluate(straight, robot, site, obs_s, obs_e, obs_r, boxes)
     return q_next, clearance[0], False, held, clearance[1] <= h
+
+
+@jit
+def run_field_ticks(
+    k: int,
+    p: int,
+    begun: bool,
+    perms: IntArray,
+    traj: FloatArray,
+    q: FloatArray,
+    goals: FloatArray,
+    waiting: IntArray,
+    planned: IntArray,
+    direct: IntArray,
+    still: IntArray,
+    moving: BoolArray,
+    done: BoolArray,
+    barrier: BoolArray,
+    arrived: BoolArray,
+    went_around: BoolArray,
+    stuck: BoolArray,
+    has_next: BoolArray,
+    min_clear: FloatArray,
+    peers_min: FloatArray,
+    gaps: FloatArray,
+    caps: FloatArray,
+    radii: FloatArray,
+    robot: FloatArray,
+    sites: FloatArray,
+    boxes: FloatArray,
+    floors: FloatArray,
+    box_counts: IntArray,
+    arm_tops: FloatArray,
+    arm_margin: FloatArray,
+    tables: FloatArray,
+    point_radii: FloatArray,
+    constants: FloatArray,
+    operational: bool,
+    rules: FloatArray,
+    kind: int,
+    reach: float,
+    delta: float,
+    h: float,
+    deadline_factor: float,
+    stuck_step: float,
+    stuck_ticks: int,
+) -> tuple[int, int, int]:
+    """Run the field's ticks k, k+1, ... until an event; returns (code, k, p).
+
+    The tick of :func:`spp_service.sim.simulation._run_reference` for the field
+    ``kind`` (:data:`PER_ROBOT`: a robot sees the peers that decided before it at their
+    command too; :data:`CENTRAL`: every peer at q only), each robot's step by
+    :func:`field_step`; the codes as :func:`spp_service.sim.compiled_loop.run_ticks`
+    gives them (an event: a task starts or is given up in the coming tick; a robot
+    arrived in the last one). ``perms`` (K, n) the decision orders, ``p`` the next one;
+    ``traj`` (T, n, 5) the trajectory, row k holds q at tick k; ``begun``: tick k's
+    starts and expiries are done (it runs even if every robot is done now, as the
+    reference's tick does). Every robot's state in arrays (n,), mutated in place:
+    ``q`` and ``goals`` (n, 5); ``waiting``, the leg's
+    ``planned`` and ``direct`` ticks, ``still`` (ticks of a vanishing step), the task
+    state and the leg's ``went_around`` and ``stuck``; ``min_clear`` the task's smallest
+    peer distance; ``peers_min`` and ``gaps`` (n, n) the clearances at tick k. ``caps``
+    (4, n, 4, 3): every robot's capsule axes at q (starts, ends) and at its command this
+    tick (``has_next``). The pruned scene of robot i with arm-box choice c is
+    ``boxes[i, c, :box_counts[i, c]]`` (``floors`` the same boxes as
+    :func:`compiled_field.floor_boxes` packs them), chosen as
+    :meth:`spp_service.sim.simulation._Placed.empty_scene` does. Raises ValueError when
+    a command gives capsules that are not finite.
+    """
+    n = q.shape[0]
+    c = caps.shape[2]
+    m = arm_tops.shape[1]
+    central = kind == CENTRAL
+    pts = np.empty((6, 3))
+    while True:
+        finished = not begun
+        for i in range(n):
+            if not done[i]:
+                finished = False
+        if finished:
+            return compiled_loop.DONE, k, p
+        if p >= perms.shape[0]:
+            return compiled_loop.NO_ORDER, k, p
+        if k + 1 >= traj.shape[0]:
+            return compiled_loop.FULL, k, p
+        if not begun and compiled_loop._needs_python(
+            waiting, moving, done, barrier, planned, direct, deadline_factor
+        ):
+            return compiled_loop.EVENT, k, p
+        begun = False
+        order = perms[p]
+        p += 1
+        for i in range(n):
+            for j in range(5):
+                traj[k + 1, i, j] = q[i, j]
+        for oi in range(n):
+            i = order[oi]
+            if done[i] or barrier[i]:
+                continue
+            if not moving[i]:
+                waiting[i] -= 1
+                continue
+            planned[i] += 1
+            # the peers near at the start of the tick, at q and (per-robot field) at q_cmd
+            count = 0
+            for j in range(n):
+                if j != i and gaps[i, j] <= reach:
+                    count += 2 if has_next[j] and not central else 1
+            obs_s = np.empty((count * c, 3))
+            obs_e = np.empty((count * c, 3))
+            obs_r = np.empty(count * c)
+            row = 0
+            for j in range(n):
+                if j == i or not gaps[i, j] <= reach:
+                    continue
+                for a in range(c):
+                    for d in range(3):
+                        obs_s[row, d] = caps[0, j, a, d]
+                        obs_e[row, d] = caps[1, j, a, d]
+                    obs_r[row] = radii[a]
+                    row += 1
+                if has_next[j] and not central:
+                    for a in range(c):
+                        for d in range(3):
+                            obs_s[row, d] = caps[2, j, a, d]
+                            obs_e[row, d] = caps[3, j, a, d]
+                        obs_r[row] = radii[a]
+                        row += 1
+            # the pruned scene: the arm boxes near the upper arm's and forearm's lowest point
+            low = min(caps[0, i, 1, 2], caps[0, i, 2, 2], caps[1, i, 1, 2], caps[1, i, 2, 2])
+            choice = 0
+            for j in range(m):
+                if low - arm_tops[i, j] <= arm_margin[i]:
+                    choice |= 1 << j
+            nb = box_counts[i, choice]
+            q_next, _clearance, got, held, blocked = field_step(
+                kind,
+                q[i],
+                goals[i],
+                robot,
+                sites[i],
+                obs_s,
+                obs_e,
+                obs_r,
+                boxes[i, choice, :nb],
+                floors[i, choice, :nb],
+                tables,
+                point_radii,
+                constants,
+                operational,
+                rules,
+                delta,
+                h,
+            )
+            if held or blocked:
+                went_around[i] = True
+            arrived[i] = got
+            step = np.empty(5)
+            moved = False
+            for j in range(5):
+                step[j] = q_next[j] - q[i, j]
+                if q_next[j] != q[i, j]:
+                    moved = True
+            if not got and math.sqrt(_contiguous_dot(step, step)) < stuck_step:
+                still[i] += 1
+                stuck[i] = stuck[i] or still[i] >= stuck_ticks
+            else:
+                still[i] = 0
+            for j in range(5):
+                traj[k + 1, i, j] = q_next[j]
+            if moved:
+                site = sites[i]
+                compiled._fk_one(q_next, site[0], site[1], site[2], site[3], robot, pts)
+                total = 0.0
+                for a in range(c):  # the base capsule, then upper arm, forearm and tool
+                    for d in range(3):
+                        caps[2, i, a, d] = pts[0 if a == 0 else a + 1, d]
+                        caps[3, i, a, d] = pts[1 if a == 0 else a + 2, d]
+                        total += caps[2, i, a, d] + caps[3, i, a, d]
+                if not math.isfinite(total):
+                    raise ValueError("run_field_ticks: a command gives capsules not finite")
+                has_next[i] = True
+        any_moved = False
+        for i in range(n):
+            for j in range(5):
+                q[i, j] = traj[k + 1, i, j]
+            if has_next[i]:
+                any_moved = True
+                for a in range(c):
+                    for d in range(3):
+                        caps[0, i, a, d] = caps[2, i, a, d]
+                        caps[1, i, a, d] = caps[3, i, a, d]
+        if any_moved:
+            for i in range(n):
+                has_next[i] = False
+            fresh = compiled.pairwise_clearance(caps[0], caps[1], radii)
+            for i in range(n):
+                best = np.inf
+                for j in range(n):
+                    gaps[i, j] = fresh[i, j]
+                    if fresh[i, j] < best:
+                        best = fresh[i, j]
+                peers_min[i] = best
+        any_arrived = False
+        for i in range(n):
+            if (moving[i] or arrived[i]) and peers_min[i] < min_clear[i]:
+                min_clear[i] = peers_min[i]
+            if arrived[i]:
+                any_arrived = True
+        k += 1
+        if any_arrived:
+            return compiled_loop.ARRIVED, k, p

@@ -276,7 +276,7 @@ def field_step(
     """
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
-    if _compiles(scene, q):
+    if step_compiles(scene, q):
         return _compiled_step(compiled_fields.PER_ROBOT, scene, q, goal, params, delta_rad, h_m)
 
     def gradient() -> Array:
@@ -308,7 +308,7 @@ scene (:func:`spp_service.sim.compiled_fields.field_step`, the same arithmetic; 
 the reference."""
 
 
-def _compiles(scene: Scene, q: Array) -> bool:
+def step_compiles(scene: Scene, q: Array) -> bool:
     """Whether the step of ``scene`` from ``q`` runs compiled (:data:`COMPILED_FIELD_STEP`)."""
     return (
         COMPILED_FIELD_STEP
@@ -351,6 +351,18 @@ def _compiled_step(
         float(h_m),
     )
     return FieldStep(q_next, float(clearance), bool(arrived), bool(held), bool(blocked))
+
+
+def compiled_inputs(scene: Scene, params: PotentialFieldParams) -> tuple[Array, Array, bool, Array]:
+    """What :func:`compiled_fields.field_step` takes of the field beside the scene: the link
+    points' radii, the gains (:func:`_field_constants`), whether the centralised field's
+    well is operational, and the step's rules."""
+    return (
+        _point_radii(scene.robot.radii_m),
+        _field_constants(params),
+        params.attraction == "operational",
+        _rules(),
+    )
 
 
 @functools.cache
@@ -648,7 +660,7 @@ def central_step(
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     tables = scene.boxes if boxes is None else boxes
-    if _compiles(scene, q):
+    if step_compiles(scene, q):
         return _compiled_step(
             compiled_fields.CENTRAL, scene, q, goal, params, delta_rad, h_m, tuple(tables)
         )

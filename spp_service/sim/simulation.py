@@ -64,14 +64,26 @@ from numpy.typing import NDArray
 from spp_service.errors import ConfigError
 from spp_service.model import compiled
 from spp_service.model.cell import Cell
-from spp_service.model.geometry import Box, Capsules, segment_box_distance, segment_distance
+from spp_service.model.geometry import (
+    Box,
+    Capsules,
+    box_set,
+    segment_box_distance,
+    segment_distance,
+)
 from spp_service.model.robot import capsules, max_point_speed_m_per_rad
 from spp_service.model.scene import DEFAULT_BACKEND, Scene
 from spp_service.planner.params import TICK_S, default_step_params
 from spp_service.planner.step import _COMPILED_BEHAVIOUR as COMPILED_BEHAVIOUR
 from spp_service.planner.step import StepParams, StepResult
 from spp_service.planner.subspace import Strategy
-from spp_service.sim import compiled_loop, compiled_tick
+from spp_service.sim import (
+    compiled_field,
+    compiled_fields,
+    compiled_loop,
+    compiled_tick,
+    potential_fields,
+)
 from spp_service.sim.audit import AuditReport, audit_trace
 from spp_service.sim.fault_rule import (
     CAUSE_DEADLINE,
@@ -582,7 +594,12 @@ def _run_reference(
     records: list[TaskRecord],
     trajectory: list[Array],
 ) -> int:
-    """The tick loop in Python, every planner: returns the ticks run."""
+    """The tick loop in Python, every planner: returns the ticks run. The potential fields'
+    ticks run compiled where they can (:func:`_run_fields_compiled`), the same bit for bit."""
+    if _fields_compile(spec, placed, robots):
+        return _run_fields_compiled(
+            spec, robots, placed, order_rng, reach, radii, caps_now, records, trajectory
+        )
     n = len(robots)
     synchronous = spec.start is StartMode.SYNCHRONOUS
     # The centralised field is one synchronous step: nobody sees another's command.
@@ -804,6 +821,156 @@ def _run_compiled(
         # robots deciding before it this tick leave alone), then the tick runs compiled: a
         # leg just started is never given up (its deadline is at least one tick away).
         # Only the robots that start or give up a task: _begin leaves the others alone.
+        due = ~(done | barrier) & np.where(moving, planned >= deadline * direct, waiting <= 0)
+        acting = [i for i in perms[p].tolist() if due[i]]
+        to_objects(acting)
+        for i in acting:
+            _begin(spec, robots[i], k, records)
+        to_arrays(acting)
+    trajectory[1:] = list(traj[1 : k + 1])
+    return k
+
+
+COMPILED_FIELD_LOOP = True
+"""Whether the potential fields' ticks without a task's event run as one compiled call
+(:func:`.compiled_fields.run_field_ticks`, where :func:`_fields_compile` allows);
+``False``: every tick through :func:`_run_reference`'s Python loop."""
+
+
+def _fields_compile(spec: SimSpec, placed: list[_Placed], robots: list[_Robot]) -> bool:
+    """Whether :func:`_run_fields_compiled` runs the ticks: a field planner with staggered
+    starts, every scene compiled with as many arm boxes, 5 joints, the field's step
+    compiled (:func:`.potential_fields.step_compiles`) and the fault rule's own expiry."""
+    return (
+        COMPILED_FIELD_LOOP
+        and spec.planner.is_field
+        and spec.start is StartMode.STAGGERED
+        and type(spec.faults).expired is FaultRule.expired
+        and len({len(p.arm_boxes) for p in placed}) == 1
+        and all(p.empty_scene().compiled for p in placed)
+        and all(
+            potential_fields.step_compiles(p.empty_scene(), r.q)
+            for p, r in zip(placed, robots, strict=True)
+        )
+    )
+
+
+def _run_fields_compiled(
+    spec: SimSpec,
+    robots: list[_Robot],
+    placed: list[_Placed],
+    order_rng: np.random.Generator,
+    reach: float,
+    radii: Array,
+    caps_now: list[tuple[Array, Array]],
+    records: list[TaskRecord],
+    trajectory: list[Array],
+) -> int:
+    """:func:`_run_reference`'s loop for a field with every tick in
+    :func:`.compiled_fields.run_field_ticks`; the starts and expiries of tasks before a
+    tick (:func:`_begin`) and the arrivals' records after it in Python, as
+    :func:`_run_compiled` does. Returns the ticks run (the trajectory is appended)."""
+    n = len(robots)
+    central = spec.planner is PlannerKind.POTENTIAL_FIELDS_CENTRAL
+    caps = np.empty((4, n, *caps_now[0][0].shape))
+    caps[0] = np.stack([c[0] for c in caps_now])
+    caps[1] = np.stack([c[1] for c in caps_now])
+    gaps = np.array(_pairwise_clearance(caps_now, radii))
+    peers_min = gaps.min(axis=1)
+    robot_packed, sites, boxes, counts, tops, margins = _scene_tables(placed)
+    floors = np.zeros((*boxes.shape[:3], 7))
+    m = tops.shape[1]
+    for i, pl in enumerate(placed):
+        for c in range(1 << m):
+            scene = pl.empty_for(tuple(bool(c >> j & 1) for j in range(m)))
+            floors[i, c, : counts[i, c]] = compiled_field.floor_boxes(scene.boxes)
+    tables = box_set(placed[0].all_boxes if central else ()).packed
+    scene0 = placed[0].empty_scene()
+    kind = compiled_fields.CENTRAL if central else compiled_fields.PER_ROBOT
+    field_inputs = potential_fields.compiled_inputs(scene0, spec.pf)
+    q = np.stack([r.q for r in robots]).astype(np.float64)
+    goals = np.zeros_like(q)
+    ints = np.zeros((4, n), dtype=np.int64)  # waiting, planned, direct, still ticks
+    waiting, planned, direct, still = ints
+    bools = np.zeros((7, n), dtype=np.bool_)
+    moving, done, barrier, arrived, went_around, stuck, has_next = bools
+    min_clear = np.full(n, math.inf)
+    everyone = list(range(n))
+
+    def to_arrays(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
+            q[i] = rob.q
+            waiting[i], still[i] = rob.waiting, rob.still_ticks
+            moving[i], done[i], barrier[i] = rob.moving, rob.done, rob.at_barrier
+            arrived[i], stuck[i] = rob.arrived, rob.stuck
+            min_clear[i] = rob.min_clearance
+            leg = rob.leg
+            if rob.done:
+                goals[i] = rob.q
+            else:
+                goals[i] = rob.goal
+            if leg is None:
+                planned[i], direct[i], went_around[i] = 0, 1, False
+                continue
+            planned[i], direct[i], went_around[i] = leg.planned, leg.direct, leg.went_around
+
+    def to_objects(which: list[int]) -> None:
+        for i in which:
+            rob = robots[i]
+            rob.q = q[i].copy()
+            rob.waiting, rob.still_ticks = int(waiting[i]), int(still[i])
+            rob.arrived, rob.stuck = bool(arrived[i]), bool(stuck[i])
+            rob.min_clearance = float(min_clear[i])
+            leg = rob.leg
+            if leg is not None:
+                leg.planned, leg.went_around = int(planned[i]), bool(went_around[i])
+
+    def draw() -> NDArray[np.int64]:
+        out: NDArray[np.int64] = order_rng.permuted(
+            np.tile(np.arange(n, dtype=np.int64), (_ORDERS_AHEAD, 1)), axis=1
+        )
+        return out
+
+    perms, p = draw(), 0
+    traj = np.empty((max(64, 16 * n), n, q.shape[1]))
+    traj[0] = trajectory[0]
+    k = 0
+    to_arrays(everyone)
+    rule = spec.faults
+    deadline = float(rule.deadline_factor)
+    begun = False  # tick k's starts and expiries done: it runs even if all are done now
+    while True:
+        at = k
+        code, k, p = compiled_fields.run_field_ticks(
+            k, p, begun, perms, traj, q, goals, waiting, planned, direct, still, moving, done,
+            barrier, arrived, went_around, stuck, has_next, min_clear, peers_min, gaps, caps,
+            radii, robot_packed, sites, boxes, floors, counts, tops, margins, tables,
+            *field_inputs, kind, reach, spec.step.delta_rad, spec.step.h_m, deadline,
+            float(rule.stuck_step_rad), int(rule.stuck_ticks),
+        )  # fmt: skip
+        begun = begun and k == at
+        if code == compiled_loop.DONE:
+            break
+        if code == compiled_loop.NO_ORDER:
+            perms, p = draw(), 0
+            continue
+        if code == compiled_loop.FULL:
+            bigger = np.empty((2 * traj.shape[0], *traj.shape[1:]))
+            bigger[: k + 1] = traj[: k + 1]
+            traj = bigger
+            continue
+        if code == compiled_loop.ARRIVED:
+            landed = np.flatnonzero(arrived).tolist()
+            to_objects(landed)
+            for i in landed:
+                _finish_task(spec, robots[i], k, arrived=True, records=records)
+            to_arrays(landed)
+            continue
+        # a tick with a task's start or expiry: _begin in the tick's order (_run_compiled),
+        # then the tick runs compiled even if every robot is done after it (as in the
+        # reference, where the tick of a last task's expiry still counts)
+        begun = True
         due = ~(done | barrier) & np.where(moving, planned >= deadline * direct, waiting <= 0)
         acting = [i for i in perms[p].tolist() if due[i]]
         to_objects(acting)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,8 +13,8 @@ from spp_service.model.cell import load_cell
 from spp_service.model.geometry import Capsules
 from spp_service.model.robot import capsules, joint_points
 from spp_service.model.scene import Scene
-from spp_service.sim import compiled_fields, potential_fields
-from spp_service.sim.field_time import alone_outcomes
+from spp_service.sim import compiled_fields, potential_fields, simulation
+from spp_service.sim.field_time import alone_outcomes, with_free_space_rule
 from spp_service.sim.potential_fields import (
     DEFAULT_CENTRAL_PF,
     DEFAULT_PF,
@@ -21,7 +22,7 @@ from spp_service.sim.potential_fields import (
     central_step,
     field_step,
 )
-from spp_service.sim.simulation import run_batch
+from spp_service.sim.simulation import SimSpec, run_batch
 from spp_service.sim.tables import table3_rows
 
 CELL = load_cell("paper-1.1")
@@ -189,3 +190,37 @@ def test_the_field_rows_and_their_alone_runs_are_the_same_with_the_compiled_step
     assert fast[0].trajectory is not None and slow[0].trajectory is not None
     assert fast[0].trajectory.tobytes() == slow[0].trajectory.tobytes()
     assert fast[1] == slow[1]
+
+
+def _variant(spec: SimSpec, variant: str, seed: int) -> SimSpec:
+    if variant == "park":
+        return dataclasses.replace(spec, park=True)
+    if variant == "no-prune":
+        return dataclasses.replace(spec, prune=False)
+    return with_free_space_rule(spec, seed)
+
+
+@pytest.mark.parametrize("variant", ["park", "no-prune", "free-space-rule"])
+@pytest.mark.parametrize("row", [1, 2], ids=["central", "per-robot"])
+def test_the_compiled_field_loop_equals_the_python_loop(
+    row: int, variant: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seed = 4
+    base = dataclasses.replace(table3_rows(CELL, 5)[row].spec, keep_trajectory=True)
+    spec = _variant(base, variant, seed)
+    calls: list[int] = []
+    compiled_run = simulation._run_fields_compiled
+
+    def counted(*args: Any) -> int:
+        calls.append(1)
+        return compiled_run(*args)
+
+    monkeypatch.setattr(simulation, "_run_fields_compiled", counted)
+    fast = run_batch(spec, seed)
+    assert calls == [1]
+    monkeypatch.setattr(simulation, "COMPILED_FIELD_LOOP", False)
+    slow = run_batch(_variant(base, variant, seed), seed)
+    assert calls == [1]
+    assert fast == slow
+    assert fast.trajectory is not None and slow.trajectory is not None
+    assert fast.trajectory.tobytes() == slow.trajectory.tobytes()
