@@ -763,3 +763,27 @@ def _central_gradient(
             total = potential.sum(axis=(1, 2))
             grad += (total[1:] - total[0]) / _JAC_EPS
     return grad
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the fields' compiled step as :func:`field_step`
+    and :func:`central_step` call it: numba compiles one version per kind of argument, a
+    read-only array (the workload's goals, a scene without obstacles) being another kind
+    than a writable one (the free-space runs' goals, a tick's peers)."""
+    from spp_service.model.cell import load_cell
+    from spp_service.model.geometry import Capsules
+
+    cell = load_cell("paper-1.1")
+    boxes = tuple(cell.boxes())
+    peer = cell.placement("r2")
+    starts = np.array([peer.base_m, peer.base_m], dtype=np.float64)
+    ends = starts + np.array([0.0, 0.0, 0.3])
+    peers = Capsules(starts, ends, np.full(2, 0.05))
+    q = np.asarray(cell.spot("r1", cell.placement("r1").tables[0]), dtype=np.float64)
+    for obstacles in (Capsules.empty(), peers):
+        scene = Scene.in_cell(cell, "r1", obstacles, boxes=boxes)
+        for writable in (True, False):
+            goal = q + 0.01
+            goal.setflags(write=writable)
+            field_step(scene, q.copy(), goal, DEFAULT_PF, 0.05)
+            central_step(scene, q.copy(), goal, DEFAULT_CENTRAL_PF, 0.05, boxes=boxes)

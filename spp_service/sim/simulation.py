@@ -1272,7 +1272,8 @@ def _decide_fused(
 def warm_up() -> None:
     """Compile (or load from numba's cache) the simulator's own kernels: the strategy tick
     loop (:mod:`.compiled_loop`, :mod:`.compiled_tick`), the fields' motion test
-    (:mod:`.compiled_field`) and the audit's, by one-task runs of the strategy planner
+    (:mod:`.compiled_field`), step and tick loop (:mod:`.compiled_fields`,
+    :func:`.potential_fields.warm_up`) and the audit's, by one-task runs of the strategy planner
     (staggered and synchronous starts) and of both potential fields on the paper's
     three-robot cell (about a second on a warm cache; a cold one compiles for a minute
     or two of CPU)."""
@@ -1293,3 +1294,4 @@ def warm_up() -> None:
     for planner in (PlannerKind.POTENTIAL_FIELDS, PlannerKind.POTENTIAL_FIELDS_CENTRAL):
         fields = tuple(RobotSpec(r.robot_id) for r in base.robots)
         run_batch(SimSpec(cell=cell, robots=fields, planner=planner, tasks_per_robot=1), 1)
+    potential_fields.warm_up()  # the fields' step as the free-space runs call it

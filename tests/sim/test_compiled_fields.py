@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -224,3 +229,38 @@ def test_the_compiled_field_loop_equals_the_python_loop(
     assert fast == slow
     assert fast.trajectory is not None and slow.trajectory is not None
     assert fast.trajectory.tobytes() == slow.trajectory.tobytes()
+
+
+_AFTER_WARM_UP = """
+import dataclasses, json
+from spp_service.model.cell import load_cell
+from spp_service.sim import compiled_fields, simulation
+from spp_service.sim.field_time import alone_outcomes, with_free_space_rule
+from spp_service.sim.tables import table3_rows
+
+simulation.warm_up()
+kernels = (compiled_fields.field_step, compiled_fields.run_field_ticks)
+warm = [len(k.signatures) for k in kernels]
+for row in table3_rows(load_cell("paper-1.1"), 2)[1:]:
+    simulation.run_batch(with_free_space_rule(row.spec, 3), 3)
+    alone_outcomes(row.spec, 3)
+    simulation.run_batch(dataclasses.replace(row.spec, park=True), 3)
+print(json.dumps([warm, [len(k.signatures) for k in kernels]]))
+"""
+
+
+def test_the_warm_up_compiles_what_the_field_rows_and_their_alone_runs_call() -> None:
+    # a process of its own: this one's kernels may have been compiled by other tests
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(root / "drivers")]))
+    done = subprocess.run(
+        [sys.executable, "-c", _AFTER_WARM_UP],
+        env=env,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    warm, after = json.loads(done.stdout.strip().splitlines()[-1])
+    assert min(warm) >= 1
+    assert after == warm  # nothing compiled after the warm-up
