@@ -43,6 +43,7 @@ __all__ = [
     "PER_ROBOT",
     "dots_agree",
     "field_step",
+    "free_run",
     "pack_rules",
     "run_field_ticks",
 ]
@@ -578,3 +579,68 @@ def run_field_ticks(
         k += 1
         if any_arrived:
             return compiled_loop.ARRIVED, k, p
+
+
+@jit
+def free_run(
+    kind: int,
+    q_from: FloatArray,
+    goal: FloatArray,
+    robot: FloatArray,
+    site: FloatArray,
+    obs_s: FloatArray,
+    obs_e: FloatArray,
+    obs_r: FloatArray,
+    boxes: FloatArray,
+    floor: FloatArray,
+    tables: FloatArray,
+    point_radii: FloatArray,
+    constants: FloatArray,
+    operational: bool,
+    rules: FloatArray,
+    delta: float,
+    h: float,
+    cap: int,
+    stuck_step: float,
+    stuck_ticks: int,
+) -> tuple[bool, int, FloatArray, bool]:
+    """The field's steps (:func:`field_step`, arguments as there) from ``q_from`` to
+    ``goal`` in one scene, until arrival or ``cap`` ticks: ``(arrived, ticks, q_end,
+    stuck)``, ``stuck`` as the fault rule counts it (``stuck_ticks`` consecutive steps
+    shorter than ``stuck_step`` rad). The loop of
+    :func:`spp_service.sim.field_time.free_run`, the same bit for bit."""
+    x = q_from.copy()
+    moved = np.empty(x.shape[0])
+    still = 0
+    stuck = False
+    for k in range(cap):
+        q_next, _clearance, got, _held, _blocked = field_step(
+            kind,
+            x,
+            goal,
+            robot,
+            site,
+            obs_s,
+            obs_e,
+            obs_r,
+            boxes,
+            floor,
+            tables,
+            point_radii,
+            constants,
+            operational,
+            rules,
+            delta,
+            h,
+        )
+        for d in range(x.shape[0]):
+            moved[d] = q_next[d] - x[d]
+        x = q_next
+        if got:
+            return True, k + 1, x, stuck
+        if math.sqrt(_contiguous_dot(moved, moved)) < stuck_step:
+            still += 1
+            stuck = stuck or still >= stuck_ticks
+        else:
+            still = 0
+    return False, cap, x, stuck

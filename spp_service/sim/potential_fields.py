@@ -353,6 +353,54 @@ def _compiled_step(
     return FieldStep(q_next, float(clearance), bool(arrived), bool(held), bool(blocked))
 
 
+def free_ticks(
+    scene: Scene,
+    central: bool,
+    q_from: Array,
+    goal: Array,
+    params: PotentialFieldParams,
+    delta_rad: float,
+    h_m: float,
+    cap: int,
+    stuck_step_rad: float,
+    stuck_ticks: int,
+    boxes: tuple[Box, ...] | None = None,
+) -> tuple[bool, int, Array, bool] | None:
+    """The field's ticks in ``scene`` from ``q_from`` to ``goal`` as one compiled call: what
+    calling :func:`central_step` (``central``, its tables ``boxes``, default the scene's) or
+    :func:`field_step` tick after tick gives, until arrival or ``cap`` ticks, as
+    ``(arrived, ticks, q_end, stuck)`` (``stuck``: ``stuck_ticks`` consecutive steps
+    shorter than ``stuck_step_rad``), bit for bit. None where the step does not run
+    compiled (:func:`step_compiles`): the caller then calls the step itself. Raises
+    ConfigError on a non-positive ``delta_rad``."""
+    if not delta_rad > 0:
+        raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
+    if not step_compiles(scene, q_from):
+        return None
+    tables = (scene.boxes if boxes is None else boxes) if central else ()
+    robot, site, obs_s, obs_e, obs_r, packed = scene.kernel_inputs()
+    arrived, ticks, q_end, stuck = compiled_fields.free_run(
+        compiled_fields.CENTRAL if central else compiled_fields.PER_ROBOT,
+        np.ascontiguousarray(q_from, dtype=np.float64),
+        np.ascontiguousarray(goal, dtype=np.float64),
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        packed,
+        compiled_field.floor_boxes(scene.boxes),
+        box_set(tuple(tables)).packed,
+        *compiled_inputs(scene, params),
+        float(delta_rad),
+        float(h_m),
+        int(cap),
+        float(stuck_step_rad),
+        int(stuck_ticks),
+    )
+    return bool(arrived), int(ticks), q_end, bool(stuck)
+
+
 def compiled_inputs(scene: Scene, params: PotentialFieldParams) -> tuple[Array, Array, bool, Array]:
     """What :func:`compiled_fields.field_step` takes of the field beside the scene: the link
     points' radii, the gains (:func:`_field_constants`), whether the centralised field's
@@ -787,3 +835,4 @@ def warm_up() -> None:
             goal.setflags(write=writable)
             field_step(scene, q.copy(), goal, DEFAULT_PF, 0.05)
             central_step(scene, q.copy(), goal, DEFAULT_CENTRAL_PF, 0.05, boxes=boxes)
+            free_ticks(scene, True, q, goal, DEFAULT_CENTRAL_PF, 0.05, 0.1, 2, 1e-4, 10, boxes)
