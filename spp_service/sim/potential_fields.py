@@ -319,6 +319,36 @@ def step_compiles(scene: Scene, q: Array) -> bool:
     )
 
 
+#: The last scene's inputs of the compiled step (a free-space run steps in one scene): its
+#: scene, gains and tables (compared by identity) and :func:`_kernel_args` of them.
+_LAST_ARGS: list[tuple[Scene, PotentialFieldParams, tuple[Box, ...], tuple[object, ...]]] = []
+
+
+def _kernel_args(
+    scene: Scene, params: PotentialFieldParams, tables: tuple[Box, ...]
+) -> tuple[object, ...]:
+    """What :func:`compiled_fields.field_step` takes of the scene, the tables and the gains,
+    between the goal and Δ; kept for the next call with the same objects."""
+    if _LAST_ARGS:
+        last_scene, last_params, last_tables, args = _LAST_ARGS[0]
+        if last_scene is scene and last_params is params and last_tables is tables:
+            return args
+    robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
+    args = (
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        boxes,
+        compiled_field.floor_boxes(scene.boxes),
+        box_set(tables).packed,
+        *compiled_inputs(scene, params),
+    )
+    _LAST_ARGS[:] = [(scene, params, tables, args)]
+    return args
+
+
 def _compiled_step(
     kind: int,
     scene: Scene,
@@ -330,23 +360,11 @@ def _compiled_step(
     tables: tuple[Box, ...] = (),
 ) -> FieldStep:
     """The step of :func:`_bounded_step` with the gradient of ``kind`` as one compiled call."""
-    robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
     q_next, clearance, arrived, held, blocked = compiled_fields.field_step(
         kind,
         np.ascontiguousarray(q, dtype=np.float64),
         np.ascontiguousarray(goal, dtype=np.float64),
-        robot,
-        site,
-        obs_s,
-        obs_e,
-        obs_r,
-        boxes,
-        compiled_field.floor_boxes(scene.boxes),
-        box_set(tables).packed,
-        _point_radii(scene.robot.radii_m),
-        _field_constants(params),
-        params.attraction == "operational",
-        _rules(),
+        *_kernel_args(scene, params, tables),
         float(delta_rad),
         float(h_m),
     )
@@ -377,21 +395,12 @@ def free_ticks(
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     if not step_compiles(scene, q_from):
         return None
-    tables = (scene.boxes if boxes is None else boxes) if central else ()
-    robot, site, obs_s, obs_e, obs_r, packed = scene.kernel_inputs()
+    tables = tuple(scene.boxes if boxes is None else boxes) if central else ()
     arrived, ticks, q_end, stuck = compiled_fields.free_run(
         compiled_fields.CENTRAL if central else compiled_fields.PER_ROBOT,
         np.ascontiguousarray(q_from, dtype=np.float64),
         np.ascontiguousarray(goal, dtype=np.float64),
-        robot,
-        site,
-        obs_s,
-        obs_e,
-        obs_r,
-        packed,
-        compiled_field.floor_boxes(scene.boxes),
-        box_set(tuple(tables)).packed,
-        *compiled_inputs(scene, params),
+        *_kernel_args(scene, params, tables),
         float(delta_rad),
         float(h_m),
         int(cap),
