@@ -321,20 +321,23 @@ def step_compiles(scene: Scene, q: Array) -> bool:
 
 #: The last scene's inputs of the compiled step (a free-space run steps in one scene): its
 #: scene, gains and tables (compared by identity) and :func:`_kernel_args` of them.
-_LAST_ARGS: list[tuple[Scene, PotentialFieldParams, tuple[Box, ...], tuple[object, ...]]] = []
+_KernelArgs = tuple[
+    Array, Array, Array, Array, Array, Array, Array, Array, Array, Array, bool, Array
+]
+_LAST_ARGS: list[tuple[Scene, PotentialFieldParams, tuple[Box, ...], _KernelArgs]] = []
 
 
 def _kernel_args(
     scene: Scene, params: PotentialFieldParams, tables: tuple[Box, ...]
-) -> tuple[object, ...]:
+) -> _KernelArgs:
     """What :func:`compiled_fields.field_step` takes of the scene, the tables and the gains,
     between the goal and Δ; kept for the next call with the same objects."""
     if _LAST_ARGS:
-        last_scene, last_params, last_tables, args = _LAST_ARGS[0]
+        last_scene, last_params, last_tables, kept = _LAST_ARGS[0]
         if last_scene is scene and last_params is params and last_tables is tables:
-            return args
+            return kept
     robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
-    args = (
+    args: _KernelArgs = (
         robot,
         site,
         obs_s,
