@@ -31,6 +31,12 @@ centralised field may come down to the goal's own height for it,
 peers at their current and commanded next configuration
 (:class:`spp_service.model.scene.Scene`).
 
+On a compiled scene each tick of either field is one compiled call with the same
+arithmetic in the same order as the Python routines below, which stay the reference
+(:mod:`spp_service.sim.compiled_fields`, :data:`COMPILED_FIELD_STEP`); the simulator runs
+a field's ticks between a task's events as one compiled call too, and a free-space run
+(:func:`free_ticks`) is one.
+
 The per-robot field runs with the same ordered update as our planner, so that
 comparison differs only in the planner. Tuning of the per-robot field: the gains
 are swept by :func:`spp_service.sim.tables.pf_sweep` (``spp reproduce
@@ -319,11 +325,11 @@ def step_compiles(scene: Scene, q: Array) -> bool:
     )
 
 
-#: The last scene's inputs of the compiled step (a free-space run steps in one scene): its
-#: scene, gains and tables (compared by identity) and :func:`_kernel_args` of them.
 _KernelArgs = tuple[
     Array, Array, Array, Array, Array, Array, Array, Array, Array, Array, bool, Array
 ]
+#: The last scene's inputs of the compiled step (a free-space run steps in one scene): its
+#: scene, gains and tables (compared by identity) and :func:`_kernel_args` of them.
 _LAST_ARGS: list[tuple[Scene, PotentialFieldParams, tuple[Box, ...], _KernelArgs]] = []
 
 
