@@ -20,6 +20,7 @@ from spp_service.model.geometry import Capsules
 from spp_service.model.robot import capsules, joint_points
 from spp_service.model.scene import Scene
 from spp_service.sim import compiled_fields, potential_fields, simulation
+from spp_service.sim.fault_rule import FaultRule
 from spp_service.sim.field_time import alone_outcomes, free_run, with_free_space_rule
 from spp_service.sim.potential_fields import (
     DEFAULT_CENTRAL_PF,
@@ -236,6 +237,7 @@ _AFTER_WARM_UP = """
 import dataclasses, json
 from spp_service.model.cell import load_cell
 from spp_service.sim import compiled_fields, simulation
+from spp_service.sim.fault_rule import FaultRule
 from spp_service.sim.field_time import alone_outcomes, free_run, with_free_space_rule
 from spp_service.sim.tables import table3_rows
 
@@ -268,29 +270,35 @@ def test_the_warm_up_compiles_what_the_field_rows_and_their_alone_runs_call() ->
 
 
 @pytest.mark.parametrize("row", [1, 2], ids=["central", "per-robot"])
-def test_the_compiled_free_run_equals_the_step_by_step_free_run(row: int) -> None:
-    spec = table3_rows(CELL, 12)[row].spec
+def test_the_compiled_free_run_equals_the_step_by_step_free_run(
+    row: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    spec = table3_rows(CELL, 8)[row].spec
     central = spec.planner is PlannerKind.POTENTIAL_FIELDS_CENTRAL
     work = make_workload(spec, np.random.default_rng(8))
     boxes = tuple(CELL.boxes())
     rule = spec.faults
-    ends = 0
+    runs = []
     for w in work.robots:
         scene = Scene.in_cell(CELL, w.robot_id)
         for start, goal in zip(w.ends[:-1], w.ends[1:], strict=True):
             for cap_factor in (20.0, 1.5):  # to the goal, and given up on the way
-                want = free_run(
-                    CELL, w.robot_id, spec.planner, spec.pf, start, goal,
-                    DELTA, H, cap_factor=cap_factor, rule=rule,
-                )  # fmt: skip
+                cap = max(1, math.ceil(cap_factor * FaultRule.direct_ticks(start, goal, DELTA)))
                 got = potential_fields.free_ticks(
-                    scene, central, start, goal, spec.pf, DELTA, H,
-                    max(1, math.ceil(cap_factor * want.line_ticks)),
+                    scene, central, start, goal, spec.pf, DELTA, H, cap,
                     rule.stuck_step_rad, rule.stuck_ticks, boxes,
                 )  # fmt: skip
                 assert got is not None
-                arrived, ticks, q_end, stuck = got
-                assert (arrived, ticks, stuck) == (want.arrived, want.ticks, want.stuck)
-                assert q_end.tobytes() == np.array(want.q_end).tobytes()
-                ends += arrived
-    assert ends >= 10
+                runs.append((w.robot_id, start, goal, cap_factor, got))
+    # the reference: the Python step, tick after tick
+    monkeypatch.setattr(potential_fields, "COMPILED_FIELD_STEP", False)
+    arrivals = 0
+    for robot_id, start, goal, cap_factor, (arrived, ticks, q_end, stuck) in runs:
+        want = free_run(
+            CELL, robot_id, spec.planner, spec.pf, start, goal, DELTA, H,
+            cap_factor=cap_factor, rule=rule,
+        )  # fmt: skip
+        assert (arrived, ticks, stuck) == (want.arrived, want.ticks, want.stuck)
+        assert q_end.tobytes() == np.array(want.q_end).tobytes()
+        arrivals += arrived
+    assert 10 <= arrivals < len(runs)
