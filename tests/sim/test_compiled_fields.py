@@ -282,7 +282,7 @@ def test_the_compiled_free_run_equals_the_step_by_step_free_run(
     for w in work.robots:
         scene = Scene.in_cell(CELL, w.robot_id)
         for start, goal in zip(w.ends[:-1], w.ends[1:], strict=True):
-            for cap_factor in (20.0, 1.5):  # to the goal, and given up on the way
+            for cap_factor in (20.0, 0.6):  # to the goal, and given up on the way
                 cap = max(1, math.ceil(cap_factor * FaultRule.direct_ticks(start, goal, DELTA)))
                 got = potential_fields.free_ticks(
                     scene, central, start, goal, spec.pf, DELTA, H, cap,
