@@ -16,9 +16,11 @@ rounding is not a plain loop's (fused multiply-adds, where the processor has
 them); numba's ``np.dot`` of two contiguous vectors calls BLAS's too, so the
 kernels take every dot product that way (the reference's are all of
 contiguous vectors: the slide's gradient columns are, numpy's fancy indexing
-leaving them column-major). :func:`dots_agree` checks on the running machine
-that numba's BLAS rounds as numpy's does; where it does not, the fields run
-their Python reference
+leaving them column-major), and the matrix products of the kinematics the step
+onto a goal uses (:func:`spp_service.model.robot.joint_points`) through BLAS's
+``dgemm`` as numpy does. :func:`dots_agree` checks on the running machine that
+numba's BLAS rounds as numpy's does; where it does not, the fields run their
+Python reference
 (:data:`spp_service.sim.potential_fields.COMPILED_FIELD_STEP`).
 """
 
@@ -79,15 +81,31 @@ def _contiguous_dot(x: FloatArray, y: FloatArray) -> float:
     return float(np.dot(x, y))
 
 
+@jit
+def _product(a: FloatArray, b: FloatArray) -> FloatArray:
+    """numpy's ``a @ b`` of two contiguous matrices (BLAS ``dgemm``)."""
+    out: FloatArray = np.dot(a, b)
+    return out
+
+
 @functools.cache
 def dots_agree(samples: int = 256) -> bool:
     """Whether the compiled dot product equals numpy's ``x @ y``, bit for bit, on
-    ``samples`` pairs of random vectors of 5."""
+    ``samples`` pairs of random vectors of 5, and the compiled matrix product numpy's on
+    ``samples // 16`` products of the kinematics' shape ((9, 3) columns of a (9, 4)
+    array, times (3, 6))."""
     rng = np.random.default_rng(20261221)
     for _ in range(samples):
         x = rng.normal(size=5)
         y = rng.normal(size=5)
         if _contiguous_dot(x, y) != float(x @ y):
+            return False
+    for _ in range(samples // 16):
+        cos = np.cos(rng.normal(size=(9, 4)))
+        links = rng.normal(size=(3, 6))
+        if not np.array_equal(
+            _product(np.ascontiguousarray(cos[:, 1:]), links), cos[:, 1:] @ links
+        ):
             return False
     return True
 
