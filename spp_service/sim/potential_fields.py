@@ -31,6 +31,12 @@ centralised field may come down to the goal's own height for it,
 peers at their current and commanded next configuration
 (:class:`spp_service.model.scene.Scene`).
 
+On a compiled scene each tick of either field is one compiled call with the same
+arithmetic in the same order as the Python routines below, which stay the reference
+(:mod:`spp_service.sim.compiled_fields`, :data:`COMPILED_FIELD_STEP`); the simulator runs
+a field's ticks between a task's events as one compiled call too, and a free-space run
+(:func:`free_ticks`) is one.
+
 The per-robot field runs with the same ordered update as our planner, so that
 comparison differs only in the planner. Tuning of the per-robot field: the gains
 are swept by :func:`spp_service.sim.tables.pf_sweep` (``spp reproduce
@@ -103,7 +109,7 @@ from spp_service.model import compiled
 from spp_service.model.geometry import Box, box_set
 from spp_service.model.robot import joint_points
 from spp_service.model.scene import Scene
-from spp_service.sim import compiled_field
+from spp_service.sim import compiled_field, compiled_fields
 
 Array = NDArray[np.float64]
 
@@ -276,6 +282,8 @@ def field_step(
     """
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
+    if step_compiles(scene, q):
+        return _compiled_step(compiled_fields.PER_ROBOT, scene, q, goal, params, delta_rad, h_m)
 
     def gradient() -> Array:
         if scene.compiled:
@@ -296,6 +304,139 @@ def field_step(
         return out
 
     return _bounded_step(scene, q, goal, gradient, delta_rad, h_m)
+
+
+COMPILED_FIELD_STEP = True
+"""Whether :func:`field_step` and :func:`central_step` run as one compiled call on a compiled
+scene (:func:`spp_service.sim.compiled_fields.field_step`, the same arithmetic; only with
+:data:`COMPILED_MOTION_TEST` and where the compiled dot products agree with numpy's,
+:func:`~spp_service.sim.compiled_fields.dots_agree`). ``False``: the Python step below,
+the reference."""
+
+
+def step_compiles(scene: Scene, q: Array) -> bool:
+    """Whether the step of ``scene`` from ``q`` runs compiled (:data:`COMPILED_FIELD_STEP`)."""
+    return (
+        COMPILED_FIELD_STEP
+        and COMPILED_MOTION_TEST
+        and scene.compiled
+        and q.shape == (5,)
+        and compiled_fields.dots_agree()
+    )
+
+
+_KernelArgs = tuple[
+    Array, Array, Array, Array, Array, Array, Array, Array, Array, Array, bool, Array
+]
+#: The last scene's inputs of the compiled step (a free-space run steps in one scene): its
+#: scene, gains and tables (compared by identity) and :func:`_kernel_args` of them.
+_LAST_ARGS: list[tuple[Scene, PotentialFieldParams, tuple[Box, ...], _KernelArgs]] = []
+
+
+def _kernel_args(
+    scene: Scene, params: PotentialFieldParams, tables: tuple[Box, ...]
+) -> _KernelArgs:
+    """What :func:`compiled_fields.field_step` takes of the scene, the tables and the gains,
+    between the goal and Δ; kept for the next call with the same objects."""
+    if _LAST_ARGS:
+        last_scene, last_params, last_tables, kept = _LAST_ARGS[0]
+        if last_scene is scene and last_params is params and last_tables is tables:
+            return kept
+    robot, site, obs_s, obs_e, obs_r, boxes = scene.kernel_inputs()
+    args: _KernelArgs = (
+        robot,
+        site,
+        obs_s,
+        obs_e,
+        obs_r,
+        boxes,
+        compiled_field.floor_boxes(scene.boxes),
+        box_set(tables).packed,
+        *compiled_inputs(scene, params),
+    )
+    _LAST_ARGS[:] = [(scene, params, tables, args)]
+    return args
+
+
+def _compiled_step(
+    kind: int,
+    scene: Scene,
+    q: Array,
+    goal: Array,
+    params: PotentialFieldParams,
+    delta_rad: float,
+    h_m: float,
+    tables: tuple[Box, ...] = (),
+) -> FieldStep:
+    """The step of :func:`_bounded_step` with the gradient of ``kind`` as one compiled call."""
+    q_next, clearance, arrived, held, blocked = compiled_fields.field_step(
+        kind,
+        np.ascontiguousarray(q, dtype=np.float64),
+        np.ascontiguousarray(goal, dtype=np.float64),
+        *_kernel_args(scene, params, tables),
+        float(delta_rad),
+        float(h_m),
+    )
+    return FieldStep(q_next, float(clearance), bool(arrived), bool(held), bool(blocked))
+
+
+def free_ticks(
+    scene: Scene,
+    central: bool,
+    q_from: Array,
+    goal: Array,
+    params: PotentialFieldParams,
+    delta_rad: float,
+    h_m: float,
+    cap: int,
+    stuck_step_rad: float,
+    stuck_ticks: int,
+    boxes: tuple[Box, ...] | None = None,
+) -> tuple[bool, int, Array, bool] | None:
+    """The field's ticks in ``scene`` from ``q_from`` to ``goal`` as one compiled call: what
+    calling :func:`central_step` (``central``, its tables ``boxes``, default the scene's) or
+    :func:`field_step` tick after tick gives, until arrival or ``cap`` ticks, as
+    ``(arrived, ticks, q_end, stuck)`` (``stuck``: ``stuck_ticks`` consecutive steps
+    shorter than ``stuck_step_rad``), bit for bit. None where the step does not run
+    compiled (:func:`step_compiles`): the caller then calls the step itself. Raises
+    ConfigError on a non-positive ``delta_rad``."""
+    if not delta_rad > 0:
+        raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
+    if not step_compiles(scene, q_from):
+        return None
+    tables = tuple(scene.boxes if boxes is None else boxes) if central else ()
+    arrived, ticks, q_end, stuck = compiled_fields.free_run(
+        compiled_fields.CENTRAL if central else compiled_fields.PER_ROBOT,
+        np.ascontiguousarray(q_from, dtype=np.float64),
+        np.ascontiguousarray(goal, dtype=np.float64),
+        *_kernel_args(scene, params, tables),
+        float(delta_rad),
+        float(h_m),
+        int(cap),
+        float(stuck_step_rad),
+        int(stuck_ticks),
+    )
+    return bool(arrived), int(ticks), q_end, bool(stuck)
+
+
+def compiled_inputs(scene: Scene, params: PotentialFieldParams) -> tuple[Array, Array, bool, Array]:
+    """What :func:`compiled_fields.field_step` takes of the field beside the scene: the link
+    points' radii, the gains (:func:`_field_constants`), whether the centralised field's
+    well is operational, and the step's rules."""
+    return (
+        _point_radii(scene.robot.radii_m),
+        _field_constants(params),
+        params.attraction == "operational",
+        _rules(),
+    )
+
+
+@functools.cache
+def _rules() -> Array:
+    """The step's rules as :func:`compiled_fields.field_step` takes them."""
+    return compiled_fields.pack_rules(
+        _SAMPLES, _SURFACE_MARGIN_M, _HALVINGS, _SLIDE_ROUNDS, _JAC_EPS, _CURVATURE_M_PER_RAD2
+    )
 
 
 def _bounded_step(
@@ -585,6 +726,10 @@ def central_step(
     if not delta_rad > 0:
         raise ConfigError(f"potential field: delta_rad must be > 0, got {delta_rad!r}")
     tables = scene.boxes if boxes is None else boxes
+    if step_compiles(scene, q):
+        return _compiled_step(
+            compiled_fields.CENTRAL, scene, q, goal, params, delta_rad, h_m, tuple(tables)
+        )
 
     def gradient() -> Array:
         if scene.compiled:
@@ -684,3 +829,28 @@ def _central_gradient(
             total = potential.sum(axis=(1, 2))
             grad += (total[1:] - total[0]) / _JAC_EPS
     return grad
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the fields' compiled step as :func:`field_step`
+    and :func:`central_step` call it: numba compiles one version per kind of argument, a
+    read-only array (the workload's goals, a scene without obstacles) being another kind
+    than a writable one (the free-space runs' goals, a tick's peers)."""
+    from spp_service.model.cell import load_cell
+    from spp_service.model.geometry import Capsules
+
+    cell = load_cell("paper-1.1")
+    boxes = tuple(cell.boxes())
+    peer = cell.placement("r2")
+    starts = np.array([peer.base_m, peer.base_m], dtype=np.float64)
+    ends = starts + np.array([0.0, 0.0, 0.3])
+    peers = Capsules(starts, ends, np.full(2, 0.05))
+    q = np.asarray(cell.spot("r1", cell.placement("r1").tables[0]), dtype=np.float64)
+    for obstacles in (Capsules.empty(), peers):
+        scene = Scene.in_cell(cell, "r1", obstacles, boxes=boxes)
+        for writable in (True, False):
+            goal = q + 0.01
+            goal.setflags(write=writable)
+            field_step(scene, q.copy(), goal, DEFAULT_PF, 0.05)
+            central_step(scene, q.copy(), goal, DEFAULT_CENTRAL_PF, 0.05, boxes=boxes)
+            free_ticks(scene, True, q, goal, DEFAULT_CENTRAL_PF, 0.05, 0.1, 2, 1e-4, 10, boxes)
