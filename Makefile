@@ -35,7 +35,8 @@ $(STAMP): pyproject.toml $(LOCK)
 WARM := $(VENV)/.compiled
 JITTED := spp_service/model/compiled.py spp_service/planner/static_run.py \
 	spp_service/sim/compiled_loop.py spp_service/sim/compiled_tick.py \
-	spp_service/sim/compiled_field.py spp_service/sim/audit.py
+	spp_service/sim/compiled_field.py spp_service/sim/compiled_fields.py \
+	spp_service/sim/audit.py
 WARM_PARTS := $(VENV)/.compiled-evaluation $(VENV)/.compiled-step
 $(WARM): $(WARM_PARTS)
 	touch $(WARM)

@@ -8,8 +8,7 @@ Usage::
 
 The simulators (``--ticks``) run the same rows in the same minutes, alternately,
 ``--rounds`` times each: ``python`` is the reference tick (every decision through
-``Scene``, ``plan_step`` and the capsules in Python; the potential-field rows
-always take it); ``before`` the simulator before its strategy tick loop, the
+``Scene``, ``plan_step`` and the capsules in Python); ``before`` the simulator before its strategy tick loop, the
 fields' motion test and the audit's distances were compiled (each decision of
 :mod:`spp_service.sim.compiled_tick` in a Python loop, the other two in numpy);
 ``compiled`` the simulator now (the loop of :mod:`spp_service.sim.compiled_loop`,

@@ -38,7 +38,12 @@ from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
 from spp_service.model.scene import Scene
 from spp_service.sim.fault_rule import DEFAULT_RULE, FaultRule
-from spp_service.sim.potential_fields import PotentialFieldParams, central_step, field_step
+from spp_service.sim.potential_fields import (
+    PotentialFieldParams,
+    central_step,
+    field_step,
+    free_ticks,
+)
 from spp_service.sim.simulation import PlannerKind, SimSpec, make_workload
 
 Array = NDArray[np.float64]
@@ -85,9 +90,26 @@ def free_run(
     x = np.asarray(q_from, dtype=np.float64).copy()
     goal = np.asarray(q_to, dtype=np.float64)
     cap = max(1, math.ceil(cap_factor * line))
+    central = planner is PlannerKind.POTENTIAL_FIELDS_CENTRAL
+    ran = free_ticks(
+        scene,
+        central,
+        x,
+        goal,
+        pf,
+        delta_rad,
+        h_m,
+        cap,
+        rule.stuck_step_rad,
+        rule.stuck_ticks,
+        boxes,
+    )
+    if ran is not None:  # the whole run as one compiled call, the same ticks
+        arrived, ticks, q_end, ran_stuck = ran
+        return FreeRun(arrived, ticks, line, tuple(float(v) for v in q_end), ran_stuck)
     still, stuck = 0, False
     for k in range(cap):
-        if planner is PlannerKind.POTENTIAL_FIELDS_CENTRAL:
+        if central:
             fs = central_step(scene, x, goal, pf, delta_rad, h_m, boxes)
         else:
             fs = field_step(scene, x, goal, pf, delta_rad, h_m)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from spp_service.service.warmup import PARTS, warm_part
-from spp_service.sim import compiled_field, compiled_loop, compiled_tick
+from spp_service.sim import compiled_field, compiled_fields, compiled_loop, compiled_tick
 
 
 def test_the_simulator_part_leaves_every_simulator_kernel_compiled() -> None:
@@ -14,6 +14,9 @@ def test_the_simulator_part_leaves_every_simulator_kernel_compiled() -> None:
         compiled_loop.run_ticks,
         compiled_tick.decide,
         compiled_field.motion_clear,
+        compiled_fields.field_step,
+        compiled_fields.run_field_ticks,
+        compiled_fields.free_run,
     )
     assert all(k.signatures for k in kernels)  # type: ignore[attr-defined]
 
