@@ -34,7 +34,7 @@ got, every service's CPU seconds per thread during the flood (Linux
 sampled every second during the run. Usage::
 
     .venv/bin/python benchmarks/bench_flood.py [--seconds 20] [--rate 200] [--trials 40]
-        [--baseline 10] [--status-rate 2] [--insecure] [--keep DIR] [--json]
+        [--baseline 10] [--status-rate 2] [--insecure] [--nice -10] [--keep DIR] [--json]
 
 Numbers only, no pass/fail. The machine's load is printed beside them.
 """
@@ -377,6 +377,7 @@ def run(
                             stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE,
                             text=True,
+                            preexec_fn=_plain_priority,  # the load, not the cell
                         )
                     )
                 for f in flooders:
@@ -446,7 +447,8 @@ def _print(result: dict[str, Any]) -> None:
     print(
         f"cell {'secured (TLS + ACL)' if result['secured'] else 'plain TCP'}, "
         f"flood {result['flood_s']} s, {len(result['flooders'])} operators x "
-        f"{result['rate_per_flooder']:g} jobs/s to r1, {result['trials']} e-stop trials"
+        f"{result['rate_per_flooder']:g} jobs/s to r1, {result['trials']} e-stop trials, "
+        f"services and controllers at niceness {os.getpriority(os.PRIO_PROCESS, 0)}"
     )
     phases = (
         (
@@ -484,6 +486,11 @@ def _print(result: dict[str, Any]) -> None:
     )
 
 
+def _plain_priority() -> None:
+    """In a flooder's child process: the default niceness, whatever this process runs at."""
+    os.setpriority(os.PRIO_PROCESS, 0, 0)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
@@ -498,7 +505,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--keep", type=Path, help="keep the run's folder (logs) here")
     parser.add_argument("--insecure", action="store_true", help="plain TCP, no access control")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="niceness of the services (the unit's Nice= is -10) and of this process, whose "
+        "emulated controllers stand for hardware that shares no core with the PC's other "
+        "work; the flooding operators stay at 0 (default 0: everything at 0)",
+    )
     args = parser.parse_args(argv)
+    # before any thread starts: Linux keeps a niceness per thread, and new ones inherit it
+    os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     configure_logging(0)
     result = run(
         args.seconds,

@@ -113,7 +113,7 @@ EMULATED = frozenset(
         "TimeoutStartSec", "User", "Group", "SupplementaryGroups", "UMask", "Environment",
         "StateDirectory", "StateDirectoryMode", "CacheDirectory", "CacheDirectoryMode",
         "ReadWritePaths", "ReadOnlyPaths", "ProtectSystem", "ProtectHome", "PrivateTmp",
-        "NoNewPrivileges", "CapabilityBoundingSet", "AmbientCapabilities",
+        "NoNewPrivileges", "CapabilityBoundingSet", "AmbientCapabilities", "Nice",
     }
 )  # fmt: skip
 #: [Service] settings it does not (seccomp, cgroups, kernel knobs, what happens after a stop).
@@ -124,7 +124,7 @@ NOT_EMULATED = frozenset(
         "ProtectControlGroups", "ProtectClock", "ProtectHostname", "RestrictNamespaces",
         "RestrictRealtime", "RestrictSUIDSGID", "LockPersonality", "RemoveIPC",
         "RestrictAddressFamilies", "SystemCallArchitectures", "SystemCallFilter",
-        "SystemCallErrorNumber",
+        "SystemCallErrorNumber", "CPUWeight",
     }
 )  # fmt: skip
 
@@ -509,6 +509,8 @@ class Sandbox:
                 lines.append(f"mount --move {q(str(fresh))} {top}")
         assert u.one("ProtectSystem") == "strict"
         lines.append("mount -o remount,bind,ro /")
+        if "Nice" in u.settings:  # systemd sets it before it drops the privileges
+            lines.append(f"renice -n {int(u.one('Nice'))} -p $$ > /dev/null")
         lines.append("cd /")
         if not as_user:
             lines.append("exec " + shlex.join(argv))
@@ -936,6 +938,9 @@ def test_a_stderr_nobody_reads_does_not_stop_the_service(
             systemd.wait_for("READY=1", START_GUARD_S, proc)
             systemd.wait_for("WATCHDOG=1", START_GUARD_S, proc)  # the tick loop lives on
             assert proc.poll() is None
+            # the unit's Nice=: the service's threads come first on a busy PC
+            main_pid = next(pid for text, pid, _uid in systemd.messages if "READY=1" in text)
+            assert os.getpriority(os.PRIO_PROCESS, main_pid) == int(Unit.load().one("Nice"))
             assert _stop(box, proc) == 0
         finally:
             if proc.poll() is None:
