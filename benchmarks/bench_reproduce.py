@@ -8,9 +8,10 @@ Usage::
 
 The simulators (``--ticks``) run the same rows in the same minutes, alternately,
 ``--rounds`` times each: ``python`` is the reference tick (every decision through
-``Scene``, ``plan_step`` and the capsules in Python); ``before`` the simulator before its strategy tick loop, the
-fields' motion test and the audit's distances were compiled (each decision of
-:mod:`spp_service.sim.compiled_tick` in a Python loop, the other two in numpy);
+``Scene``, ``plan_step`` and the capsules in Python); ``before`` the simulator
+before its strategy tick loop, the fields' motion test and the audit's distances
+were compiled (each decision of :mod:`spp_service.sim.compiled_tick` in a Python
+loop, the other two in numpy);
 ``compiled`` the simulator now (the loop of :mod:`spp_service.sim.compiled_loop`,
 the motion test of :mod:`spp_service.sim.compiled_field`, the audit's compiled
 distances). All give the same outcome bit for bit
