@@ -27,6 +27,7 @@ Python reference
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 
 import numpy as np
@@ -88,12 +89,27 @@ def _product(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
+def _blas_present() -> bool:
+    """Whether numba's products can reach a BLAS: numba calls scipy's
+    (``scipy.linalg.cython_blas``), and a kernel loaded from a cache compiled where
+    scipy was installed aborts the process where it is not (a robot PC's lean
+    install has no scipy)."""
+    try:
+        importlib.import_module("scipy.linalg.cython_blas")
+    except ImportError:
+        return False
+    return True
+
+
 @functools.cache
 def dots_agree(samples: int = 256) -> bool:
     """Whether the compiled dot product equals numpy's ``x @ y``, bit for bit, on
     ``samples`` pairs of random vectors of 5, and the compiled matrix product numpy's on
     ``samples // 16`` products of the kinematics' shape ((9, 3) columns of a (9, 4)
-    array, times (3, 6))."""
+    array, times (3, 6)). False without scipy (:func:`_blas_present`): the fields
+    then run their Python step."""
+    if not _blas_present():
+        return False
     rng = np.random.default_rng(20261221)
     for _ in range(samples):
         x = rng.normal(size=5)
