@@ -835,7 +835,8 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the fields' compiled step as :func:`field_step`
     and :func:`central_step` call it: numba compiles one version per kind of argument, a
     read-only array (the workload's goals, a scene without obstacles) being another kind
-    than a writable one (the free-space runs' goals, a tick's peers)."""
+    than a writable one (the free-space runs' goals, a tick's peers); and the Python
+    step's motion test, which runs where the step does not compile (no scipy)."""
     from spp_service.model.cell import load_cell
     from spp_service.model.geometry import Capsules
 
@@ -854,3 +855,5 @@ def warm_up() -> None:
             field_step(scene, q.copy(), goal, DEFAULT_PF, 0.05)
             central_step(scene, q.copy(), goal, DEFAULT_CENTRAL_PF, 0.05, boxes=boxes)
             free_ticks(scene, True, q, goal, DEFAULT_CENTRAL_PF, 0.05, 0.1, 2, 1e-4, 10, boxes)
+            # the Python step's motion test, which runs where the step does not compile
+            _motion_clear(scene, q.copy(), goal)

@@ -18,7 +18,7 @@ def test_the_simulator_part_leaves_every_simulator_kernel_compiled() -> None:
         compiled_fields.run_field_ticks,
         compiled_fields.free_run,
     )
-    assert all(k.signatures for k in kernels)  # type: ignore[attr-defined]
+    assert [k for k in kernels if not k.signatures] == []  # type: ignore[attr-defined]
 
 
 def test_an_unknown_part_is_refused() -> None:
