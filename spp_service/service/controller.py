@@ -1024,16 +1024,17 @@ class RobotController:
             return holding, hold, track
         if self.check.faults_in_a_row or self.tick_index - self._used_tick > FRESH_WITHIN_TICKS:
             return holding, hold, track  # the last reading was bad or old: read first
-        if self._line_busy:
-            # the line still carries the last waypoint: plan nothing (the next target
-            # is planned from its outcome), hold at the last command
-            self.stats.line_holds += 1
-            return moving, hold, None
         leg = self.planner.leg
         if leg is None:
             task = f"{self._at_table or '*'}->{active.table}"
             goal = np.asarray(self.cell.spot(self.robot, active.table), dtype=np.float64)
             leg = self.planner.start_leg(goal, task, self.tick_index, self._plan_from())
+        if self._line_busy:
+            # the line still carries the last line action: plan nothing (the next target
+            # is planned from its outcome), hold at the last command; a leg that has not
+            # taken its first step has no problem or strategy yet: holding, not moving
+            self.stats.line_holds += 1
+            return (moving if leg.problem is not None else holding), hold, None
         try:
             outcome = self.planner.step(self._plan_from(), view, self.tick_index)
         except PlanningError as exc:

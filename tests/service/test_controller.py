@@ -102,6 +102,7 @@ class Rig:
     lose_waypoints: int = 0  # waypoints the line loses (the driver finds out after the call)
     gap: bool = False  # a lost waypoint the driver reports at the next waypoint call
     slow_line: bool = False  # waypoints wait on the line until ``deliver`` (a busy courier)
+    line_busy: bool = False  # the line busy with something else (a reading, a grip)
     on_line: list[act.SendWaypoint] = field(default_factory=list)
 
     # --- the shell's part -------------------------------------------------------------
@@ -231,7 +232,8 @@ class Rig:
             self.now += PERIOD_S
             self.wall += PERIOD_S
             # a waypoint still on the line makes it busy
-            self.run(self.ctl.tick(self.now, self.now, line_busy=bool(self.on_line)))
+            busy = self.line_busy or bool(self.on_line)
+            self.run(self.ctl.tick(self.now, self.now, line_busy=busy))
 
     def until(self, done: Callable[[], bool], limit: int = 2000) -> int:
         for k in range(limit):
@@ -912,6 +914,23 @@ def test_a_tick_plans_nothing_while_the_line_is_busy(rig: Rig) -> None:
     rig.tick()  # the line is free: the next target, within Δ of the one that went out
     assert len(rig.on_line) == 1
     assert np.linalg.norm(rig.on_line[0].q - rig.sent[-1]) <= rig.ctl.waypoints.delta_rad + 1e-9
+
+
+def test_a_leg_holds_before_its_first_step_while_the_line_is_busy(rig: Rig) -> None:
+    rig.ask("jobs", {"job_id": "j-1", "pick": "L2", "place": "L1"})
+    rig.tick()  # a fresh reading; the job starts at the next tick
+    assert rig.mode is m.Mode.IDLE
+    rig.line_busy = True
+    rig.tick(2)
+    assert not rig.sent and rig.ctl.stats.line_holds == 2
+    waiting = [s for s in rig.states if s.job == "j-1"]
+    # in its task, nothing planned: holding, with no problem or strategy chosen yet
+    assert waiting and all(s.mode is m.Mode.HOLDING for s in waiting)
+    assert all(s.problem is None and s.strategy is None for s in waiting)
+    rig.line_busy = False
+    rig.until(lambda: rig.mode is m.Mode.MOVING)
+    first = next(s for s in rig.states if s.mode is m.Mode.MOVING)
+    assert first.problem is m.Problem.P1 and first.strategy == "fold"
 
 
 def test_a_waypoint_that_did_not_reach_the_arm_is_met_before_the_next_is_planned(
