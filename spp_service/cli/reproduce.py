@@ -15,7 +15,8 @@ are in :mod:`spp_service.cli.reproduce_cell`.
 
 Exit status: 0, or 1 when a strategy row shows an overlap (a safety defect;
 the potential-field baseline's overlaps are a result, not a defect), 2 on
-bad input. Rows run in a process pool (``--workers``).
+bad input. Table II and III rows run in this process unless ``--workers``
+asks for a pool (:func:`default_workers`).
 """
 
 from __future__ import annotations
@@ -138,8 +139,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--workers",
         type=int,
-        default=min(2, os.cpu_count() or 1),
-        help="processes running rows in parallel (1: no pool)",
+        default=None,
+        help="processes running rows in parallel (1: no pool; default: table2 and table3 "
+        "1, as starting a pool takes longer than their compiled rows, min(2, cores) with "
+        "--pf-sweep and for cell)",
     )
     parser.add_argument(
         "--pf-sweep",
@@ -227,7 +230,22 @@ def _trace_paths(first: Path, n: int) -> list[Path]:
     return [first] + [first.with_name(f"{first.stem}-{i + 1}{first.suffix}") for i in range(1, n)]
 
 
+def default_workers(table: str, pf_sweep: bool) -> int:
+    """The processes ``spp reproduce`` runs its rows on when ``--workers`` is not given.
+
+    Table II and III: 1 (in this process): their rows run compiled in about a
+    second each, less than a pool of spawned workers takes to start and load
+    the kernels. With ``--pf-sweep`` (tens of runs) and for ``cell`` (a row per
+    arm pair): ``min(2, cores)``.
+    """
+    if table in ("table2", "table3") and not pf_sweep:
+        return 1
+    return min(2, os.cpu_count() or 1)
+
+
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "workers", None) is None:
+        args.workers = default_workers(args.table, bool(getattr(args, "pf_sweep", False)))
     if args.table == "cell":
         from spp_service.cli.reproduce_cell import run as run_cell
 

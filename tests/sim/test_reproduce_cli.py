@@ -120,3 +120,28 @@ def test_bad_flags_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["reproduce", "table2", "--tasks", "0"]) == 2
     assert "--tasks" in capsys.readouterr().err
     assert main(["reproduce", "table2", "--pf-sweep"]) == 2
+
+
+def test_tables_run_in_process_unless_a_pool_is_asked_for(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import spp_service.cli.reproduce as reproduce
+
+    asked: list[int] = []
+    real = reproduce.open_executor
+
+    def recording(workers: int) -> object:
+        asked.append(workers)
+        return real(workers=1)  # the count asked for is what is under test, not the pool
+
+    monkeypatch.setattr(reproduce, "open_executor", recording)
+    monkeypatch.setattr(reproduce.os, "cpu_count", lambda: 4)
+    status, _ = _run(capsys, "table2", "--tasks", "1", "--json", "--rows", "strategy")
+    assert status == 0
+    status, _ = _run(capsys, "table3", "--tasks", "1", "--json", "--rows", "strategy")
+    assert status == 0
+    status, _ = _run(capsys, "table3", "--tasks", "1", "--json", "--workers", "2")
+    assert status == 0
+    assert asked == [1, 1, 2]
+    assert reproduce.default_workers("table3", pf_sweep=True) == 2
+    assert reproduce.default_workers("cell", pf_sweep=False) == 2
