@@ -236,6 +236,71 @@ COMPILED_BOX_DISTANCE = True
 the references they are held to)."""
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_knot(face: float, a: float, b: float) -> float:
+    """Where ``a + t b`` crosses the face plane at ``face``, clipped to [0, 1] (0: never)."""
+    c = (face - a) / b
+    return min(max(c, 0.0), 1.0) if math.isfinite(c) else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sort6(
+    k0: float, k1: float, k2: float, k3: float, k4: float, k5: float
+) -> tuple[float, float, float, float, float, float]:
+    """Six numbers in ascending order: an optimal sorting network of 12 comparators
+    (Knuth, TAOCP 5.3.4)."""
+    k1, k2 = min(k1, k2), max(k1, k2)
+    k4, k5 = min(k4, k5), max(k4, k5)
+    k0, k2 = min(k0, k2), max(k0, k2)
+    k3, k5 = min(k3, k5), max(k3, k5)
+    k0, k1 = min(k0, k1), max(k0, k1)
+    k3, k4 = min(k3, k4), max(k3, k4)
+    k1, k4 = min(k1, k4), max(k1, k4)
+    k0, k3 = min(k0, k3), max(k0, k3)
+    k2, k5 = min(k2, k5), max(k2, k5)
+    k1, k3 = min(k1, k3), max(k1, k3)
+    k2, k4 = min(k2, k4), max(k2, k4)
+    k2, k3 = min(k2, k3), max(k2, k3)
+    return k0, k1, k2, k3, k4, k5
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_piece(
+    lo: float,
+    hi: float,
+    a0: float,
+    a1: float,
+    a2: float,
+    b0: float,
+    b1: float,
+    b2: float,
+    h0: float,
+    h1: float,
+    h2: float,
+) -> float:
+    """The smallest squared distance to the box on the piece [lo, hi] of ``a + t b``."""
+    middle_t = 0.5 * (lo + hi)
+    m0 = a0 + middle_t * b0
+    m1 = a1 + middle_t * b1
+    m2 = a2 + middle_t * b2
+    s0 = (1.0 if m0 > h0 else 0.0) - (1.0 if m0 < -h0 else 0.0)
+    s1 = (1.0 if m1 > h1 else 0.0) - (1.0 if m1 < -h1 else 0.0)
+    s2 = (1.0 if m2 > h2 else 0.0) - (1.0 if m2 < -h2 else 0.0)
+    al0 = s0 * a0 - abs(s0) * h0
+    al1 = s1 * a1 - abs(s1) * h1
+    al2 = s2 * a2 - abs(s2) * h2
+    be0 = s0 * b0
+    be1 = s1 * b1
+    be2 = s2 * b2
+    bb = (be0 * be0 + be2 * be2) + be1 * be1
+    t = -((al0 * be0 + al2 * be2) + al1 * be1) / bb if bb > 0.0 else lo
+    t = min(max(t, lo), hi)
+    g0 = al0 + be0 * t
+    g1 = al1 + be1 * t
+    g2 = al2 + be2 * t
+    return (g0 * g0 + g2 * g2) + g1 * g1
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     """:func:`_local_box_distance` compiled, segment by segment, into ``out`` (k,).
@@ -244,41 +309,46 @@ def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     stationary points in the same arithmetic order as the numpy routine (its
     three-term dot products summed as numpy's ``einsum`` sums them here, first
     and third term first), so the distances are the same bit for bit
-    (tests/sim/test_audit_compiled.py holds it to the numpy routine).
+    (tests/sim/test_audit_compiled.py holds it to the numpy routine). Every
+    quantity is a scalar in registers: the six face crossings (all in [0, 1],
+    between the knots 0 and 1) are sorted by a 12-comparator network, and the
+    seven pieces are unrolled. Equal knots may come out in another order than
+    numpy's sort puts them, which changes no piece (only a zero's sign can
+    differ, and it vanishes in the squares).
     """
-    knots = np.empty(8)
-    alpha = np.empty(3)
-    beta = np.empty(3)
+    h0, h1, h2 = half[0], half[1], half[2]
     for r in range(a.shape[0]):
-        knots[0] = 0.0
-        knots[1] = 1.0
-        for side_index in range(2):
-            for i in range(3):
-                face = -half[i] if side_index == 0 else half[i]
-                c = (face - a[r, i]) / b[r, i]
-                knots[2 + 3 * side_index + i] = min(max(c, 0.0), 1.0) if math.isfinite(c) else 0.0
-        knots.sort()
-        best = np.inf
-        for piece in range(7):
-            lo, hi = knots[piece], knots[piece + 1]
-            middle_t = 0.5 * (lo + hi)
-            for i in range(3):
-                middle = a[r, i] + middle_t * b[r, i]
-                side = (1.0 if middle > half[i] else 0.0) - (1.0 if middle < -half[i] else 0.0)
-                alpha[i] = side * a[r, i] - abs(side) * half[i]
-                beta[i] = side * b[r, i]
-            bb = (beta[0] * beta[0] + beta[2] * beta[2]) + beta[1] * beta[1]
-            if bb > 0.0:
-                t = -((alpha[0] * beta[0] + alpha[2] * beta[2]) + alpha[1] * beta[1]) / bb
-            else:
-                t = lo
-            t = min(max(t, lo), hi)
-            g0 = alpha[0] + beta[0] * t
-            g1 = alpha[1] + beta[1] * t
-            g2 = alpha[2] + beta[2] * t
-            squared = (g0 * g0 + g2 * g2) + g1 * g1
-            if squared < best:
-                best = squared
+        a0, a1, a2 = a[r, 0], a[r, 1], a[r, 2]
+        b0, b1, b2 = b[r, 0], b[r, 1], b[r, 2]
+        k0 = _box_knot(-h0, a0, b0)
+        k1 = _box_knot(-h1, a1, b1)
+        k2 = _box_knot(-h2, a2, b2)
+        k3 = _box_knot(h0, a0, b0)
+        k4 = _box_knot(h1, a1, b1)
+        k5 = _box_knot(h2, a2, b2)
+        k0, k1, k2, k3, k4, k5 = _sort6(k0, k1, k2, k3, k4, k5)
+        best = np.inf  # the smallest squared distance of the seven pieces, in order
+        squared = _box_piece(0.0, k0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k0, k1, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k1, k2, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k2, k3, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k3, k4, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k4, k5, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
+        squared = _box_piece(k5, 1.0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+        if squared < best:
+            best = squared
         out[r] = math.sqrt(best)
 
 

@@ -44,7 +44,7 @@ from spp_service.sim.potential_fields import (
     field_step,
     free_ticks,
 )
-from spp_service.sim.simulation import PlannerKind, SimSpec, make_workload
+from spp_service.sim.simulation import PlannerKind, SimSpec, seed_workload
 
 Array = NDArray[np.float64]
 
@@ -175,11 +175,10 @@ class FreeSpaceRule(FaultRule):
 def workload_goals(spec: SimSpec, seed: int) -> dict[bytes, str]:
     """Goal bytes -> robot id for every task of the workload ``run_batch(spec, seed)`` draws.
 
-    The workload stream is the first of two spawned from ``SeedSequence(seed)``,
-    as :func:`spp_service.sim.simulation.run_batch` spawns them.
+    The workload is :func:`spp_service.sim.simulation.seed_workload`'s, the one
+    ``run_batch`` runs (drawn once per process).
     """
-    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = seed_workload(spec, seed)
     goals: dict[bytes, str] = {}
     for w in workload.robots:
         for end in w.ends[1:]:
@@ -249,15 +248,14 @@ def alone_outcomes(spec: SimSpec, seed: int) -> tuple[AloneOutcome, ...]:
     """
     if not spec.planner.is_field:
         raise ConfigError("alone_outcomes applies to the potential-field planners only")
-    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = seed_workload(spec, seed)  # shared, read only
     rule = spec.faults
     delta = spec.step.delta_rad
     out = []
     for w in workload.robots:
-        x = np.asarray(w.ends[0], dtype=np.float64)
+        x = np.array(w.ends[0], dtype=np.float64)  # copies: the workload's are read only
         for n in range(w.tasks):
-            goal = np.asarray(w.ends[n + 1], dtype=np.float64)
+            goal = np.array(w.ends[n + 1], dtype=np.float64)
 
             def run(
                 cap: float, start: Array = x, to: Array = goal, robot: str = w.robot_id

@@ -126,6 +126,7 @@ __all__ = [
     "TaskRecord",
     "make_workload",
     "run_batch",
+    "seed_workload",
     "trace_header",
 ]
 
@@ -442,6 +443,15 @@ def _workload(spec: SimSpec, seed: int, work_ss: np.random.SeedSequence) -> Work
             _WORKLOADS.clear()
         _WORKLOADS[key] = found
     return found
+
+
+def seed_workload(spec: SimSpec, seed: int) -> Workload:
+    """The workload :func:`run_batch` ``(spec, seed)`` runs: :func:`make_workload` from the
+    first of the two streams spawned from ``SeedSequence(seed)``, drawn once per process for
+    a cell, robots, task count and workload knobs and shared (its arrays are read only:
+    copy before changing one). Raises ConfigError as :func:`make_workload`."""
+    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
+    return _workload(spec, int(seed), work_ss)
 
 
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:

@@ -4,13 +4,14 @@ bit for bit."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
 
 from spp_service.model.cell import load_cell
 from spp_service.sim import audit
-from spp_service.sim.audit import _compiled_box_distance, _local_box_distance
+from spp_service.sim.audit import _compiled_box_distance, _local_box_distance, _sort6
 from spp_service.sim.simulation import run_batch, trace_header
 from spp_service.sim.tables import table3_rows
 
@@ -32,6 +33,31 @@ def test_the_compiled_box_distance_is_the_numpy_routines_bit_for_bit() -> None:
         _compiled_box_distance(a, b, half, got)
         assert (want == 0.0).any() and (want > 0.0).any()
         np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_the_knots_sorting_network_sorts_every_order() -> None:
+    for perm in itertools.permutations([0.1, 0.25, 0.5, 0.5, 0.75, 0.9]):
+        assert list(_sort6(*perm)) == sorted(perm)
+    for bits in itertools.product([0.0, 1.0], repeat=6):  # the 0-1 principle
+        assert list(_sort6(*bits)) == sorted(bits)
+
+
+def test_segments_through_the_box_in_every_knot_order_are_numpys_bit_for_bit() -> None:
+    rng = np.random.default_rng(5)
+    half = np.array([0.3, 0.2, 0.4])
+    n = 20_000
+    sign = rng.choice([-1.0, 1.0], (n, 3))
+    a = -sign * (half + rng.uniform(0.0, 0.5, (n, 3)))  # outside, beyond one face per axis
+    b = sign * (2.0 * half + rng.uniform(0.5, 1.5, (n, 3)))  # through both faces of each axis
+    a[::5] += rng.normal(0.0, 0.3, (len(a[::5]), 3))  # some that miss the box
+    knots = np.concatenate([(-half - a) / b, (half - a) / b], axis=1)
+    orders = {tuple(np.argsort(row)) for row in knots}
+    assert len(orders) > 60  # the six crossings come in many orders
+    want = _local_box_distance(a, b, half)
+    got = np.empty(n)
+    _compiled_box_distance(a, b, half, got)
+    assert (want == 0.0).any() and (want > 0.0).any()
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
 
 
 @pytest.mark.parametrize("row", [0, 1], ids=["strategy", "central"])
