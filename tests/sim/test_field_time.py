@@ -19,7 +19,14 @@ from spp_service.sim.field_time import (
     with_free_space_rule,
     workload_goals,
 )
-from spp_service.sim.simulation import PlannerKind, RobotSpec, SimSpec, run_batch
+from spp_service.sim.simulation import (
+    PlannerKind,
+    RobotSpec,
+    SimSpec,
+    make_workload,
+    run_batch,
+    seed_workload,
+)
 
 CELL = load_cell("paper-1.1")
 STEP = derive_step_params(CELL.robot)
@@ -136,3 +143,22 @@ def test_alone_is_the_row_with_peers_run_without_them() -> None:
     result = run_batch(single, seed=2)
     assert [t.success for t in result.tasks] == [o.success for o in alone]
     assert [t.ticks for t in result.tasks] == [o.ticks for o in alone if o.arrived]
+
+
+def test_the_rule_and_the_run_share_one_read_only_workload_draw() -> None:
+    spec = _field_spec(tasks=3)
+    shared = seed_workload(spec, 6)
+    assert seed_workload(with_free_space_rule(spec, 6), 6) is shared  # the faults change no task
+    work_ss, _order = np.random.SeedSequence(6).spawn(2)
+    drawn = make_workload(spec, np.random.default_rng(work_ss))
+    for got, want in zip(shared.robots, drawn.robots, strict=True):
+        np.testing.assert_array_equal(got.ends, want.ends)
+        np.testing.assert_array_equal(got.delay_ticks, want.delay_ticks)
+        assert not got.ends.flags.writeable and not got.delay_ticks.flags.writeable
+        with pytest.raises(ValueError):
+            got.ends[0, 0] = 0.0
+    goals = workload_goals(spec, 6)
+    assert set(goals) == {e.tobytes() for w in drawn.robots for e in w.ends[1:]}
+    assert run_batch(spec, seed=6).ticks > 0  # runs on the read-only arrays
+    assert [o.index for o in alone_outcomes(spec, 6) if o.robot_id == "r1"] == [0, 1, 2]
+    assert seed_workload(spec, 7) is not shared
