@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
 from spp_service.model.scene import Scene
+from spp_service.sim import potential_fields
 from spp_service.sim.fault_rule import DEFAULT_RULE, FaultRule
 from spp_service.sim.potential_fields import (
     PotentialFieldParams,
@@ -80,10 +81,60 @@ def free_run(
 
     The cell's tables are there, no other robot is. Stops at arrival or
     after ``cap_factor`` times the M-line time; ``stuck`` as ``rule`` counts
-    it. Raises ConfigError for the strategy planner (it has no field).
+    it. Each run is made once per process (a pure function of its arguments).
+    Raises ConfigError for the strategy planner (it has no field).
     """
     if not planner.is_field:
         raise ConfigError("free_run: the strategy planner's free-space time is the M-line's")
+    a = np.asarray(q_from, dtype=np.float64)
+    b = np.asarray(q_to, dtype=np.float64)
+    key = (
+        cell.model_dump_json(),
+        robot_id,
+        planner,
+        pf,
+        a.shape,
+        a.tobytes(),
+        b.shape,
+        b.tobytes(),
+        float(delta_rad),
+        float(h_m),
+        float(cap_factor),
+        float(rule.stuck_step_rad),
+        int(rule.stuck_ticks),
+        # which step runs (the same ticks either way; the switches compare the two)
+        potential_fields.COMPILED_FIELD_STEP,
+        potential_fields.COMPILED_MOTION_TEST,
+    )
+    found = _FREE_RUNS.get(key)
+    if found is None:
+        found = _free_run(cell, robot_id, planner, pf, a, b, delta_rad, h_m, cap_factor, rule)
+        if len(_FREE_RUNS) >= _FREE_RUNS_MAX:
+            _FREE_RUNS.clear()
+        _FREE_RUNS[key] = found
+    return found
+
+
+_FREE_RUNS: dict[tuple[object, ...], FreeRun] = {}
+_FREE_RUNS_MAX = 20_000
+"""Free-space runs kept for the next call in this process with the same arguments (a field
+row's free-space rule and its tasks alone run the same tasks; a :class:`FreeRun` is
+immutable), keyed by every argument and the switches of the compiled step."""
+
+
+def _free_run(
+    cell: Cell,
+    robot_id: str,
+    planner: PlannerKind,
+    pf: PotentialFieldParams,
+    q_from: Array,
+    q_to: Array,
+    delta_rad: float,
+    h_m: float,
+    cap_factor: float,
+    rule: FaultRule,
+) -> FreeRun:
+    """:func:`free_run` computed."""
     line = FaultRule.direct_ticks(q_from, q_to, delta_rad)
     scene = Scene.in_cell(cell, robot_id)
     boxes = tuple(cell.boxes())

@@ -162,3 +162,17 @@ def test_the_rule_and_the_run_share_one_read_only_workload_draw() -> None:
     assert run_batch(spec, seed=6).ticks > 0  # runs on the read-only arrays
     assert [o.index for o in alone_outcomes(spec, 6) if o.robot_id == "r1"] == [0, 1, 2]
     assert seed_workload(spec, 7) is not shared
+
+
+def test_a_free_run_is_made_once_per_step_switch(monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = _field_spec(tasks=1)
+    q_from, q_to = CELL.spot("r1", "L1"), CELL.spot("r1", "L2")
+
+    def run() -> object:
+        return free_run(CELL, "r1", spec.planner, spec.pf, q_from, q_to, STEP.delta_rad, STEP.h_m)
+
+    first = run()
+    assert run() is first
+    monkeypatch.setattr(pfm, "COMPILED_FIELD_STEP", False)
+    by_steps = run()
+    assert by_steps is not first and by_steps == first  # the Python step, the same run
