@@ -138,7 +138,11 @@ def forward_points(robot: TraceRobot, q: Array) -> Array:
 def _segments(robot: TraceRobot, q: Array) -> tuple[Array, Array]:
     """Capsule axes (..., 4, 3), starts and ends: base b-B, upper arm S-E, forearm E-W, tool W-T."""
     p = forward_points(robot, q)
-    return p[..., [0, 2, 3, 4], :], p[..., [1, 3, 4, 5], :]
+    # C order, as the compiled distances take them (every pair of the robot shares them)
+    return (
+        np.ascontiguousarray(p[..., [0, 2, 3, 4], :]),
+        np.ascontiguousarray(p[..., [1, 3, 4, 5], :]),
+    )
 
 
 def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
@@ -301,6 +305,52 @@ def _box_piece(
     return (g0 * g0 + g2 * g2) + g1 * g1
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_distance_xyz(
+    a0: float,
+    a1: float,
+    a2: float,
+    b0: float,
+    b1: float,
+    b2: float,
+    h0: float,
+    h1: float,
+    h2: float,
+) -> float:
+    """The distance of the segment ``a + t b`` (t in [0, 1], the box's frame) to the box of
+    half sizes ``h`` (:func:`_compiled_box_distance`), m."""
+    k0 = _box_knot(-h0, a0, b0)
+    k1 = _box_knot(-h1, a1, b1)
+    k2 = _box_knot(-h2, a2, b2)
+    k3 = _box_knot(h0, a0, b0)
+    k4 = _box_knot(h1, a1, b1)
+    k5 = _box_knot(h2, a2, b2)
+    k0, k1, k2, k3, k4, k5 = _sort6(k0, k1, k2, k3, k4, k5)
+    best = np.inf  # the smallest squared distance of the seven pieces, in order
+    squared = _box_piece(0.0, k0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k0, k1, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k1, k2, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k2, k3, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k3, k4, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k4, k5, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k5, 1.0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    return math.sqrt(best)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     """:func:`_local_box_distance` compiled, segment by segment, into ``out`` (k,).
@@ -318,38 +368,43 @@ def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     """
     h0, h1, h2 = half[0], half[1], half[2]
     for r in range(a.shape[0]):
-        a0, a1, a2 = a[r, 0], a[r, 1], a[r, 2]
-        b0, b1, b2 = b[r, 0], b[r, 1], b[r, 2]
-        k0 = _box_knot(-h0, a0, b0)
-        k1 = _box_knot(-h1, a1, b1)
-        k2 = _box_knot(-h2, a2, b2)
-        k3 = _box_knot(h0, a0, b0)
-        k4 = _box_knot(h1, a1, b1)
-        k5 = _box_knot(h2, a2, b2)
-        k0, k1, k2, k3, k4, k5 = _sort6(k0, k1, k2, k3, k4, k5)
-        best = np.inf  # the smallest squared distance of the seven pieces, in order
-        squared = _box_piece(0.0, k0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k0, k1, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k1, k2, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k2, k3, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k3, k4, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k4, k5, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        squared = _box_piece(k5, 1.0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
-        if squared < best:
-            best = squared
-        out[r] = math.sqrt(best)
+        out[r] = _box_distance_xyz(a[r, 0], a[r, 1], a[r, 2], b[r, 0], b[r, 1], b[r, 2], h0, h1, h2)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compiled_links_box_distance(
+    starts: Array,
+    ends: Array,
+    first: int,
+    stop: int,
+    center: Array,
+    cos_yaw: float,
+    sin_yaw: float,
+    half: Array,
+    radii: Array,
+    out: Array,
+) -> None:
+    """The box branch of :func:`_pair_distance` compiled into ``out`` (n,): the capsules
+    ``first`` to ``stop - 1`` of (n, 4, 3) against one box, less their radii, the
+    smallest. Into the box's frame as :func:`segment_box_distance` takes them (the same
+    products and sums), then :func:`_compiled_box_distance`'s routine."""
+    h0, h1, h2 = half[0], half[1], half[2]
+    c0, c1, c2 = center[0], center[1], center[2]
+    for n in range(starts.shape[0]):
+        best = np.inf
+        for link in range(first, stop):
+            d0, d1, d2 = starts[n, link, 0] - c0, starts[n, link, 1] - c1, starts[n, link, 2] - c2
+            a0 = cos_yaw * d0 + sin_yaw * d1
+            a1 = -sin_yaw * d0 + cos_yaw * d1
+            a2 = d2
+            d0, d1, d2 = ends[n, link, 0] - c0, ends[n, link, 1] - c1, ends[n, link, 2] - c2
+            b0 = (cos_yaw * d0 + sin_yaw * d1) - a0
+            b1 = (-sin_yaw * d0 + cos_yaw * d1) - a1
+            b2 = d2 - a2
+            d = _box_distance_xyz(a0, a1, a2, b0, b1, b2, h0, h1, h2) - radii[link]
+            if d < best:
+                best = d
+        out[n] = best
 
 
 _BOX_CHUNK = 2048  # segments per chunk of :func:`segment_box_distance`
@@ -464,6 +519,21 @@ def _pair_distance(
         return out
     assert box is not None
     links = list(pair.links)
+    if COMPILED_BOX_DISTANCE and links == list(range(links[0], links[-1] + 1)):
+        near: Array = np.empty(sa.shape[0])
+        _compiled_links_box_distance(
+            np.ascontiguousarray(sa),
+            np.ascontiguousarray(ea),
+            links[0],
+            links[-1] + 1,
+            np.asarray(box.center_m, dtype=np.float64),
+            float(np.cos(box.yaw_rad)),  # as segment_box_distance turns them (numpy's)
+            float(np.sin(box.yaw_rad)),
+            0.5 * np.asarray(box.size_m, dtype=np.float64),
+            np.asarray(rad_a, dtype=np.float64),
+            near,
+        )
+        return near
     d = segment_box_distance(sa[:, links], ea[:, links], box) - rad_a[None, links]
     result: Array = d.min(axis=1)
     return result
@@ -478,9 +548,31 @@ def _dot3(x0: float, x1: float, x2: float, y0: float, y1: float, y2: float) -> f
 @njit(cache=True, nogil=True, error_model="numpy")
 def _compiled_segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> float:
     """:func:`segment_distance` of one pair of segments (3,), the same arithmetic."""
-    d10, d11, d12 = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
-    d20, d21, d22 = q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2]
-    r0, r1, r2 = p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2]
+    return _segment_distance_xyz(
+        p0[0], p0[1], p0[2], p1[0], p1[1], p1[2], q0[0], q0[1], q0[2], q1[0], q1[1], q1[2]
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _segment_distance_xyz(
+    p00: float,
+    p01: float,
+    p02: float,
+    p10: float,
+    p11: float,
+    p12: float,
+    q00: float,
+    q01: float,
+    q02: float,
+    q10: float,
+    q11: float,
+    q12: float,
+) -> float:
+    """:func:`_compiled_segment_distance` of the segments p0-p1 and q0-q1 given by their
+    coordinates (scalars in registers, no array views)."""
+    d10, d11, d12 = p10 - p00, p11 - p01, p12 - p02
+    d20, d21, d22 = q10 - q00, q11 - q01, q12 - q02
+    r0, r1, r2 = p00 - q00, p01 - q01, p02 - q02
     a = _dot3(d10, d11, d12, d10, d11, d12)
     e = _dot3(d20, d21, d22, d20, d21, d22)
     b = _dot3(d10, d11, d12, d20, d21, d22)
@@ -524,11 +616,51 @@ def _compiled_pair_distance(
         best = np.inf
         for i in range(sa.shape[1]):
             for j in range(sb.shape[1]):
-                d = _compiled_segment_distance(sa[n, i], ea[n, i], sb[n, j], eb[n, j])
+                d = _segment_distance_xyz(
+                    sa[n, i, 0], sa[n, i, 1], sa[n, i, 2], ea[n, i, 0], ea[n, i, 1], ea[n, i, 2],
+                    sb[n, j, 0], sb[n, j, 1], sb[n, j, 2], eb[n, j, 0], eb[n, j, 1], eb[n, j, 2],
+                )  # fmt: skip
                 d = d - rad_a[i] - rad_b[j]
                 if d < best:
                     best = d
         out[n] = best
+
+
+SKIP_FAR_PAIRS = True
+"""Whether :func:`audit_trace` leaves out the pairs too far apart ever to touch or to
+hold the report's smallest distance (:func:`_far_bound`); ``False`` measures every pair
+(the report is the same, field by field)."""
+
+_FAR_SLACK_M = 1e-6
+"""Taken off every far bound: more than the rounding of the distances it bounds (m)."""
+
+
+def _reach_ball(robot: TraceRobot) -> tuple[Array, float]:
+    """A ball holding every capsule of ``robot`` in every posture: centre (3,) and radius, m.
+
+    The centre is the waist axis at shoulder height: the base capsule's ends lie ``d1``
+    below it or on it, every other joint point within ``a1 + a2 + a3 + lt`` of it
+    (the chain of :func:`forward_points`, either angle convention); the capsules' radii
+    on top.
+    """
+    center = np.asarray(robot.base_m, dtype=np.float64) + np.array([0.0, 0.0, robot.d1_m])
+    arm = max(robot.d1_m, robot.a1_m + robot.a2_m + robot.a3_m + robot.lt_m)
+    return center, arm + max(robot.radii_m)
+
+
+def _far_bound(pair: _Pair, balls: list[tuple[Array, float]]) -> float:
+    """A lower bound of the pair's surface distance in every posture, m (may be negative)."""
+    ca, ra = balls[pair.ia]
+    if pair.ib is not None:
+        cb, rb = balls[pair.ib]
+        return float(np.linalg.norm(ca - cb)) - ra - rb - _FAR_SLACK_M
+    box = pair.box
+    assert box is not None
+    c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+    d = ca - np.asarray(box.center_m, dtype=np.float64)
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+    outside = np.maximum(np.abs(local) - 0.5 * np.asarray(box.size_m, dtype=np.float64), 0.0)
+    return float(np.linalg.norm(outside)) - ra - _FAR_SLACK_M
 
 
 def audit_trace(
@@ -595,8 +727,16 @@ def audit_trace(
     min_robot = min_box = min_tool = min_lower = float("inf")
     events: list[AuditEvent] = []
     at_ticks = [_segments(r, q[:, i, :]) for i, r in enumerate(header.robots)]
+    balls = [_reach_ball(r) for r in header.robots]
+    far: list[tuple[_Pair, Array, float, float]] = []
     for pair in robot_pairs + box_pairs + tool_pairs:
         m_pair = motion[:, pair.ia] + (motion[:, pair.ib] if pair.ib is not None else 0.0)
+        if SKIP_FAR_PAIRS:
+            bound = _far_bound(pair, balls)
+            lower_bound = bound - 0.5 * float(m_pair.max())
+            if lower_bound > 0.0:  # never refined, nothing to report unless a smallest
+                far.append((pair, m_pair, bound, lower_bound))
+                continue
         out = _audit_pair(header, q, pair, m_pair, resolution_m, split, at_ticks)
         samples += out.samples
         if pair.tool_contact:
@@ -622,6 +762,29 @@ def audit_trace(
                     certified=bool(out.overlap[kk]),
                 )
             )
+    # The far pairs: no overlap, no refinement (every interval's bound is positive), no
+    # event; each is measured only where its bounds do not show that it cannot hold the
+    # smallest distance or bound of the report (the smallest can only fall meanwhile).
+    for pair, m_pair, bound, lower_bound in far:
+        if pair.tool_contact:
+            known = bound > min_tool
+        elif pair.ib is not None:
+            known = bound > min_robot and lower_bound > min_lower
+        else:
+            known = bound > min_box and lower_bound > min_lower
+        if known:
+            samples += q.shape[0]  # the nodes it would have measured
+            continue
+        out = _audit_pair(header, q, pair, m_pair, resolution_m, split, at_ticks)
+        samples += out.samples
+        if pair.tool_contact:
+            min_tool = min(min_tool, float(out.min_distance.min()))
+            continue
+        min_lower = min(min_lower, float(out.lower.min()))
+        if pair.ib is not None:
+            min_robot = min(min_robot, float(out.min_distance.min()))
+        else:
+            min_box = min(min_box, float(out.min_distance.min()))
     return AuditReport(
         intervals=n_int,
         pairs=len(robot_pairs) + len(box_pairs),

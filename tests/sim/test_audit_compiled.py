@@ -89,3 +89,77 @@ def test_the_compiled_robot_pair_distance_is_numpys_bit_for_bit(
     monkeypatch.setattr(audit, "COMPILED_BOX_DISTANCE", False)
     want = audit._pair_distance(header, pair, qa, qb)
     np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def _line6_trace(seed: int) -> audit.Trace:
+    from spp_service.planner.subspace import STRATEGIES
+    from spp_service.sim.simulation import RobotSpec, SimSpec
+
+    cell = load_cell("line-6")
+    robots = tuple(
+        RobotSpec(p.id, STRATEGIES["fold" if p.id == "r1" else "fold-r2"]) for p in cell.robots
+    )
+    spec = SimSpec(
+        cell=cell, robots=robots, tasks_per_robot=3, keep_trajectory=True, audit=False, park=True
+    )
+    result = run_batch(spec, seed)
+    assert result.trajectory is not None
+    return audit.Trace(header=trace_header(cell, result.robot_ids), q=result.trajectory)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_leaving_out_the_far_pairs_changes_no_field_of_the_report(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    trace = _line6_trace(seed)
+    measured: list[audit._Pair] = []
+    audit_pair = audit._audit_pair
+
+    def counted(*args: object) -> object:
+        measured.append(args[2])  # type: ignore[arg-type]
+        return audit_pair(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(audit, "_audit_pair", counted)
+    fast = audit.audit_trace(trace)
+    left_out = len(measured)
+    monkeypatch.setattr(audit, "SKIP_FAR_PAIRS", False)
+    measured.clear()
+    every = audit.audit_trace(trace)
+    assert left_out < len(measured) - 20  # six arms in a row: many pairs never meet
+    assert fast == every
+    for name in ("min_distance_m", "min_lower_bound_m", "min_tool_box_distance_m"):
+        assert float(getattr(fast, name)).hex() == float(getattr(every, name)).hex()
+
+
+def test_the_far_bound_holds_for_every_posture() -> None:
+    trace = _line6_trace(3)
+    header = trace.header
+    balls = [audit._reach_ball(r) for r in header.robots]
+    for ia in range(len(header.robots)):
+        for j, box in enumerate(header.boxes):
+            pair = audit._Pair(ia, None, box, header.robot_ids[ia], f"box{j}")
+            got = audit._pair_distance(header, pair, trace.q[:, ia], None)
+            assert got.min() >= audit._far_bound(pair, balls)
+        rng = np.random.default_rng(ia)
+        robot = header.robots[ia]
+        center, radius = balls[ia]
+        q = rng.uniform(-3.2, 3.2, (2000, 5))  # every posture, joint limits or not
+        points = audit.forward_points(robot, q)
+        assert (np.linalg.norm(points - center, axis=-1) <= radius - max(robot.radii_m)).all()
+
+
+def test_the_box_pairs_compiled_in_the_box_frame_are_numpys_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    trace = _line6_trace(4)
+    header = trace.header
+    rng = np.random.default_rng(4)
+    q = trace.q[:, 0] + rng.normal(0.0, 0.3, trace.q[:, 0].shape)
+    for j, box in enumerate(header.boxes):
+        for links in ((0, 1, 2), (3,)):
+            pair = audit._Pair(0, None, box, "r1", f"box{j}", links=links)
+            got = audit._pair_distance(header, pair, q, None)
+            with monkeypatch.context() as m:
+                m.setattr(audit, "COMPILED_BOX_DISTANCE", False)
+                want = audit._pair_distance(header, pair, q, None)
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
