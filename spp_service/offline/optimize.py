@@ -57,7 +57,7 @@ from numpy.typing import NDArray
 from scipy import optimize as sp_optimize
 
 from spp_service.errors import ConfigError, PlanningError
-from spp_service.offline.executor import BatchExecutor, map_seeded
+from spp_service.offline.executor import BatchExecutor, SeededBatch, batch_seeds, run_seeded
 from spp_service.offline.stats import BinomialEstimate, binomial_estimate
 from spp_service.planner.strategy_table import StrategyEntry
 
@@ -360,36 +360,61 @@ class SimObjective:
 
     def estimate_v2(self, v2s: tuple[tuple[float, ...], ...]) -> Estimate:
         """Faults of the joint strategy ``v2s`` (one v2 per robot) on this objective's batches."""
-        key = tuple(tuple(float(c) for c in v2) for v2 in v2s)
-        if key in self._cache:
-            return self._cache[key]
-        robots = self._param.robots
-        zero = [r for r, v2 in zip(robots, key, strict=True) if math.hypot(*v2) < _ZERO_V2]
-        if zero:
-            zeros = (0,) * len(robots)
-            estimate = Estimate(robots, zeros, zeros, 0, degenerate=f"v2 of {zero} is zero")
-        else:
-            from spp_service.planner.subspace import Strategy
-            from spp_service.sim.simulation import RobotSpec
+        return self.estimate_many([v2s])[0]
 
-            specs = [
-                replace(
-                    self._base,
-                    robots=tuple(
-                        RobotSpec(r, Strategy(name=f"nm-{r}", v2=v2, local_direction=s))
-                        for r, v2, s in zip(robots, key, self._param.local_directions, strict=True)
-                    ),
-                    tasks_per_robot=size,
+    def estimate_many(self, points: Sequence[tuple[tuple[float, ...], ...]]) -> list[Estimate]:
+        """:meth:`estimate_v2` of every joint strategy of ``points``, the batches of all the
+        new ones in one map (the executor's workers kept busy across points, no wait for
+        each point's slowest batch); the same estimates as one call each."""
+        keys = [tuple(tuple(float(c) for c in v2) for v2 in v2s) for v2s in points]
+        robots = self._param.robots
+        todo: list[tuple[tuple[float, ...], ...]] = []
+        for key in keys:
+            if key in self._cache or key in todo:
+                continue
+            zero = [r for r, v2 in zip(robots, key, strict=True) if math.hypot(*v2) < _ZERO_V2]
+            if zero:
+                zeros = (0,) * len(robots)
+                self._cache[key] = Estimate(
+                    robots, zeros, zeros, 0, degenerate=f"v2 of {zero} is zero"
                 )
-                for size in self._sizes
+                continue
+            todo.append(key)
+        if todo:
+            seeds = batch_seeds(self._run_seed, len(self._sizes), self._stream)
+            batches = [
+                SeededBatch(evaluate_batch, spec, seed)
+                for key in todo
+                for spec, seed in zip(self._specs(key), seeds, strict=True)
             ]
-            outcomes = map_seeded(
-                self._executor, evaluate_batch, specs, self._run_seed, self._stream
+            outcomes = self._executor.map(run_seeded, batches)
+            n = len(self._sizes)
+            for i, key in enumerate(todo):
+                self._cache[key] = _combine(robots, outcomes[i * n : (i + 1) * n])
+                self.evaluations += 1
+        return [self._cache[key] for key in keys]
+
+    def prefetch(self, xs: Sequence[Sequence[float] | Array]) -> None:
+        """Evaluate the points ``xs`` ahead (:meth:`estimate_many`); calls then find them."""
+        self.estimate_many([self._param.to_v2(x) for x in xs])
+
+    def _specs(self, key: tuple[tuple[float, ...], ...]) -> list[SimSpec]:
+        """The batches' specs of the joint strategy ``key``, one per batch size."""
+        from spp_service.planner.subspace import Strategy
+        from spp_service.sim.simulation import RobotSpec
+
+        robots = self._param.robots
+        return [
+            replace(
+                self._base,
+                robots=tuple(
+                    RobotSpec(r, Strategy(name=f"nm-{r}", v2=v2, local_direction=s))
+                    for r, v2, s in zip(robots, key, self._param.local_directions, strict=True)
+                ),
+                tasks_per_robot=size,
             )
-            estimate = _combine(robots, outcomes)
-            self.evaluations += 1
-        self._cache[key] = estimate
-        return estimate
+            for size in self._sizes
+        ]
 
     def __call__(self, x: Sequence[float] | Array) -> float:
         return self.estimate_v2(self._param.to_v2(x)).value
@@ -461,6 +486,7 @@ def nelder_mead(
     bound: float | None = 2.0,
     on_eval: Callable[[int, float], None] | None = None,
     least: float | None = None,
+    prefetch: Callable[[Sequence[Array]], object] | None = None,
 ) -> SearchResult:
     """Minimise ``fn`` with scipy's Nelder–Mead, at most ``max_evals`` distinct evaluations.
 
@@ -470,7 +496,12 @@ def nelder_mead(
     Points scipy asks for twice are not re-evaluated. ``on_eval(count,
     best)`` is called after each new evaluation (a progress bar). ``least``:
     the smallest value ``fn`` can take (0 for a probability); a point that
-    reaches it ends the search.
+    reaches it ends the search. ``prefetch(points)``, when given, is called
+    once the start is evaluated (and is not the least) with the other vertices
+    of the initial simplex, which scipy evaluates next one after the other (up
+    to ``max_evals`` in all), so that ``fn`` can evaluate them together
+    (:meth:`SimObjective.prefetch`); ``fn`` is still called for each. Only a
+    vertex at the least value leaves some of them unused.
 
     Raises:
         ConfigError: ``max_evals`` < 1, ``step`` <= 0, ``bound`` <= 0, or
@@ -493,6 +524,12 @@ def nelder_mead(
         # a vertex beyond the bound steps the other way instead of collapsing onto it
         over = simplex > bound
         simplex[over] -= 2 * step
+    ahead: list[Array] = []
+    if prefetch is not None:
+        first = simplex
+        if bound is not None:  # as scipy puts the vertices into the bounds
+            first = np.clip(np.where(simplex > bound, 2 * bound - simplex, simplex), -bound, bound)
+        ahead = list(first[1:max_evals])  # once the start is known not to be the least
     seen: dict[bytes, float] = {}
     history: list[float] = []
     best_x, best = start, math.inf
@@ -513,6 +550,10 @@ def nelder_mead(
             on_eval(len(seen), best)
         if least is not None and value <= least:
             raise _LeastFoundError
+        if ahead and prefetch is not None:
+            points = ahead.copy()
+            ahead.clear()
+            prefetch(points)
         return value
 
     message = ""
@@ -684,7 +725,16 @@ def optimize_strategies(
     on_eval = progress.update if progress is not None else None
     if search:
         try:
-            found = nelder_mead(objective, param.x0(), max_evals, step, bound, on_eval, least=0.0)
+            found = nelder_mead(
+                objective,
+                param.x0(),
+                max_evals,
+                step,
+                bound,
+                on_eval,
+                least=0.0,
+                prefetch=objective.prefetch,
+            )
         finally:
             if progress is not None:
                 progress.close()
@@ -695,6 +745,7 @@ def optimize_strategies(
     best_v2 = param.to_v2(found.x)
     audited = replace(base, audit=True)
     fresh_objective = SimObjective(executor, audited, param, fresh, batch_tasks, seed, stream=1)
+    fresh_objective.estimate_many([param.base_v2, best_v2])  # one map for both
     return OptimizeResult(
         problem=problem,
         cell=cell.name,

@@ -171,3 +171,68 @@ def test_cli_refuses_a_bad_out_before_running(
     broken.write_text("{")
     assert _cli(["optimize", "--problem", "2", "--out", str(broken)]) == 2
     assert "broken.json" in capsys.readouterr().err
+
+
+def test_the_initial_simplex_is_handed_ahead_once_the_start_is_known() -> None:
+    from spp_service.offline.optimize import nelder_mead
+
+    def fn(x: Any) -> float:
+        return float(((x - 0.7) ** 2).sum()) + 0.1
+
+    calls: list[bytes] = []
+
+    def recorded(x: Any) -> float:
+        calls.append(x.tobytes())
+        return fn(x)
+
+    handed: list[list[bytes]] = []
+    found = nelder_mead(
+        recorded, [0.0, 0.5, 1.9], max_evals=12, bound=2.0,
+        prefetch=lambda xs: handed.append([x.tobytes() for x in xs]),
+    )  # fmt: skip
+    alone = nelder_mead(fn, [0.0, 0.5, 1.9], max_evals=12, bound=2.0)
+    assert found.history == alone.history and found.x.tobytes() == alone.x.tobytes()
+    assert len(handed) == 1 and handed[0] == calls[1:4]  # the next three vertices, as asked
+
+
+def test_points_estimated_together_are_the_points_estimated_one_by_one(cell: Cell) -> None:
+    from spp_service.offline.executor import InlineExecutor
+
+    maps: list[int] = []
+
+    class Counting(InlineExecutor):
+        def map(self, fn: Any, items: Any) -> Any:
+            maps.append(len(items))
+            return super().map(fn, items)
+
+    param = Parametrisation(
+        robots=("r1", "r2"),
+        base_v2=tuple(tuple(v2) for _, v2, _ in START),
+        local_directions=(1, 1),
+    )
+    robots = (RobotSpec("r1", STRATEGIES["fold"]), RobotSpec("r2", STRATEGIES["fold-r2"]))
+    base = SimSpec(cell=cell, robots=robots, audit=True, delay_max_s=0.0)
+    points = [param.to_v2(param.x0() + d) for d in (0.0, 0.4, -0.4, 0.0)]
+    together = SimObjective(Counting(), base, param, 4, 2, 5, stream=1).estimate_many(points)
+    assert maps == [3 * 2]  # three distinct points of two batches, one map
+    maps.clear()
+    one = SimObjective(Counting(), base, param, 4, 2, 5, stream=1)
+    assert together == [one.estimate_v2(p) for p in points]
+    assert maps == [2, 2, 2]
+
+
+def test_a_start_at_the_least_value_evaluates_nothing_ahead(cell: Cell) -> None:
+    with open_executor(workers=1) as executor:
+        objective_calls: list[int] = []
+        real = SimObjective.prefetch
+
+        def counted(self: SimObjective, xs: Any) -> None:
+            objective_calls.append(len(xs))
+            real(self, xs)
+
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(SimObjective, "prefetch", counted)
+            result = optimize_strategies(
+                executor, cell, 2, START, tasks=2, max_evals=8, batch_tasks=1, seed=4
+            )
+    assert result.search.history == (0.0,) and objective_calls == []
