@@ -88,8 +88,9 @@ def free_run(
         raise ConfigError("free_run: the strategy planner's free-space time is the M-line's")
     a = np.asarray(q_from, dtype=np.float64)
     b = np.asarray(q_to, dtype=np.float64)
+    cell_json = cell.model_dump_json()
     key = (
-        cell.model_dump_json(),
+        _CELLS.setdefault(cell_json, len(_CELLS)),  # a number per cell content
         robot_id,
         planner,
         pf,
@@ -112,11 +113,16 @@ def free_run(
         if len(_FREE_RUNS) >= _FREE_RUNS_MAX:
             _FREE_RUNS.clear()
         _FREE_RUNS[key] = found
+    if len(_CELLS) > _CELLS_MAX:  # cells numbered anew: no run is kept under an old one
+        _CELLS.clear()
+        _FREE_RUNS.clear()
     return found
 
 
 _FREE_RUNS: dict[tuple[object, ...], FreeRun] = {}
-_FREE_RUNS_MAX = 20_000
+_CELLS: dict[str, int] = {}
+_CELLS_MAX = 64
+_FREE_RUNS_MAX = 10_000
 """Free-space runs kept for the next call in this process with the same arguments (a field
 row's free-space rule and its tasks alone run the same tasks; a :class:`FreeRun` is
 immutable), keyed by every argument and the switches of the compiled step."""
