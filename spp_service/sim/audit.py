@@ -35,6 +35,13 @@ collision-free under the capsule model.
 Boxes: every capsule of every robot is checked against every box of the
 header (the cell's tables), with the exact segment–box distance.
 
+Far pairs: a ball around each robot's shoulder holds its capsules in every
+posture, which bounds a pair's distance from below for the whole trace. A
+pair whose bound, less half its largest motion bound, is positive never
+overlaps and is never refined; it is measured only where that bound does not
+show it above the report's smallest distances (:data:`SKIP_FAR_PAIRS`), so
+the report is the same as with every pair measured.
+
 The distances run compiled (numba, this module's own kernels, not the model's):
 the same routines in the same arithmetic order as their numpy versions, which
 stay as the reference (:data:`COMPILED_BOX_DISTANCE`); the results are the
