@@ -35,6 +35,13 @@ collision-free under the capsule model.
 Boxes: every capsule of every robot is checked against every box of the
 header (the cell's tables), with the exact segment–box distance.
 
+Far pairs: a ball around each robot's shoulder holds its capsules in every
+posture, which bounds a pair's distance from below for the whole trace. A
+pair whose bound, less half its largest motion bound, is positive never
+overlaps and is never refined; it is measured only where that bound does not
+show it above the report's smallest distances (:data:`SKIP_FAR_PAIRS`), so
+the report is the same as with every pair measured.
+
 The distances run compiled (numba, this module's own kernels, not the model's):
 the same routines in the same arithmetic order as their numpy versions, which
 stay as the reference (:data:`COMPILED_BOX_DISTANCE`); the results are the
@@ -138,7 +145,11 @@ def forward_points(robot: TraceRobot, q: Array) -> Array:
 def _segments(robot: TraceRobot, q: Array) -> tuple[Array, Array]:
     """Capsule axes (..., 4, 3), starts and ends: base b-B, upper arm S-E, forearm E-W, tool W-T."""
     p = forward_points(robot, q)
-    return p[..., [0, 2, 3, 4], :], p[..., [1, 3, 4, 5], :]
+    # C order, as the compiled distances take them (every pair of the robot shares them)
+    return (
+        np.ascontiguousarray(p[..., [0, 2, 3, 4], :]),
+        np.ascontiguousarray(p[..., [1, 3, 4, 5], :]),
+    )
 
 
 def segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> Array:
@@ -236,6 +247,117 @@ COMPILED_BOX_DISTANCE = True
 the references they are held to)."""
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_knot(face: float, a: float, b: float) -> float:
+    """Where ``a + t b`` crosses the face plane at ``face``, clipped to [0, 1] (0: never)."""
+    c = (face - a) / b
+    return min(max(c, 0.0), 1.0) if math.isfinite(c) else 0.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sort6(
+    k0: float, k1: float, k2: float, k3: float, k4: float, k5: float
+) -> tuple[float, float, float, float, float, float]:
+    """Six numbers in ascending order: an optimal sorting network of 12 comparators
+    (Knuth, TAOCP 5.3.4)."""
+    k1, k2 = min(k1, k2), max(k1, k2)
+    k4, k5 = min(k4, k5), max(k4, k5)
+    k0, k2 = min(k0, k2), max(k0, k2)
+    k3, k5 = min(k3, k5), max(k3, k5)
+    k0, k1 = min(k0, k1), max(k0, k1)
+    k3, k4 = min(k3, k4), max(k3, k4)
+    k1, k4 = min(k1, k4), max(k1, k4)
+    k0, k3 = min(k0, k3), max(k0, k3)
+    k2, k5 = min(k2, k5), max(k2, k5)
+    k1, k3 = min(k1, k3), max(k1, k3)
+    k2, k4 = min(k2, k4), max(k2, k4)
+    k2, k3 = min(k2, k3), max(k2, k3)
+    return k0, k1, k2, k3, k4, k5
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_piece(
+    lo: float,
+    hi: float,
+    a0: float,
+    a1: float,
+    a2: float,
+    b0: float,
+    b1: float,
+    b2: float,
+    h0: float,
+    h1: float,
+    h2: float,
+) -> float:
+    """The smallest squared distance to the box on the piece [lo, hi] of ``a + t b``."""
+    middle_t = 0.5 * (lo + hi)
+    m0 = a0 + middle_t * b0
+    m1 = a1 + middle_t * b1
+    m2 = a2 + middle_t * b2
+    s0 = (1.0 if m0 > h0 else 0.0) - (1.0 if m0 < -h0 else 0.0)
+    s1 = (1.0 if m1 > h1 else 0.0) - (1.0 if m1 < -h1 else 0.0)
+    s2 = (1.0 if m2 > h2 else 0.0) - (1.0 if m2 < -h2 else 0.0)
+    al0 = s0 * a0 - abs(s0) * h0
+    al1 = s1 * a1 - abs(s1) * h1
+    al2 = s2 * a2 - abs(s2) * h2
+    be0 = s0 * b0
+    be1 = s1 * b1
+    be2 = s2 * b2
+    bb = (be0 * be0 + be2 * be2) + be1 * be1
+    t = -((al0 * be0 + al2 * be2) + al1 * be1) / bb if bb > 0.0 else lo
+    t = min(max(t, lo), hi)
+    g0 = al0 + be0 * t
+    g1 = al1 + be1 * t
+    g2 = al2 + be2 * t
+    return (g0 * g0 + g2 * g2) + g1 * g1
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _box_distance_xyz(
+    a0: float,
+    a1: float,
+    a2: float,
+    b0: float,
+    b1: float,
+    b2: float,
+    h0: float,
+    h1: float,
+    h2: float,
+) -> float:
+    """The distance of the segment ``a + t b`` (t in [0, 1], the box's frame) to the box of
+    half sizes ``h`` (:func:`_compiled_box_distance`), m."""
+    k0 = _box_knot(-h0, a0, b0)
+    k1 = _box_knot(-h1, a1, b1)
+    k2 = _box_knot(-h2, a2, b2)
+    k3 = _box_knot(h0, a0, b0)
+    k4 = _box_knot(h1, a1, b1)
+    k5 = _box_knot(h2, a2, b2)
+    k0, k1, k2, k3, k4, k5 = _sort6(k0, k1, k2, k3, k4, k5)
+    best = np.inf  # the smallest squared distance of the seven pieces, in order
+    squared = _box_piece(0.0, k0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k0, k1, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k1, k2, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k2, k3, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k3, k4, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k4, k5, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    squared = _box_piece(k5, 1.0, a0, a1, a2, b0, b1, b2, h0, h1, h2)
+    if squared < best:
+        best = squared
+    return math.sqrt(best)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     """:func:`_local_box_distance` compiled, segment by segment, into ``out`` (k,).
@@ -244,42 +366,52 @@ def _compiled_box_distance(a: Array, b: Array, half: Array, out: Array) -> None:
     stationary points in the same arithmetic order as the numpy routine (its
     three-term dot products summed as numpy's ``einsum`` sums them here, first
     and third term first), so the distances are the same bit for bit
-    (tests/sim/test_audit_compiled.py holds it to the numpy routine).
+    (tests/sim/test_audit_compiled.py holds it to the numpy routine). Every
+    quantity is a scalar in registers: the six face crossings (all in [0, 1],
+    between the knots 0 and 1) are sorted by a 12-comparator network, and the
+    seven pieces are unrolled. Equal knots may come out in another order than
+    numpy's sort puts them, which changes no piece (only a zero's sign can
+    differ, and it vanishes in the squares).
     """
-    knots = np.empty(8)
-    alpha = np.empty(3)
-    beta = np.empty(3)
+    h0, h1, h2 = half[0], half[1], half[2]
     for r in range(a.shape[0]):
-        knots[0] = 0.0
-        knots[1] = 1.0
-        for side_index in range(2):
-            for i in range(3):
-                face = -half[i] if side_index == 0 else half[i]
-                c = (face - a[r, i]) / b[r, i]
-                knots[2 + 3 * side_index + i] = min(max(c, 0.0), 1.0) if math.isfinite(c) else 0.0
-        knots.sort()
+        out[r] = _box_distance_xyz(a[r, 0], a[r, 1], a[r, 2], b[r, 0], b[r, 1], b[r, 2], h0, h1, h2)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compiled_links_box_distance(
+    starts: Array,
+    ends: Array,
+    first: int,
+    stop: int,
+    center: Array,
+    cos_yaw: float,
+    sin_yaw: float,
+    half: Array,
+    radii: Array,
+    out: Array,
+) -> None:
+    """The box branch of :func:`_pair_distance` compiled into ``out`` (n,): the capsules
+    ``first`` to ``stop - 1`` of (n, 4, 3) against one box, less their radii, the
+    smallest. Into the box's frame as :func:`segment_box_distance` takes them (the same
+    products and sums), then :func:`_compiled_box_distance`'s routine."""
+    h0, h1, h2 = half[0], half[1], half[2]
+    c0, c1, c2 = center[0], center[1], center[2]
+    for n in range(starts.shape[0]):
         best = np.inf
-        for piece in range(7):
-            lo, hi = knots[piece], knots[piece + 1]
-            middle_t = 0.5 * (lo + hi)
-            for i in range(3):
-                middle = a[r, i] + middle_t * b[r, i]
-                side = (1.0 if middle > half[i] else 0.0) - (1.0 if middle < -half[i] else 0.0)
-                alpha[i] = side * a[r, i] - abs(side) * half[i]
-                beta[i] = side * b[r, i]
-            bb = (beta[0] * beta[0] + beta[2] * beta[2]) + beta[1] * beta[1]
-            if bb > 0.0:
-                t = -((alpha[0] * beta[0] + alpha[2] * beta[2]) + alpha[1] * beta[1]) / bb
-            else:
-                t = lo
-            t = min(max(t, lo), hi)
-            g0 = alpha[0] + beta[0] * t
-            g1 = alpha[1] + beta[1] * t
-            g2 = alpha[2] + beta[2] * t
-            squared = (g0 * g0 + g2 * g2) + g1 * g1
-            if squared < best:
-                best = squared
-        out[r] = math.sqrt(best)
+        for link in range(first, stop):
+            d0, d1, d2 = starts[n, link, 0] - c0, starts[n, link, 1] - c1, starts[n, link, 2] - c2
+            a0 = cos_yaw * d0 + sin_yaw * d1
+            a1 = -sin_yaw * d0 + cos_yaw * d1
+            a2 = d2
+            d0, d1, d2 = ends[n, link, 0] - c0, ends[n, link, 1] - c1, ends[n, link, 2] - c2
+            b0 = (cos_yaw * d0 + sin_yaw * d1) - a0
+            b1 = (-sin_yaw * d0 + cos_yaw * d1) - a1
+            b2 = d2 - a2
+            d = _box_distance_xyz(a0, a1, a2, b0, b1, b2, h0, h1, h2) - radii[link]
+            if d < best:
+                best = d
+        out[n] = best
 
 
 _BOX_CHUNK = 2048  # segments per chunk of :func:`segment_box_distance`
@@ -394,6 +526,21 @@ def _pair_distance(
         return out
     assert box is not None
     links = list(pair.links)
+    if COMPILED_BOX_DISTANCE and links == list(range(links[0], links[-1] + 1)):
+        near: Array = np.empty(sa.shape[0])
+        _compiled_links_box_distance(
+            np.ascontiguousarray(sa),
+            np.ascontiguousarray(ea),
+            links[0],
+            links[-1] + 1,
+            np.asarray(box.center_m, dtype=np.float64),
+            float(np.cos(box.yaw_rad)),  # as segment_box_distance turns them (numpy's)
+            float(np.sin(box.yaw_rad)),
+            0.5 * np.asarray(box.size_m, dtype=np.float64),
+            np.asarray(rad_a, dtype=np.float64),
+            near,
+        )
+        return near
     d = segment_box_distance(sa[:, links], ea[:, links], box) - rad_a[None, links]
     result: Array = d.min(axis=1)
     return result
@@ -408,9 +555,31 @@ def _dot3(x0: float, x1: float, x2: float, y0: float, y1: float, y2: float) -> f
 @njit(cache=True, nogil=True, error_model="numpy")
 def _compiled_segment_distance(p0: Array, p1: Array, q0: Array, q1: Array) -> float:
     """:func:`segment_distance` of one pair of segments (3,), the same arithmetic."""
-    d10, d11, d12 = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
-    d20, d21, d22 = q1[0] - q0[0], q1[1] - q0[1], q1[2] - q0[2]
-    r0, r1, r2 = p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2]
+    return _segment_distance_xyz(
+        p0[0], p0[1], p0[2], p1[0], p1[1], p1[2], q0[0], q0[1], q0[2], q1[0], q1[1], q1[2]
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _segment_distance_xyz(
+    p00: float,
+    p01: float,
+    p02: float,
+    p10: float,
+    p11: float,
+    p12: float,
+    q00: float,
+    q01: float,
+    q02: float,
+    q10: float,
+    q11: float,
+    q12: float,
+) -> float:
+    """:func:`_compiled_segment_distance` of the segments p0-p1 and q0-q1 given by their
+    coordinates (scalars in registers, no array views)."""
+    d10, d11, d12 = p10 - p00, p11 - p01, p12 - p02
+    d20, d21, d22 = q10 - q00, q11 - q01, q12 - q02
+    r0, r1, r2 = p00 - q00, p01 - q01, p02 - q02
     a = _dot3(d10, d11, d12, d10, d11, d12)
     e = _dot3(d20, d21, d22, d20, d21, d22)
     b = _dot3(d10, d11, d12, d20, d21, d22)
@@ -454,11 +623,51 @@ def _compiled_pair_distance(
         best = np.inf
         for i in range(sa.shape[1]):
             for j in range(sb.shape[1]):
-                d = _compiled_segment_distance(sa[n, i], ea[n, i], sb[n, j], eb[n, j])
+                d = _segment_distance_xyz(
+                    sa[n, i, 0], sa[n, i, 1], sa[n, i, 2], ea[n, i, 0], ea[n, i, 1], ea[n, i, 2],
+                    sb[n, j, 0], sb[n, j, 1], sb[n, j, 2], eb[n, j, 0], eb[n, j, 1], eb[n, j, 2],
+                )  # fmt: skip
                 d = d - rad_a[i] - rad_b[j]
                 if d < best:
                     best = d
         out[n] = best
+
+
+SKIP_FAR_PAIRS = True
+"""Whether :func:`audit_trace` leaves out the pairs too far apart ever to touch or to
+hold the report's smallest distance (:func:`_far_bound`); ``False`` measures every pair
+(the report is the same, field by field)."""
+
+_FAR_SLACK_M = 1e-6
+"""Taken off every far bound: more than the rounding of the distances it bounds (m)."""
+
+
+def _reach_ball(robot: TraceRobot) -> tuple[Array, float]:
+    """A ball holding every capsule of ``robot`` in every posture: centre (3,) and radius, m.
+
+    The centre is the waist axis at shoulder height: the base capsule's ends lie ``d1``
+    below it or on it, every other joint point within ``a1 + a2 + a3 + lt`` of it
+    (the chain of :func:`forward_points`, either angle convention); the capsules' radii
+    on top.
+    """
+    center = np.asarray(robot.base_m, dtype=np.float64) + np.array([0.0, 0.0, robot.d1_m])
+    arm = max(robot.d1_m, robot.a1_m + robot.a2_m + robot.a3_m + robot.lt_m)
+    return center, arm + max(robot.radii_m)
+
+
+def _far_bound(pair: _Pair, balls: list[tuple[Array, float]]) -> float:
+    """A lower bound of the pair's surface distance in every posture, m (may be negative)."""
+    ca, ra = balls[pair.ia]
+    if pair.ib is not None:
+        cb, rb = balls[pair.ib]
+        return float(np.linalg.norm(ca - cb)) - ra - rb - _FAR_SLACK_M
+    box = pair.box
+    assert box is not None
+    c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+    d = ca - np.asarray(box.center_m, dtype=np.float64)
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+    outside = np.maximum(np.abs(local) - 0.5 * np.asarray(box.size_m, dtype=np.float64), 0.0)
+    return float(np.linalg.norm(outside)) - ra - _FAR_SLACK_M
 
 
 def audit_trace(
@@ -525,8 +734,16 @@ def audit_trace(
     min_robot = min_box = min_tool = min_lower = float("inf")
     events: list[AuditEvent] = []
     at_ticks = [_segments(r, q[:, i, :]) for i, r in enumerate(header.robots)]
+    balls = [_reach_ball(r) for r in header.robots]
+    far: list[tuple[_Pair, Array, float, float]] = []
     for pair in robot_pairs + box_pairs + tool_pairs:
         m_pair = motion[:, pair.ia] + (motion[:, pair.ib] if pair.ib is not None else 0.0)
+        if SKIP_FAR_PAIRS:
+            bound = _far_bound(pair, balls)
+            lower_bound = bound - 0.5 * float(m_pair.max())
+            if lower_bound > 0.0:  # never refined, nothing to report unless a smallest
+                far.append((pair, m_pair, bound, lower_bound))
+                continue
         out = _audit_pair(header, q, pair, m_pair, resolution_m, split, at_ticks)
         samples += out.samples
         if pair.tool_contact:
@@ -552,6 +769,29 @@ def audit_trace(
                     certified=bool(out.overlap[kk]),
                 )
             )
+    # The far pairs: no overlap, no refinement (every interval's bound is positive), no
+    # event; each is measured only where its bounds do not show that it cannot hold the
+    # smallest distance or bound of the report (the smallest can only fall meanwhile).
+    for pair, m_pair, bound, lower_bound in far:
+        if pair.tool_contact:
+            known = bound > min_tool
+        elif pair.ib is not None:
+            known = bound > min_robot and lower_bound > min_lower
+        else:
+            known = bound > min_box and lower_bound > min_lower
+        if known:
+            samples += q.shape[0]  # the nodes it would have measured
+            continue
+        out = _audit_pair(header, q, pair, m_pair, resolution_m, split, at_ticks)
+        samples += out.samples
+        if pair.tool_contact:
+            min_tool = min(min_tool, float(out.min_distance.min()))
+            continue
+        min_lower = min(min_lower, float(out.lower.min()))
+        if pair.ib is not None:
+            min_robot = min(min_robot, float(out.min_distance.min()))
+        else:
+            min_box = min(min_box, float(out.min_distance.min()))
     return AuditReport(
         intervals=n_int,
         pairs=len(robot_pairs) + len(box_pairs),

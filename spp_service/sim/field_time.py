@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from spp_service.errors import ConfigError
 from spp_service.model.cell import Cell
 from spp_service.model.scene import Scene
+from spp_service.sim import potential_fields
 from spp_service.sim.fault_rule import DEFAULT_RULE, FaultRule
 from spp_service.sim.potential_fields import (
     PotentialFieldParams,
@@ -44,7 +45,7 @@ from spp_service.sim.potential_fields import (
     field_step,
     free_ticks,
 )
-from spp_service.sim.simulation import PlannerKind, SimSpec, make_workload
+from spp_service.sim.simulation import PlannerKind, SimSpec, seed_workload
 
 Array = NDArray[np.float64]
 
@@ -80,10 +81,66 @@ def free_run(
 
     The cell's tables are there, no other robot is. Stops at arrival or
     after ``cap_factor`` times the M-line time; ``stuck`` as ``rule`` counts
-    it. Raises ConfigError for the strategy planner (it has no field).
+    it. Each run is made once per process (a pure function of its arguments).
+    Raises ConfigError for the strategy planner (it has no field).
     """
     if not planner.is_field:
         raise ConfigError("free_run: the strategy planner's free-space time is the M-line's")
+    a = np.asarray(q_from, dtype=np.float64)
+    b = np.asarray(q_to, dtype=np.float64)
+    cell_json = cell.model_dump_json()
+    key = (
+        _CELLS.setdefault(cell_json, len(_CELLS)),  # a number per cell content
+        robot_id,
+        planner,
+        pf,
+        a.shape,
+        a.tobytes(),
+        b.shape,
+        b.tobytes(),
+        float(delta_rad),
+        float(h_m),
+        float(cap_factor),
+        float(rule.stuck_step_rad),
+        int(rule.stuck_ticks),
+        # which step runs (the same ticks either way; the switches compare the two)
+        potential_fields.COMPILED_FIELD_STEP,
+        potential_fields.COMPILED_MOTION_TEST,
+    )
+    found = _FREE_RUNS.get(key)
+    if found is None:
+        found = _free_run(cell, robot_id, planner, pf, a, b, delta_rad, h_m, cap_factor, rule)
+        if len(_FREE_RUNS) >= _FREE_RUNS_MAX:
+            _FREE_RUNS.clear()
+        _FREE_RUNS[key] = found
+    if len(_CELLS) > _CELLS_MAX:  # cells numbered anew: no run is kept under an old one
+        _CELLS.clear()
+        _FREE_RUNS.clear()
+    return found
+
+
+_FREE_RUNS: dict[tuple[object, ...], FreeRun] = {}
+_CELLS: dict[str, int] = {}
+_CELLS_MAX = 64
+_FREE_RUNS_MAX = 10_000
+"""Free-space runs kept for the next call in this process with the same arguments (a field
+row's free-space rule and its tasks alone run the same tasks; a :class:`FreeRun` is
+immutable), keyed by every argument and the switches of the compiled step."""
+
+
+def _free_run(
+    cell: Cell,
+    robot_id: str,
+    planner: PlannerKind,
+    pf: PotentialFieldParams,
+    q_from: Array,
+    q_to: Array,
+    delta_rad: float,
+    h_m: float,
+    cap_factor: float,
+    rule: FaultRule,
+) -> FreeRun:
+    """:func:`free_run` computed."""
     line = FaultRule.direct_ticks(q_from, q_to, delta_rad)
     scene = Scene.in_cell(cell, robot_id)
     boxes = tuple(cell.boxes())
@@ -175,11 +232,10 @@ class FreeSpaceRule(FaultRule):
 def workload_goals(spec: SimSpec, seed: int) -> dict[bytes, str]:
     """Goal bytes -> robot id for every task of the workload ``run_batch(spec, seed)`` draws.
 
-    The workload stream is the first of two spawned from ``SeedSequence(seed)``,
-    as :func:`spp_service.sim.simulation.run_batch` spawns them.
+    The workload is :func:`spp_service.sim.simulation.seed_workload`'s, the one
+    ``run_batch`` runs (drawn once per process).
     """
-    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = seed_workload(spec, seed)
     goals: dict[bytes, str] = {}
     for w in workload.robots:
         for end in w.ends[1:]:
@@ -249,15 +305,14 @@ def alone_outcomes(spec: SimSpec, seed: int) -> tuple[AloneOutcome, ...]:
     """
     if not spec.planner.is_field:
         raise ConfigError("alone_outcomes applies to the potential-field planners only")
-    work_ss, _order = np.random.SeedSequence(int(seed)).spawn(2)
-    workload = make_workload(spec, np.random.default_rng(work_ss))
+    workload = seed_workload(spec, seed)  # shared, read only
     rule = spec.faults
     delta = spec.step.delta_rad
     out = []
     for w in workload.robots:
-        x = np.asarray(w.ends[0], dtype=np.float64)
+        x = np.array(w.ends[0], dtype=np.float64)  # copies: the workload's are read only
         for n in range(w.tasks):
-            goal = np.asarray(w.ends[n + 1], dtype=np.float64)
+            goal = np.array(w.ends[n + 1], dtype=np.float64)
 
             def run(
                 cap: float, start: Array = x, to: Array = goal, robot: str = w.robot_id
