@@ -13,7 +13,7 @@ One lifecycle (:meth:`Service.run`): an :class:`contextlib.AsyncExitStack`
 opens the journal (on its own thread, the only one that touches SQLite), the
 arm and Zenoh in that order, and a :class:`asyncio.TaskGroup` nested in it
 runs the tasks ``tick`` (absolute deadlines; the state goes out first, the
-line actions are handed to ``line``, never while it is busy, never waited for),
+line actions are handed to ``line``, whose outcome the tick waits for),
 ``line`` (the courier, the task that carries the tick's line actions,
 :mod:`spp_service.service.courier`), ``driver`` (reconnects after a link fault, with backoff),
 ``notify`` (systemd READY/STATUS) and ``stopper`` (ends the group on
@@ -245,14 +245,15 @@ class Service:
                 deadline = await clock.wait()
                 woke = loop.time()
                 started = time.perf_counter()
-                # a line still busy with the last action gets nothing new: the next
-                # target is planned once the outcome of the one before it is known
-                line_busy = self._run.courier.occupied
+                line_busy = self._run.courier.occupied  # idle: the tick waited for it
                 actions = self.controller.tick(woke, deadline, line_busy=line_busy)
                 self._run.do([a for a in actions if not isinstance(a, LINE_ACTIONS)])
                 self._run.submit_line([a for a in actions if isinstance(a, LINE_ACTIONS)])
                 compute_s = max(0.0, time.perf_counter() - started)
                 clock.record_compute(compute_s)
+                # the next tick decides once the line's outcome is known: a target is
+                # never planned while the previous one, or a reading, is on the line
+                await self._run.courier.idle()
                 self._serial_last = self._link.take_usage()
                 self._run.tick_done(
                     compute_s, woke - deadline, clock.overruns, self._serial_last, loop.time()

@@ -11,9 +11,8 @@ the slot (the newer one was planned from it: sending the newer one alone would
 step twice Δ from the last waypoint that went out). What comes while the slot
 holds a waypoint is given to ``drop`` with why (a waypoint: reported unsent, a
 restart point; a reading: reported as no reading). A reading in the slot
-gives way to whatever comes next. The tick hands nothing over while the
-courier is occupied (:attr:`LineCourier.occupied`, the tick's ``line_busy``):
-what waits in the slot is what an action's outcome asks of the line.
+gives way to whatever comes next. The controller plans nothing while the
+courier is occupied (:attr:`LineCourier.occupied`, the tick's ``line_busy``).
 
 The e-stop never passes through here: the abort goes to the arm link at once
 (:meth:`~spp_service.service.arm_link.ArmLink.abort_soon` abandons the
@@ -65,6 +64,8 @@ class LineCourier:
         self._slot: tuple[LineAction, float] | None = None
         self._busy = False
         self._wake = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
         self.stats = LineStats()
 
     @property
@@ -79,8 +80,8 @@ class LineCourier:
 
     @property
     def occupied(self) -> bool:
-        """Whether an action is being carried out or waits in the slot: the tick's
-        ``line_busy``, in which it hands nothing over."""
+        """Whether an action is being carried out or waits in the slot (the tick's
+        ``line_busy``)."""
         return self._busy or self._slot is not None
 
     def submit(self, action: LineAction) -> None:
@@ -101,11 +102,19 @@ class LineCourier:
             if isinstance(action, act.SendWaypoint):
                 self.stats.waypoints_waited += 1
         self._slot = (action, self._time())
+        self._idle.clear()
         self._wake.set()
+
+    async def idle(self) -> None:
+        """Return once nothing is on the line or waiting for it (what was handed over
+        is carried out, or dropped)."""
+        await self._idle.wait()
 
     def clear(self, why: str) -> None:
         """Drop the action in the slot (reported with ``drop``)."""
         held, self._slot = self._slot, None
+        if not self._busy:
+            self._idle.set()
         if held is not None:
             self.stats.dropped += 1
             self._drop(held[0], why)
@@ -128,5 +137,7 @@ class LineCourier:
                         await self._carry(action)
                     finally:
                         self._busy = False
+                self._idle.set()
         finally:
             self.clear("the line's courier stopped")
+            self._idle.set()

@@ -7,11 +7,11 @@ counted and logged, the next tick starts at once, and when more than a whole
 period was lost the missed deadlines are skipped (never a burst of
 catch-up ticks: each tick moves the arm by at most one step).
 
-A tick's work is deciding, publishing and handing the line action over to
-the line's courier (:mod:`spp_service.service.courier`); it never waits for
-the line: while the courier is still busy the tick hands it nothing and a
-moving job holds, so a slow line costs the arm's progress, never a late
-tick. The line's lateness is counted apart
+A tick's work is deciding, publishing, handing the line action over to
+the line's courier (:mod:`spp_service.service.courier`) and waiting until
+the courier has carried it out, so the next tick plans with its outcome
+known: a line slower than the tick makes the tick an overrun. The line's
+lateness is also counted apart
 (:class:`~spp_service.service.courier.LineStats`, the controller's
 ``line_holds``).
 
