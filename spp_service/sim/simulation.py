@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -815,16 +815,10 @@ def _run_compiled(
             perms, p = draw(), 0
             continue
         if code == compiled_loop.FULL:
-            bigger = np.empty((2 * traj.shape[0], *traj.shape[1:]))
-            bigger[: k + 1] = traj[: k + 1]
-            traj = bigger
+            traj = _grown(traj, k)
             continue
         if code == compiled_loop.ARRIVED:
-            landed = np.flatnonzero(arrived).tolist()
-            to_objects(landed)
-            for i in landed:
-                _finish_task(spec, robots[i], k, arrived=True, records=records)
-            to_arrays(landed)
+            _record_arrivals(spec, robots, arrived, k, records, to_objects, to_arrays)
             continue
         # A tick with a task's start or expiry: what _decide does before its step, in the
         # tick's order (a robot's start and expiry read only its own state, which the
@@ -966,16 +960,10 @@ def _run_fields_compiled(
             perms, p = draw(), 0
             continue
         if code == compiled_loop.FULL:
-            bigger = np.empty((2 * traj.shape[0], *traj.shape[1:]))
-            bigger[: k + 1] = traj[: k + 1]
-            traj = bigger
+            traj = _grown(traj, k)
             continue
         if code == compiled_loop.ARRIVED:
-            landed = np.flatnonzero(arrived).tolist()
-            to_objects(landed)
-            for i in landed:
-                _finish_task(spec, robots[i], k, arrived=True, records=records)
-            to_arrays(landed)
+            _record_arrivals(spec, robots, arrived, k, records, to_objects, to_arrays)
             continue
         # a tick with a task's start or expiry: _begin in the tick's order (_run_compiled),
         # then the tick runs compiled even if every robot is done after it (as in the
@@ -1277,6 +1265,31 @@ def _decide_fused(
     runner.record(leg, StepResult(q_next, COMPILED_BEHAVIOUR[code], clearance, direction, arrived))
     rob.arrived = arrived
     return q_next
+
+
+def _grown(traj: Array, k: int) -> Array:
+    """The compiled loops' trajectory buffer, twice as long, rows 0..k kept."""
+    bigger = np.empty((2 * traj.shape[0], *traj.shape[1:]))
+    bigger[: k + 1] = traj[: k + 1]
+    return bigger
+
+
+def _record_arrivals(
+    spec: SimSpec,
+    robots: list[_Robot],
+    arrived: NDArray[np.bool_],
+    k: int,
+    records: list[TaskRecord],
+    to_objects: Callable[[list[int]], None],
+    to_arrays: Callable[[list[int]], None],
+) -> None:
+    """After a compiled tick in which robots arrived: their tasks recorded through the
+    Python objects (``to_objects`` / ``to_arrays`` move the robots' state across)."""
+    landed = np.flatnonzero(arrived).tolist()
+    to_objects(landed)
+    for i in landed:
+        _finish_task(spec, robots[i], k, arrived=True, records=records)
+    to_arrays(landed)
 
 
 def warm_up() -> None:
