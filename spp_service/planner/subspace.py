@@ -157,18 +157,42 @@ def _m_line(qi: ArrayLike, qf: ArrayLike) -> tuple[FloatArray, FloatArray, float
     return a, (b - a) / length, length
 
 
+_MADE: dict[tuple[bytes, bytes, bytes], Subspace] = {}
+_MADE_MAX = 32_768
+"""Subspaces made in this process, by the bytes of ``(qi, qf, v2)``: an optimiser runs the
+same tasks with the same strategy for most robots at every point it tries. A Subspace is
+read only, so one may be shared; the dict is emptied when full."""
+
+
 def make_subspace(qi: ArrayLike, qf: ArrayLike, v2: ArrayLike) -> Subspace:
     """The R-subspace of the task ``qi -> qf`` for the strategy vector ``v2`` (eqs. 1–7).
 
     ``u2`` is the Gram–Schmidt complement of ``v2`` to ``u1``. Raises
     PlanningError when ``qi == qf`` or when ``v2`` is (nearly) parallel to the
     M-line (its normal part below 1e-3 of its length), and ConfigError on
-    mismatched shapes.
+    mismatched shapes. The same arguments give the same (shared, read-only)
+    Subspace again.
     """
-    origin, u1, length = _m_line(qi, qf)
+    a = np.asarray(qi, dtype=np.float64)
+    b = np.asarray(qf, dtype=np.float64)
     v = np.asarray(v2, dtype=np.float64)
+    if not a.ndim == b.ndim == v.ndim == 1:
+        return _make_subspace(a, b, v)  # raises with the shapes
+    key = (a.tobytes(), b.tobytes(), v.tobytes())
+    made = _MADE.get(key)
+    if made is not None:
+        return made
+    made = _make_subspace(a, b, v)
+    if len(_MADE) >= _MADE_MAX:
+        _MADE.clear()
+    _MADE[key] = made
+    return made
+
+
+def _make_subspace(qi: FloatArray, qf: FloatArray, v: FloatArray) -> Subspace:
+    origin, u1, length = _m_line(qi, qf)
     if v.shape != u1.shape or not np.all(np.isfinite(v)):
-        raise ConfigError(f"v2 must be {u1.shape[0]} finite numbers, got {np.asarray(v2).tolist()}")
+        raise ConfigError(f"v2 must be {u1.shape[0]} finite numbers, got {v.tolist()}")
     norm_v = float(np.linalg.norm(v))
     w = v - (u1 @ v) * u1
     norm_w = float(np.linalg.norm(w))

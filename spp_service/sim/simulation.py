@@ -455,32 +455,61 @@ def seed_workload(spec: SimSpec, seed: int) -> Workload:
 
 
 def make_workload(spec: SimSpec, rng: np.random.Generator) -> Workload:
-    """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order)."""
+    """The tasks of every robot of ``spec`` from ``rng`` (robots drawn in ``spec.robots`` order).
+
+    A robot's first end, where it stands when the run begins, is drawn at least h from
+    the first ends of the robots drawn before it (two arms that start closer than the
+    planner's margin, or inside each other, are no cell's starting state: robots sharing
+    a table may otherwise draw such starts)."""
     cell = spec.cell
-    robots = []
+    radii = np.asarray(cell.robot.radii_m, dtype=np.float64)
+    robots: list[RobotWorkload] = []
+    started: list[tuple[Array, Array]] = []  # the capsules of the robots drawn so far, at start
     for r in spec.robots:
         pl = cell.placement(r.robot_id)
         tables = tuple(pl.tables[:2])
         spots = [cell.spot(r.robot_id, t) for t in tables]
-        scene = _placed(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).scene(
-            Capsules.empty()
+        placed = _placed(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad)
+        scene = placed.scene(Capsules.empty())
+        work = make_robot_workload(
+            rng,
+            r.robot_id,
+            tables,
+            spots,
+            scene.valid,
+            spec.tasks_per_robot,
+            spec.tick_s,
+            radius_rad=spec.ball_radius_rad,
+            delay_max_s=spec.delay_max_s,
+            ball_scale=spec.ball_scale,
+            joint_range_rad=np.asarray(cell.robot.upper_rad) - np.asarray(cell.robot.lower_rad),
+            start_valid=_clear_start(placed, scene.valid, started, radii, spec.step.h_m),
         )
-        robots.append(
-            make_robot_workload(
-                rng,
-                r.robot_id,
-                tables,
-                spots,
-                scene.valid,
-                spec.tasks_per_robot,
-                spec.tick_s,
-                radius_rad=spec.ball_radius_rad,
-                delay_max_s=spec.delay_max_s,
-                ball_scale=spec.ball_scale,
-                joint_range_rad=np.asarray(cell.robot.upper_rad) - np.asarray(cell.robot.lower_rad),
-            )
-        )
+        started.append(placed.capsules(work.ends[0]))
+        robots.append(work)
     return Workload(robots=tuple(robots))
+
+
+def _clear_start(
+    placed: _Placed,
+    valid: Callable[[Array], NDArray[np.bool_]],
+    others: list[tuple[Array, Array]],
+    radii: Array,
+    h_m: float,
+) -> Callable[[Array], NDArray[np.bool_]]:
+    """``valid``, and at least ``h_m`` from every robot of ``others`` (capsules at their
+    starts) for the robot ``placed`` at each configuration (k, 5)."""
+    if not others:
+        return valid
+
+    def start_valid(q: Array) -> NDArray[np.bool_]:
+        ok = valid(q).copy()
+        for k in np.flatnonzero(ok):
+            gaps = _pairwise_clearance([placed.capsules(q[k]), *others], radii)
+            ok[k] = bool(gaps[0].min() >= h_m)
+        return ok
+
+    return start_valid
 
 
 @dataclass

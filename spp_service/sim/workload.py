@@ -166,11 +166,14 @@ def make_robot_workload(
     delay_max_s: float = DELAY_MAX_S,
     ball_scale: BallScale = "rad",
     joint_range_rad: Array | None = None,
+    start_valid: Callable[[Array], NDArray[np.bool_]] | None = None,
 ) -> RobotWorkload:
     """Back-and-forth tasks between ``tables[0]`` and ``tables[1]`` for one robot.
 
     ``spots[i]`` is the robot's spot configuration (5,) on ``tables[i]``;
-    ``valid`` maps configurations (k, 5) to booleans. The first task starts
+    ``valid`` maps configurations (k, 5) to booleans; ``start_valid``, when
+    given, replaces it for the first end (where the robot stands when the
+    run begins: e.g. also clear of the peers' starts). The first task starts
     on ``tables[0]``. With ``ball_scale="range"`` the radius is a fraction of
     each joint's range ``joint_range_rad`` (5,), rad (module docstring).
     Raises ConfigError for a bad count, radius, delay or scale.
@@ -198,14 +201,12 @@ def make_robot_workload(
     names = []
     for n in range(tasks + 1):
         side = n % 2
-        ends[n] = draw_end(
-            rng,
-            np.asarray(spots[side], dtype=np.float64),
-            valid,
-            radius_rad,
-            f"robot {robot_id} table {tables[side]}",
-            scale,
-        )
+        spot = np.asarray(spots[side], dtype=np.float64)
+        where = f"robot {robot_id} table {tables[side]}"
+        if n == 0 and start_valid is not None:
+            ends[n] = draw_end(rng, spot, start_valid, radius_rad, where + " (start)", scale)
+        else:
+            ends[n] = draw_end(rng, spot, valid, radius_rad, where, scale)
         names.append(tables[side])
     delays = np.floor(rng.random(tasks) * delay_max_s / tick_s + 1e-9).astype(np.int64)
     return RobotWorkload(robot_id=robot_id, ends=ends, tables=tuple(names), delay_ticks=delays)

@@ -85,6 +85,23 @@ def test_degenerate_strategies_rejected() -> None:
         make_subspace(np.zeros(3), qf, STRATEGIES["go-up"].v2)
 
 
+def test_same_task_and_strategy_give_the_same_subspace() -> None:
+    qi = np.array([0.1, 0.2, -0.3, 0.4, 0.0])
+    qf = np.array([0.5, -0.1, 0.2, 0.1, 0.0])
+    v2 = np.array(STRATEGIES["fold"].v2)
+    first = make_subspace(qi, qf, v2)
+    assert make_subspace(qi.copy(), list(qf), tuple(v2)) is first
+    other = make_subspace(qi, qf, np.array(STRATEGIES["go-up"].v2))
+    assert other is not first
+    assert not np.allclose(other.u2, first.u2)
+    with pytest.raises(PlanningError):  # a refusal is not kept: it is refused again
+        make_subspace(qi, qi, v2)
+    with pytest.raises(PlanningError):
+        make_subspace(qi, qi, v2)
+    with pytest.raises(ConfigError):  # shapes are checked before anything is kept
+        make_subspace(qi[None, :], qf[None, :], v2)
+
+
 def test_go_up_detours_upward() -> None:
     # A waist-only move: u2 is v2 itself, normalised; +u2 raises shoulder and elbow.
     qi = np.array([1.0, 0.5, -1.4, -0.6, 0.0])

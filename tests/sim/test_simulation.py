@@ -12,13 +12,17 @@ import pytest
 
 from spp_service.errors import ConfigError
 from spp_service.model.cell import load_cell
+from spp_service.offline.executor import batch_seeds
 from spp_service.planner.subspace import STRATEGIES
 from spp_service.sim.simulation import (
     PlannerKind,
     RobotSpec,
     SimSpec,
+    _pairwise_clearance,
+    _placed,
     make_workload,
     run_batch,
+    seed_workload,
 )
 
 
@@ -145,3 +149,22 @@ def test_table3_strategy_row_full_run() -> None:
     assert summary.uncertified == 0
     assert summary.met_fraction >= 0.10
     assert summary.success >= 297
+
+
+def test_robots_sharing_a_table_start_clear_of_each_other() -> None:
+    # line-6: r1 and r4 both work at the aisle-end table E1; drawn independently, their
+    # starts there overlapped in one of these 60 short batches and came within h in four
+    cell = load_cell("line-6")
+    robots = tuple(RobotSpec(f"r{i}", STRATEGIES["fold"]) for i in range(1, 7))
+    spec = SimSpec(cell=cell, robots=robots, tasks_per_robot=10, park=True)
+    radii = np.asarray(cell.robot.radii_m)
+    closest = np.inf
+    for stream in (0, 1):
+        for seed in batch_seeds(1, 30, stream):
+            work = seed_workload(spec, seed)
+            caps = [
+                _placed(cell, r.robot_id, spec.step.h_m, spec.step.delta_rad).capsules(w.ends[0])
+                for r, w in zip(robots, work.robots, strict=True)
+            ]
+            closest = min(closest, float(_pairwise_clearance(caps, radii).min()))
+    assert closest >= spec.step.h_m
