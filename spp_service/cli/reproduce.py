@@ -15,8 +15,8 @@ are in :mod:`spp_service.cli.reproduce_cell`.
 
 Exit status: 0, or 1 when a strategy row shows an overlap (a safety defect;
 the potential-field baseline's overlaps are a result, not a defect), 2 on
-bad input. Table II and III rows run in this process unless ``--workers``
-asks for a pool (:func:`default_workers`).
+bad input. The rows run on ``min(2, cores)`` workers unless ``--workers``
+says otherwise (:func:`default_workers`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from spp_service.cli.progress_map import ProgressMapper, progress_wanted
 from spp_service.errors import SppError
 from spp_service.model.cell import load_cell
 from spp_service.model.robot import ANGLE_CONVENTIONS
-from spp_service.offline.executor import batch_seed, open_executor
+from spp_service.offline.executor import batch_seed, fork_if_available, open_executor
 from spp_service.sim.potential_fields import DEFAULT_CENTRAL_PF, DEFAULT_PF, WELL_POINTS
 from spp_service.sim.simulation import BatchResult, PlannerKind, StartMode, trace_header
 from spp_service.sim.tables import (
@@ -231,15 +231,15 @@ def _trace_paths(first: Path, n: int) -> list[Path]:
 
 
 def default_workers(table: str, pf_sweep: bool) -> int:
-    """The processes ``spp reproduce`` runs its rows on when ``--workers`` is not given.
+    """The processes ``spp reproduce`` runs its rows on when ``--workers`` is not given:
+    ``min(2, cores)``.
 
-    Table II and III: 1 (in this process): their rows run compiled in about a
-    second each, less than a pool of spawned workers takes to start and load
-    the kernels. With ``--pf-sweep`` (tens of runs) and for ``cell`` (a row per
-    arm pair): ``min(2, cores)``.
+    Table II and III run their rows on workers forked from this process
+    (:func:`~spp_service.offline.executor.fork_if_available`): each starts with
+    the simulator imported and loads its compiled kernels beside the other, so
+    the rows (under a second each) are not behind a spawned interpreter's start.
     """
-    if table in ("table2", "table3") and not pf_sweep:
-        return 1
+    del table, pf_sweep  # every table: as many as two cores give
     return min(2, os.cpu_count() or 1)
 
 
@@ -274,7 +274,8 @@ def run(args: argparse.Namespace) -> int:
     if args.pf_sweep and args.table != "table3":
         return fail("--pf-sweep applies to table3 only")
     t0 = time.perf_counter()
-    executor = open_executor(workers=args.workers)  # one pool for the sweep and the rows
+    # one pool for the sweep and the rows, forked from here: nothing has started a thread
+    executor = open_executor(workers=args.workers, start_method=fork_if_available())
     try:
         if args.trace is not None:
             check_writable(args.trace, "the trace")

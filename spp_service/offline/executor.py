@@ -17,7 +17,8 @@ Three executors, chosen by :func:`open_executor`:
 - :class:`InlineExecutor` — in this process (``workers=1``; debugging, tests).
 - :class:`ProcessPoolBatchExecutor` — a local pool, all cores by default
   (``concurrent.futures.ProcessPoolExecutor``, ``spawn`` start method so that
-  threads of the parent (Zenoh, Dask, logging) can never deadlock a child).
+  threads of the parent (Zenoh, Dask, logging) can never deadlock a child;
+  ``fork`` for a one-thread command whose children start from its imports).
 - :class:`DaskBatchExecutor` — a Dask cluster (``distributed.Client``) at a
   scheduler address such as ``tcp://scheduler:8786``, or, with ``dask="local"``,
   a ``LocalCluster`` of its own (processes, loopback only, dashboard off) that
@@ -526,12 +527,15 @@ def map_seeded(
 
 
 def open_executor(
-    dask: str | None = None, workers: int | None = None
+    dask: str | None = None, workers: int | None = None, start_method: str = "spawn"
 ) -> InlineExecutor | ProcessPoolBatchExecutor | DaskBatchExecutor:
     """Open the executor a command line asks for (``--dask ADDR --workers N``).
 
     - ``dask=None``: a local process pool with ``workers`` processes (default:
       every core this process may use); ``workers=1`` runs in-process.
+      ``start_method``: the pool's (``"fork"`` only for a parent that has
+      started no thread: its children then begin with its modules loaded,
+      :func:`fork_if_available`).
     - ``dask="tcp://host:8786"`` (any scheduler address): that cluster;
       ``workers`` is ignored (the cluster has its own).
     - ``dask="local"``: a private Dask ``LocalCluster`` with ``workers``
@@ -555,4 +559,12 @@ def open_executor(
     count = available_cores() if workers is None else workers
     if count == 1:
         return InlineExecutor()
-    return ProcessPoolBatchExecutor(count)
+    return ProcessPoolBatchExecutor(count, start_method)
+
+
+def fork_if_available() -> str:
+    """``"fork"`` where the platform has it and this process runs one thread, else
+    ``"spawn"``: for a command whose children need only what it has imported."""
+    if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
+        return "fork"
+    return "spawn"

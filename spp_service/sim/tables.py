@@ -348,9 +348,15 @@ def _timed_alone(item: tuple[SimSpec, int]) -> tuple[tuple[AloneOutcome, ...], f
 def _timed_item(
     item: tuple[str, SimSpec, int],
 ) -> tuple[BatchResult, float] | tuple[tuple[AloneOutcome, ...], float]:
-    """A row's run (``"row"``) or a field row's alone runs (``"alone"``), timed."""
+    """A row's run (``"row"``; ``"row-free-space"``: a field row judged by its own
+    free-space time, :func:`with_free_space_rule`, made where it runs) or a field row's
+    alone runs (``"alone"``), timed."""
     kind, spec, seed = item
-    return _timed_run((spec, seed)) if kind == "row" else _timed_alone((spec, seed))
+    if kind == "alone":
+        return _timed_alone((spec, seed))
+    if kind == "row-free-space":
+        spec = with_free_space_rule(spec, seed)
+    return _timed_run((spec, seed))
 
 
 DirectTime = Literal["free-space", "m-line"]
@@ -468,13 +474,13 @@ def run_rows(
     if direct_time not in DIRECT_TIMES:
         raise ConfigError(f"direct_time must be one of {list(DIRECT_TIMES)}, got {direct_time!r}")
     specs = [replace(r.spec, keep_trajectory=keep_trajectory) for r in rows]
-    if direct_time == "free-space":
-        specs = [with_free_space_rule(spec, seed) for spec in specs]
+    kind = "row-free-space" if direct_time == "free-space" else "row"
     alone_at = [i for i, r in enumerate(rows) if alone and r.spec.planner.is_field]
     runner = mapper if mapper is not None else InlineMapper()
     # one map of every run, the rows first and the alone runs after them: a pool takes
-    # the next one as soon as a worker is free (no wait for the rows' slowest one)
-    items: list[tuple[str, SimSpec, int]] = [("row", spec, seed) for spec in specs]
+    # the next one as soon as a worker is free (no wait for the rows' slowest one); the
+    # free-space rules are made there too (they run the field alone: simulator work)
+    items: list[tuple[str, SimSpec, int]] = [(kind, spec, seed) for spec in specs]
     items += [("alone", rows[i].spec, seed) for i in alone_at]
     done = runner.map(_timed_item, items)
     runs = [cast(tuple[BatchResult, float], r) for r in done[: len(specs)]]

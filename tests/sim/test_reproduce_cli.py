@@ -122,26 +122,43 @@ def test_bad_flags_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["reproduce", "table2", "--pf-sweep"]) == 2
 
 
-def test_tables_run_in_process_unless_a_pool_is_asked_for(
+def test_tables_run_on_two_forked_workers_unless_told(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import spp_service.cli.reproduce as reproduce
 
-    asked: list[int] = []
+    asked: list[tuple[int, str]] = []
     real = reproduce.open_executor
 
-    def recording(workers: int) -> object:
-        asked.append(workers)
+    def recording(workers: int, start_method: str) -> object:
+        asked.append((workers, start_method))
         return real(workers=1)  # the count asked for is what is under test, not the pool
 
     monkeypatch.setattr(reproduce, "open_executor", recording)
     monkeypatch.setattr(reproduce.os, "cpu_count", lambda: 4)
     status, _ = _run(capsys, "table2", "--tasks", "1", "--json", "--rows", "strategy")
     assert status == 0
-    status, _ = _run(capsys, "table3", "--tasks", "1", "--json", "--rows", "strategy")
+    status, _ = _run(capsys, "table3", "--tasks", "1", "--json", "--workers", "1")
     assert status == 0
-    status, _ = _run(capsys, "table3", "--tasks", "1", "--json", "--workers", "2")
+    method = reproduce.fork_if_available()  # "fork" unless this process runs threads
+    assert asked == [(2, method), (1, method)]
+    monkeypatch.setattr(reproduce.os, "cpu_count", lambda: 1)
+    assert reproduce.default_workers("table3", pf_sweep=False) == 1
+    assert reproduce.default_workers("cell", pf_sweep=False) == 1
+
+
+def test_forked_rows_give_the_rows_run_in_process(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ("table3", "--tasks", "2", "--field-tasks", "2", "--json")
+    status, inline = _run(capsys, *args, "--workers", "1")
     assert status == 0
-    assert asked == [1, 1, 2]
-    assert reproduce.default_workers("table3", pf_sweep=True) == 2
-    assert reproduce.default_workers("cell", pf_sweep=False) == 2
+    status, forked = _run(capsys, *args, "--workers", "2")
+    assert status == 0
+
+    def without_times(doc: object) -> object:
+        if isinstance(doc, dict):
+            return {k: without_times(v) for k, v in doc.items() if k not in ("wall_s", "workers")}
+        if isinstance(doc, list):
+            return [without_times(v) for v in doc]
+        return doc
+
+    assert without_times(forked) == without_times(inline)
