@@ -19,7 +19,7 @@ import structlog
 from spp_service.cli.common import add_report_flags, fail, print_json
 from spp_service.cli.progress_map import progress_wanted
 from spp_service.errors import ConfigError, SppError
-from spp_service.offline.executor import open_executor
+from spp_service.offline.executor import fork_if_available, open_executor
 from spp_service.offline.optimize import (
     DEFAULT_FREE,
     Estimate,
@@ -238,7 +238,9 @@ def _optimize(args: argparse.Namespace) -> int:
         sim_options: dict[str, Any] = {"park": args.finished == "rest"}
         if args.delay_max is not None:
             sim_options["delay_max_s"] = args.delay_max
-        with open_executor(args.dask, args.workers) as executor:
+        # the pool forked from here (nothing has started a thread): its workers begin with
+        # the simulator imported
+        with open_executor(args.dask, args.workers, fork_if_available()) as executor:
             log.info("optimize", problem=args.problem, executor=repr(executor), tasks=args.tasks)
             result = optimize_strategies(
                 executor,
