@@ -34,7 +34,7 @@ confirmed position); an abort or a power-up in between makes the next move
 a restart. Usage::
 
     .venv/bin/python benchmarks/bench_noise.py [--noise-s 300] [--rates 0.01,0.05]
-        [--restarts 1000] [--estops 40] [--fault-rate 0.002] [--json]
+        [--restarts 1000] [--estops 40] [--fault-rate 0.002] [--nice -10] [--json]
 
 Numbers only, no pass/fail; on a shared machine the timings are noisy.
 """
@@ -46,6 +46,7 @@ import asyncio
 import contextlib
 import json
 import math
+import os
 import random
 import socket
 import sys
@@ -462,7 +463,8 @@ async def _estops(soak: Soak, n: int, seed: int) -> dict[str, Any]:
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     cell = load_cell("paper-1.1")
     a, b, c, d, e = (float(x) for x in np.degrees(cell.spot("r1", "L1")))
-    results: dict[str, Any] = {"delta_rad": args.delta}
+    niceness = os.getpriority(os.PRIO_PROCESS, 0)
+    results: dict[str, Any] = {"delta_rad": args.delta, "niceness": niceness}
     with tempfile.TemporaryDirectory(prefix="bench-noise-") as tmp:
         sim_config = SimConfig(baud=BAUD, homing_s=0.2, initial_deg=(a, b, c, d, e))
         with SimController(sim_config, link=Path(tmp) / "scorbot") as sim:
@@ -522,7 +524,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--estops", type=int, default=40, help="e-stops (half after a gap)")
     parser.add_argument("--json", action="store_true", help="print one JSON document at the end")
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="niceness of this process: the service (the unit's Nice= is -10) and the "
+        "emulated controller, which stands for hardware that shares no core with the PC's "
+        "other work (default 0)",
+    )
     args = parser.parse_args(argv)
+    # before any thread starts: Linux keeps a niceness per thread, and new ones inherit it
+    os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     configure_logging(0)  # warnings on stderr: stdout carries the numbers
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # the service runs here as under `spp service`
     results = asyncio.run(_main(args))
