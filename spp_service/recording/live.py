@@ -6,11 +6,11 @@ for a secured cell; an observer identity is enough), subscribes
 ``spp/<cell>/robots/*/state``, ``…/events`` and the liveliness tokens, and
 every ``status_every_s`` asks the robots' status for their last tick's serial
 use. Zenoh's callbacks only append to a bounded deque and wake the loop
-(``call_soon_threadsafe``); one task on the loop writes to the
-:class:`~spp_service.recording.recorder.Recorder`. When the deque is full the
-oldest message is dropped and counted, so memory stays bounded however long
-the recording runs (the MCAP writer's own use is bounded too,
-:mod:`spp_service.recording.sinks`).
+(``call_soon_threadsafe``, at most one wake-up on its way at a time); one
+task on the loop writes to the :class:`~spp_service.recording.recorder.Recorder`.
+When the deque is full the oldest message is dropped and counted, so memory
+stays bounded however long the recording runs (the MCAP writer's own use is
+bounded too, :mod:`spp_service.recording.sinks`).
 
 It stops after ``duration_s``, or on SIGINT or SIGTERM (``loop.add_signal_handler``:
 the handler runs on the loop, not inside the signal), then drains what was
@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -87,12 +88,21 @@ class LiveSummary:
 
 
 class _Inbox:
-    """A bounded hand-over from Zenoh's threads to the loop (drops the oldest)."""
+    """A bounded hand-over from Zenoh's threads to the loop (drops the oldest).
+
+    At most one wake-up is on its way to the loop at a time: each
+    ``call_soon_threadsafe`` writes a byte to the loop's self-pipe, which is
+    also where a signal's number goes (``signal.set_wakeup_fd``). A wake-up
+    per message, at a fast cell's rate behind a busy loop, fills that pipe,
+    and a SIGTERM arriving then is lost: the recorder would not stop.
+    """
 
     def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int) -> None:
         self._loop = loop
         self._items: deque[_Item] = deque(maxlen=maxlen)
         self._maxlen = maxlen
+        self._lock = threading.Lock()
+        self._waking = False  # a wake-up is scheduled and has not run yet
         self.wake = asyncio.Event()
         self.dropped = 0
 
@@ -101,8 +111,17 @@ class _Inbox:
         if len(self._items) >= self._maxlen:
             self.dropped += 1  # deque(maxlen) drops the oldest on append
         self._items.append(item)
+        with self._lock:
+            if self._waking:
+                return  # the wake-up on its way finds this item too
+            self._waking = True
         with contextlib.suppress(RuntimeError):  # the loop closed: nobody is left to wake
-            self._loop.call_soon_threadsafe(self.wake.set)
+            self._loop.call_soon_threadsafe(self._wake_up)
+
+    def _wake_up(self) -> None:
+        with self._lock:
+            self._waking = False  # an item put from now on schedules the next wake-up
+        self.wake.set()
 
     def drain(self) -> list[_Item]:
         out = []

@@ -226,8 +226,8 @@ def test_record_serve_streams_the_channels_to_a_foxglove_client(
             assert body["robot"] == "r1" and len(body["position"]) == 5
     finally:
         proc.send_signal(signal.SIGTERM)
-        proc.communicate()
-    assert proc.returncode == 0
+        _, stderr = proc.communicate(timeout=120)  # a recorder that ignores it fails here
+    assert proc.returncode == 0, stderr
 
 
 def test_record_joins_a_secured_cell_as_an_observer(tmp_path: Path) -> None:
@@ -274,3 +274,39 @@ async def test_the_hand_over_keeps_the_newest_and_counts_what_it_dropped() -> No
     for item in inbox.drain():
         item(None, None)  # type: ignore[arg-type]
     assert seen == [2, 3, 4] and inbox.dropped == 2
+
+
+async def test_the_hand_over_has_one_wake_up_on_its_way_however_many_messages() -> None:
+    # each wake-up is a byte in the loop's self-pipe, where signals go too: one per
+    # message would fill it behind a busy loop and a SIGTERM would be lost
+    import asyncio
+    import threading
+
+    from spp_service.recording.live import _Inbox
+
+    loop = asyncio.get_running_loop()
+    calls: list[object] = []
+    real = loop.call_soon_threadsafe
+
+    def counting(callback: object, *args: object) -> object:
+        calls.append(callback)
+        return real(callback, *args)  # type: ignore[arg-type]
+
+    inbox = _Inbox(loop, maxlen=100)
+    loop.call_soon_threadsafe = counting  # type: ignore[method-assign]
+    try:
+
+        def flood() -> None:
+            for _ in range(5000):
+                inbox.put(lambda _rec, _sum: None)
+
+        producer = threading.Thread(target=flood)
+        producer.start()
+        producer.join()  # the loop ran nothing meanwhile: one wake-up is pending
+        assert len(calls) == 1
+        await inbox.wake.wait()
+        assert len(inbox.drain()) == 100 and inbox.dropped == 4900
+        inbox.put(lambda _rec, _sum: None)  # after the wake-up ran: the next one
+        assert len(calls) == 2
+    finally:
+        loop.call_soon_threadsafe = real  # type: ignore[method-assign]
