@@ -20,7 +20,8 @@ receiver on the same host clock). A repeated or decreasing ``seq`` breaks the
 contract and is counted.
 
 Pure and single-threaded: the runner calls :meth:`CellMonitor.on_state` on its
-event loop (Zenoh callbacks hand states over with ``call_soon_threadsafe``).
+event loop (Zenoh callbacks hand states over with
+:class:`~spp_service.handover.LoopHandOver`).
 """
 
 from __future__ import annotations

@@ -51,6 +51,7 @@ from spp_service.cellrun.summary import CellSummary
 from spp_service.cellrun.supervisor import Child, ChildSpec, Supervisor, spp_command
 from spp_service.errors import ConfigError, ServiceError
 from spp_service.extras import missing_extra
+from spp_service.handover import LoopHandOver
 from spp_service.model.cell import Cell, load_cell
 from spp_service.ops.client import (
     DEFAULT_ENDPOINT,
@@ -321,10 +322,8 @@ class CellRun:
 
     # --- Zenoh hand-over (called on Zenoh's threads: only schedule on the loop) ----------
 
-    def _on_state(
-        self, loop: asyncio.AbstractEventLoop, state: msg.RobotState, received: float
-    ) -> None:
-        loop.call_soon_threadsafe(self._take_state, state, received)
+    def _on_state(self, hand: LoopHandOver, state: msg.RobotState, received: float) -> None:
+        hand.put(self._take_state, state, received)
 
     def _take_state(self, state: msg.RobotState, received: float) -> None:
         self.monitor.on_state(state, received)
@@ -333,10 +332,8 @@ class CellRun:
         if not self._all_states.is_set() and self.monitor.have_all():
             self._all_states.set()
 
-    def _on_event(
-        self, loop: asyncio.AbstractEventLoop, event: msg.JobEvent, received: float
-    ) -> None:
-        loop.call_soon_threadsafe(self._take_event, event, received)
+    def _on_event(self, hand: LoopHandOver, event: msg.JobEvent, received: float) -> None:
+        hand.put(self._take_event, event, received)
 
     def _take_event(self, event: msg.JobEvent, received: float | None = None) -> None:
         if self.recording is not None:
@@ -351,8 +348,8 @@ class CellRun:
         if self._dispatcher is not None:
             self._dispatcher.on_event(event)
 
-    def _on_alive(self, loop: asyncio.AbstractEventLoop, robot: str, alive: bool) -> None:
-        loop.call_soon_threadsafe(self._take_alive, robot, alive, time.time())
+    def _on_alive(self, hand: LoopHandOver, robot: str, alive: bool) -> None:
+        hand.put(self._take_alive, robot, alive, time.time())
 
     def _take_alive(self, robot: str, alive: bool, t_s: float) -> None:
         self._alive[robot] = alive
@@ -664,9 +661,10 @@ class CellRun:
                 stack.push_async_callback(
                     supervisor.stop_all, 5.0, [("service-",), ("controller-",)]
                 )
-            stack.enter_context(client.subscribe_states(lambda s, t: self._on_state(loop, s, t)))
-            stack.enter_context(client.subscribe_events(lambda e, t: self._on_event(loop, e, t)))
-            stack.enter_context(client.subscribe_alive(lambda r, a: self._on_alive(loop, r, a)))
+            hand = LoopHandOver(loop)  # in order, one wake-up of the loop on its way at a time
+            stack.enter_context(client.subscribe_states(lambda s, t: self._on_state(hand, s, t)))
+            stack.enter_context(client.subscribe_events(lambda e, t: self._on_event(hand, e, t)))
+            stack.enter_context(client.subscribe_alive(lambda r, a: self._on_alive(hand, r, a)))
             writer = None
             if self.options.trace is not None:
                 header = trace_header(self.cell, tuple(self.robot_ids), self.options.tick_period_s)

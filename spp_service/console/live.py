@@ -5,8 +5,9 @@ operator tools' own client; nothing here speaks Zenoh itself): states, job
 events and liveliness by subscription, queues by a status poll every
 ``status_period_s``, jobs by :meth:`OperatorClient.dispatch`, the e-stop by
 :meth:`OperatorClient.estop`. Zenoh calls back on its own threads; those
-callbacks only hand the message to the event loop (``call_soon_threadsafe``),
-so all the state below is touched by the loop alone.
+callbacks only hand the message to the event loop
+(:class:`~spp_service.handover.LoopHandOver`), so all the state below is
+touched by the loop alone.
 
 The cell counts as gone when no robot state arrived for ``stale_s`` seconds
 (services publish every tick, 0.2 s): the page then says so.
@@ -26,6 +27,7 @@ import structlog
 
 from spp_service.console.scene import Scene
 from spp_service.errors import ConfigError, ServiceError
+from spp_service.handover import LoopHandOver
 from spp_service.ops.client import (
     NoReplyError,
     OperatorClient,
@@ -110,14 +112,16 @@ class LiveCell:
         loop = asyncio.get_running_loop()
         self._started_at = loop.time()
 
+        hand = LoopHandOver(loop)  # in order, one wake-up of the loop on its way at a time
+
         def on_state(state: msg.RobotState, _received: float) -> None:
-            loop.call_soon_threadsafe(self._on_state, state)
+            hand.put(self._on_state, state)
 
         def on_event(event: msg.JobEvent, _received: float) -> None:
-            loop.call_soon_threadsafe(self._on_event, event)
+            hand.put(self._on_event, event)
 
         def on_alive(robot: str, alive: bool) -> None:
-            loop.call_soon_threadsafe(self._on_alive, robot, alive)
+            hand.put(self._on_alive, robot, alive)
 
         self._stack.enter_context(self.client.subscribe_states(on_state))
         self._stack.enter_context(self.client.subscribe_events(on_event))

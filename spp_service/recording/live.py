@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from typing import Any
 import structlog
 
 from spp_service.errors import ServiceError
+from spp_service.handover import OneWake
 from spp_service.ops.client import ConnectOptions, OperatorClient
 from spp_service.recording.recorder import Recorder
 from spp_service.recording.scene import CellScene
@@ -88,22 +88,15 @@ class LiveSummary:
 
 
 class _Inbox:
-    """A bounded hand-over from Zenoh's threads to the loop (drops the oldest).
-
-    At most one wake-up is on its way to the loop at a time: each
-    ``call_soon_threadsafe`` writes a byte to the loop's self-pipe, which is
-    also where a signal's number goes (``signal.set_wakeup_fd``). A wake-up
-    per message, at a fast cell's rate behind a busy loop, fills that pipe,
-    and a SIGTERM arriving then is lost: the recorder would not stop.
-    """
+    """A bounded hand-over from Zenoh's threads to the loop (drops the oldest), with at
+    most one wake-up on its way to the loop (:class:`~spp_service.handover.OneWake`: one
+    per message would fill the loop's self-pipe and lose a SIGTERM)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, maxlen: int) -> None:
-        self._loop = loop
         self._items: deque[_Item] = deque(maxlen=maxlen)
         self._maxlen = maxlen
-        self._lock = threading.Lock()
-        self._waking = False  # a wake-up is scheduled and has not run yet
         self.wake = asyncio.Event()
+        self._waker = OneWake(loop, self.wake.set)
         self.dropped = 0
 
     def put(self, item: _Item) -> None:
@@ -111,17 +104,7 @@ class _Inbox:
         if len(self._items) >= self._maxlen:
             self.dropped += 1  # deque(maxlen) drops the oldest on append
         self._items.append(item)
-        with self._lock:
-            if self._waking:
-                return  # the wake-up on its way finds this item too
-            self._waking = True
-        with contextlib.suppress(RuntimeError):  # the loop closed: nobody is left to wake
-            self._loop.call_soon_threadsafe(self._wake_up)
-
-    def _wake_up(self) -> None:
-        with self._lock:
-            self._waking = False  # an item put from now on schedules the next wake-up
-        self.wake.set()
+        self._waker.poke()
 
     def drain(self) -> list[_Item]:
         out = []
