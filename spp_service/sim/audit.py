@@ -86,7 +86,8 @@ class AuditReport:
     ``min_box_distance_m`` over robot–box pairs only (inf where there are none);
     ``tool_contacts`` counts (interval, robot, box) where the tool capsule
     touches a box (picking; not an overlap), ``min_tool_box_distance_m`` the
-    smallest tool-to-box distance;
+    smallest tool-to-box distance (None and inf: not audited,
+    ``check_tool_contacts=False``);
     ``min_lower_bound_m``: the certified lower bound of the distance over the
     whole continuous motion. ``events`` lists at most ``max_events`` entries.
     """
@@ -100,7 +101,7 @@ class AuditReport:
     samples: int
     min_robot_distance_m: float = float("inf")
     min_box_distance_m: float = float("inf")
-    tool_contacts: int = 0
+    tool_contacts: int | None = 0
     min_tool_box_distance_m: float = float("inf")
     events: tuple[AuditEvent, ...] = field(default=())
 
@@ -676,6 +677,7 @@ def audit_trace(
     split: int = 8,
     check_boxes: bool = True,
     max_events: int = 100,
+    check_tool_contacts: bool = True,
 ) -> AuditReport:
     """Audit the continuous, joint-linear motion of a trace for capsule overlaps.
 
@@ -693,6 +695,9 @@ def audit_trace(
         split: sub-intervals per refinement step, >= 2.
         check_boxes: also audit robots against the header's boxes.
         max_events: how many overlap events to keep in the report.
+        check_tool_contacts: also measure the tools against the boxes (picking's
+            contacts, no overlap: a caller that reports none of it saves their
+            refinement, about half of the audit of a pick-and-place trace).
 
     Raises:
         ConfigError: on a bad parameter or a q array of the wrong shape.
@@ -726,9 +731,10 @@ def audit_trace(
         for ra in range(n_rob):
             for j, bx in enumerate(header.boxes):
                 box_pairs.append(_Pair(ra, None, bx, ids[ra], f"box{j}", links=(0, 1, 2)))
-                tool_pairs.append(
-                    _Pair(ra, None, bx, ids[ra], f"box{j}", links=(3,), tool_contact=True)
-                )
+                if check_tool_contacts:
+                    tool_pairs.append(
+                        _Pair(ra, None, bx, ids[ra], f"box{j}", links=(3,), tool_contact=True)
+                    )
 
     overlaps = uncertified = contacts = samples = 0
     min_robot = min_box = min_tool = min_lower = float("inf")
@@ -802,7 +808,7 @@ def audit_trace(
         samples=samples,
         min_robot_distance_m=min_robot,
         min_box_distance_m=min_box,
-        tool_contacts=contacts,
+        tool_contacts=contacts if check_tool_contacts else None,
         min_tool_box_distance_m=min_tool,
         events=tuple(events),
     )

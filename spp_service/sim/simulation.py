@@ -180,7 +180,8 @@ class SimSpec:
         tick_s: planning period, s.
         faults: the fault rule (shared with the live service).
         keep_trajectory: keep the (ticks, robots, 5) trajectory in the result.
-        audit: run the continuous safety audit on the trajectory.
+        audit: run the continuous safety audit on the trajectory (overlaps and
+            clearances; the tools' contacts with the tables are not counted).
         prune: leave far peers and boxes out of each tick's scene. The pruning
             is exact (it never changes a decision, see :class:`_Placed` and
             :func:`run_batch`); ``False`` exists to test that claim.
@@ -599,8 +600,9 @@ def run_batch(spec: SimSpec, seed: int) -> BatchResult:
         )
     traj = np.stack(trajectory)
     audit = None
-    if spec.audit:
-        audit = audit_trace(Trace(header=trace_header(cell, ids, spec.tick_s), q=traj))
+    if spec.audit:  # overlaps and clearances; a row reports no tool contact (picking)
+        trace = Trace(header=trace_header(cell, ids, spec.tick_s), q=traj)
+        audit = audit_trace(trace, check_tool_contacts=False)
     return BatchResult(
         seed=int(seed),
         robot_ids=ids,

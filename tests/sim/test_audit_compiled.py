@@ -163,3 +163,16 @@ def test_the_box_pairs_compiled_in_the_box_frame_are_numpys_bit_for_bit(
                 m.setattr(audit, "COMPILED_BOX_DISTANCE", False)
                 want = audit._pair_distance(header, pair, q, None)
             np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_leaving_out_the_tools_changes_nothing_but_the_tools_fields() -> None:
+    trace = _line6_trace(2)
+    full = audit.audit_trace(trace)
+    lean = audit.audit_trace(trace, check_tool_contacts=False)
+    assert full.tool_contacts is not None and full.tool_contacts > 0  # picking touches tables
+    assert lean.tool_contacts is None and lean.min_tool_box_distance_m == float("inf")
+    assert lean.samples < full.samples
+    skip = {"tool_contacts", "min_tool_box_distance_m", "samples"}
+    for f in dataclasses.fields(full):
+        if f.name not in skip:
+            assert getattr(lean, f.name) == getattr(full, f.name), f.name
