@@ -166,6 +166,9 @@ class RobotController:
         self._now = 0.0
         self._line_busy = False  # this tick: the line still carries the last line action
         self.epoch = 0  # restart points so far: a waypoint planned before one is stale
+        # the last waypoint handed out since the position was last known (None: unknown,
+        # at start-up, after homing or an operator's reset): the arm went nowhere else
+        self._bound: Array | None = None
 
     # --- helpers ----------------------------------------------------------------------
 
@@ -233,6 +236,7 @@ class RobotController:
         self.confirmation.restart()
         if forget:  # homed: the previous position says nothing about the new one
             self.confirmation = Confirmation(self._lower, self._upper, self._speed)
+            self._bound = None
         if resync:
             self.check.resync()
         self.planner.cancel_leg()
@@ -520,9 +524,8 @@ class RobotController:
         one is a counted fault: the robot holds; after repeats the fault latches."""
         if reading is None:
             return False
-        command = None
         if self.confirmation.is_confirmed:
-            command = self.waypoints.last
+            command: Array | None = self.waypoints.last
         else:
             # an unconfirmed reading is no yardstick for the next one (the confirmation
             # compares them): the speed is checked from the last confirmed position
@@ -530,6 +533,10 @@ class RobotController:
             previous = self.confirmation.previous
             if previous is not None:
                 self.check.seed(*previous)
+            # and the arm stands where its own waypoints took it: within the lag of the
+            # last one handed out, whatever two readings agree on (the same digit lost
+            # from two readings of a standing arm makes two wrong readings agree)
+            command = self._bound
         verdict = self.check.check(reading.q, reading.stamp, now, command)
         if verdict.use:
             self.q = np.asarray(reading.q, dtype=np.float64).copy()
@@ -538,6 +545,7 @@ class RobotController:
             if confirmed is not None:
                 # the command is where the arm stands (what peers see as our q_cmd)
                 self.waypoints.restart_at(confirmed)
+                self._bound = self.waypoints.last
                 self.stats.confirmations += 1
                 if self.safety.condition is Condition.CONFIRMING:
                     self._fire(Trigger.CONFIRMED)
@@ -884,6 +892,7 @@ class RobotController:
                 return
             self._fire(Trigger.RESET_HOME if ask.home else Trigger.RESET)
             self._restart_point()
+            self._bound = None  # the operator's: the arm may have been moved by hand
             self.check.restart_count()
             self._journal("set_flag", "fault", None)
             if ask.home:
@@ -1086,6 +1095,7 @@ class RobotController:
                 self._at_table = active.pick
             self._advance(active, active.arrived())
         q_next = self.waypoints.next(target)
+        self._bound = self.waypoints.last
         return mode, q_next, act.SendWaypoint(q_next, self.period_s, self.epoch)
 
     def _settle(self) -> None:
