@@ -47,6 +47,7 @@ from spp_service.service.motion import MotionPlanner, StrategyLookup
 from spp_service.service.peers import PeerTable, PeerView, Plausibility
 from spp_service.service.readings import (
     FRESH_WITHIN_TICKS,
+    TOLERANCE_RAD,
     Confirmation,
     ReadingCheck,
     Waypoints,
@@ -541,7 +542,12 @@ class RobotController:
         if verdict.use:
             self.q = np.asarray(reading.q, dtype=np.float64).copy()
             self._used_tick = self.tick_index
-            confirmed = self.confirmation.observe(self.q, reading.stamp)
+            # a position more than a step from where the waypoints took the arm takes a
+            # third reading: a digit lost the same way twice cannot make three agree
+            far = self._bound is not None and (
+                float(np.linalg.norm(self.q - self._bound)) > self._delta + TOLERANCE_RAD
+            )
+            confirmed = self.confirmation.observe(self.q, reading.stamp, needed=3 if far else 2)
             if confirmed is not None:
                 # the command is where the arm stands (what peers see as our q_cmd)
                 self.waypoints.restart_at(confirmed)

@@ -193,8 +193,10 @@ class Confirmation:
     through and returns the confirmed position once two in sequence agree
     within :data:`TOLERANCE_RAD` per joint, lie inside the limits and are
     reachable from the previous confirmed position at the joint speeds (times
-    in loop seconds). While confirmed, every used reading moves the
-    confirmation on (:meth:`follow`).
+    in loop seconds); the caller may ask for more readings in a row
+    (``observe(..., needed=3)``: one digit lost the same way from two readings
+    of a standing arm makes two wrong readings agree). While confirmed, every
+    used reading moves the confirmation on (:meth:`follow`).
     """
 
     lower: Array
@@ -203,6 +205,7 @@ class Confirmation:
     confirmed: Array | None = None
     confirmed_at: float | None = None
     _pending: tuple[Array, float] | None = None
+    _agreeing: int = 0  # readings in a row, the pending one last, that agree
     _previous: tuple[Array, float] | None = None
 
     @property
@@ -221,10 +224,12 @@ class Confirmation:
         self.confirmed = None
         self.confirmed_at = None
         self._pending = None
+        self._agreeing = 0
 
-    def observe(self, q: Array, stamp: float) -> Array | None:
+    def observe(self, q: Array, stamp: float, needed: int = 2) -> Array | None:
         """Take a reading (rad) taken at ``stamp``; the confirmed position when it
-        makes one (None: not yet)."""
+        makes one (None: not yet). ``needed``: readings in a row that must agree (2;
+        more where two readings that lost the same digit could agree)."""
         q = np.asarray(q, dtype=np.float64).copy()
         if self.confirmed is not None:
             self.follow(q, stamp)
@@ -232,7 +237,9 @@ class Confirmation:
         if self._pending is not None and stamp <= self._pending[1]:
             return None  # the same reading again is no second reading
         pending, self._pending = self._pending, (q, stamp)
-        if pending is None or not _agree(pending[0], q):
+        agree = pending is not None and _agree(pending[0], q)
+        self._agreeing = self._agreeing + 1 if agree else 1
+        if self._agreeing < max(2, needed):
             return None
         if not _inside(q, self.lower, self.upper):
             return None

@@ -786,30 +786,36 @@ def test_a_waypoint_the_arm_never_got_restarts_the_waypoints_where_it_stands(rig
     assert "failed" not in rig.kinds() and rig.ctl.fault is None
 
 
+@pytest.mark.parametrize(
+    "lose",
+    [
+        pytest.param(lambda q1: q1 / 10.0, id="last-digit"),  # 0.9 rad off: beyond the lag
+        pytest.param(lambda q1: q1 - 0.2, id="within-the-lag"),  # 4 steps off
+    ],
+)
 def test_two_readings_that_lost_the_same_digit_confirm_no_position_the_arm_is_not_at(
-    rig: Rig,
+    rig: Rig, lose: Callable[[float], float]
 ) -> None:
     """A standing arm read twice with the same digit lost (a count's last digit: the
-    angle a tenth of itself) gives two wrong readings that agree, and in reach of the
-    joints' top speed; the arm went nowhere but along its waypoints, so they are not
-    where the waypoints restart."""
+    angle a tenth of itself; or a digit whose loss leaves it 0.2 rad off) gives two wrong
+    readings that agree, and in reach of the joints' top speed; the arm went nowhere but
+    along its waypoints, so they are not where the waypoints restart."""
     rig.ask("jobs", {"job_id": "j-1", "pick": "L1", "place": "L2"})
     rig.until(lambda: len(rig.sent) >= 3)
     lost = {"n": 2}
 
-    def lose_the_last_digit(q: np.ndarray) -> np.ndarray:
+    def lose_a_digit(q: np.ndarray) -> np.ndarray:
         if lost["n"] and rig.ctl.condition is Condition.CONFIRMING:
             lost["n"] -= 1
             q = q.copy()
-            q[0] /= 10.0
+            q[0] = lose(float(q[0]))
         return q
 
     rig.lose_waypoints = 1
-    rig.arm.garble = lose_the_last_digit
+    rig.arm.garble = lose_a_digit
     stood = rig.arm.q.copy()
     rig.tick(2)  # one waypoint lost; the next call reports it: a restart point
     assert rig.ctl.condition is Condition.CONFIRMING
-    assert float(np.linalg.norm(stood - stood * [0.1, 1, 1, 1, 1])) > 0.5  # far apart
     sent = len(rig.sent)
     rig.until(lambda: len(rig.sent) > sent)
     assert lost["n"] == 0  # both wrong readings came
