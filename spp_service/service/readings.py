@@ -100,8 +100,9 @@ class ReadingCheck:
 
     def check(self, q: Array, stamp: float, now: float, q_cmd: Array | None) -> Verdict:
         """Whether the reading ``q`` taken at ``stamp`` may be used at ``now``, given the
-        last command ``q_cmd`` (all rad, loop seconds; None at a restart point, where
-        no command binds the arm: then only the limits and the speed are checked)."""
+        last command ``q_cmd`` (all rad, loop seconds; None where no command binds the
+        arm -- start-up, homing, an operator's reset: then only the limits and the
+        speed are checked)."""
         if self._last_stamp is not None and stamp <= self._last_stamp:
             return Verdict(False)  # not a new reading
         if now - stamp > self.period_s:
