@@ -206,7 +206,8 @@ class Confirmation:
     confirmed: Array | None = None
     confirmed_at: float | None = None
     _pending: tuple[Array, float] | None = None
-    _agreeing: int = 0  # readings in a row, the pending one last, that agree
+    _first: Array | None = None  # the first of the readings in a row that agree with it
+    _agreeing: int = 0  # how many readings in a row agree with ``_first``
     _previous: tuple[Array, float] | None = None
 
     @property
@@ -225,6 +226,7 @@ class Confirmation:
         self.confirmed = None
         self.confirmed_at = None
         self._pending = None
+        self._first = None
         self._agreeing = 0
 
     def observe(self, q: Array, stamp: float, needed: int = 2) -> Array | None:
@@ -237,9 +239,11 @@ class Confirmation:
             return None
         if self._pending is not None and stamp <= self._pending[1]:
             return None  # the same reading again is no second reading
-        pending, self._pending = self._pending, (q, stamp)
-        agree = pending is not None and _agree(pending[0], q)
-        self._agreeing = self._agreeing + 1 if agree else 1
+        self._pending = (q, stamp)
+        if self._first is not None and _agree(self._first, q):
+            self._agreeing += 1  # all agree with the first: a creeping arm does not
+        else:
+            self._first, self._agreeing = q, 1
         if self._agreeing < max(2, needed):
             return None
         if not _inside(q, self.lower, self.upper):

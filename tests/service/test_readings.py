@@ -168,6 +168,22 @@ def test_a_standing_arm_is_confirmed_only_where_it_stands(
             assert np.all(np.abs(confirmed - HOME) <= TOLERANCE_RAD)
 
 
+def test_three_readings_that_must_agree_all_agree_with_the_first() -> None:
+    """A creeping arm (each reading within the tolerance of the one before) is not
+    standing: three readings asked for must all agree with the first."""
+    creeping = Confirmation(_LOWER, _UPPER, _SPEED)
+    creeping.restart()
+    step = np.array([0.8 * TOLERANCE_RAD, 0.0, 0.0, 0.0, 0.0])
+    for k in range(6):
+        assert creeping.observe(HOME + k * step, 0.2 * (k + 1), needed=3) is None
+    standing = Confirmation(_LOWER, _UPPER, _SPEED)
+    standing.restart()
+    assert standing.observe(HOME, 0.2, needed=3) is None
+    assert standing.observe(HOME + step, 0.4, needed=3) is None
+    confirmed = standing.observe(HOME, 0.6, needed=3)
+    assert confirmed is not None and np.allclose(confirmed, HOME)
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     step=st.lists(st.floats(-0.2, 0.2), min_size=5, max_size=5),
