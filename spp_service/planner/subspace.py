@@ -158,10 +158,11 @@ def _m_line(qi: ArrayLike, qf: ArrayLike) -> tuple[FloatArray, FloatArray, float
 
 
 _MADE: dict[tuple[bytes, bytes, bytes], Subspace] = {}
-_MADE_MAX = 32_768
+_MADE_MAX = 8192
 """Subspaces made in this process, by the bytes of ``(qi, qf, v2)``: an optimiser runs the
 same tasks with the same strategy for most robots at every point it tries. A Subspace is
-read only, so one may be shared; the dict is emptied when full."""
+read only, so one may be shared; the dict is emptied when full (about 1.7 kB an entry:
+at most 14 MB, also in a service that anchors a leg a task for days)."""
 
 
 def make_subspace(qi: ArrayLike, qf: ArrayLike, v2: ArrayLike) -> Subspace:
