@@ -230,7 +230,7 @@ def _trace_paths(first: Path, n: int) -> list[Path]:
     return [first] + [first.with_name(f"{first.stem}-{i + 1}{first.suffix}") for i in range(1, n)]
 
 
-def default_workers(table: str, pf_sweep: bool) -> int:
+def default_workers() -> int:
     """The processes ``spp reproduce`` runs its rows on when ``--workers`` is not given:
     ``min(2, cores)``.
 
@@ -239,13 +239,12 @@ def default_workers(table: str, pf_sweep: bool) -> int:
     the simulator imported and loads its compiled kernels beside the other, so
     the rows (under a second each) are not behind a spawned interpreter's start.
     """
-    del table, pf_sweep  # every table: as many as two cores give
     return min(2, os.cpu_count() or 1)
 
 
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "workers", None) is None:
-        args.workers = default_workers(args.table, bool(getattr(args, "pf_sweep", False)))
+        args.workers = default_workers()
     if args.table == "cell":
         from spp_service.cli.reproduce_cell import run as run_cell
 

@@ -143,8 +143,7 @@ def test_tables_run_on_two_forked_workers_unless_told(
     method = reproduce.fork_if_available()  # "fork" unless this process runs threads
     assert asked == [(2, method), (1, method)]
     monkeypatch.setattr(reproduce.os, "cpu_count", lambda: 1)
-    assert reproduce.default_workers("table3", pf_sweep=False) == 1
-    assert reproduce.default_workers("cell", pf_sweep=False) == 1
+    assert reproduce.default_workers() == 1
 
 
 def test_forked_rows_give_the_rows_run_in_process(capsys: pytest.CaptureFixture[str]) -> None:
